@@ -1,0 +1,166 @@
+"""Typed dataclass configs, YAML presets and ``key=value`` overrides.
+
+Every run resolves one config object from (defaults -> YAML preset -> command-line overrides),
+validates it in the dataclasses' ``__post_init__`` and saves the result beside its outputs, so a
+run can always be repeated from its folder.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import types
+import typing
+from pathlib import Path
+from typing import Any, TypeVar
+
+import yaml
+
+from savla.errors import SavlaError
+
+T = TypeVar("T")
+
+
+def _field_types(cls: type) -> dict[str, Any]:
+    hints = typing.get_type_hints(cls)
+    return {f.name: hints[f.name] for f in dataclasses.fields(cls)}
+
+
+def _coerce(value: Any, tp: Any, where: str) -> Any:
+    """Convert a YAML-parsed value to the annotated type, or fail with a one-line message."""
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        if isinstance(value, tp):
+            return value
+        if not isinstance(value, dict):
+            raise SavlaError(f"config key '{where}' must be a mapping, got {value!r}")
+        return from_dict(tp, value, prefix=f"{where}.")
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return _coerce(value, arg, where)
+            except SavlaError:
+                continue
+        raise SavlaError(f"config key '{where}' has value {value!r}, which is not a {tp}")
+    if origin is typing.Literal:
+        if value not in typing.get_args(tp):
+            raise SavlaError(f"config key '{where}' must be one of {list(typing.get_args(tp))}, got {value!r}")
+        return value
+    if origin in (list, tuple):
+        if not isinstance(value, (list, tuple)):
+            raise SavlaError(f"config key '{where}' must be a list, got {value!r}")
+        (inner, *_) = typing.get_args(tp) or (Any,)
+        items = [_coerce(v, inner, where) for v in value]
+        return items if origin is list else tuple(items)
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise SavlaError(f"config key '{where}' must be a mapping, got {value!r}")
+        return dict(value)
+    if tp is Any:
+        return value
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        raise SavlaError(f"config key '{where}' must be true or false, got {value!r}")
+    if tp is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        raise SavlaError(f"config key '{where}' must be a number, got {value!r}")
+    if tp is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        raise SavlaError(f"config key '{where}' must be an integer, got {value!r}")
+    if tp is str:
+        if isinstance(value, (str, int, float)) and not isinstance(value, bool):
+            return str(value)
+        raise SavlaError(f"config key '{where}' must be a string, got {value!r}")
+    return value
+
+
+def from_dict(cls: type[T], data: dict[str, Any], prefix: str = "") -> T:
+    """Build dataclass ``cls`` from a nested dict; unknown keys are errors, not silently dropped."""
+    types_ = _field_types(cls)
+    unknown = sorted(set(data) - set(types_))
+    if unknown:
+        raise SavlaError(
+            f"unknown config key '{prefix}{unknown[0]}'; known keys: {', '.join(sorted(types_))}"
+        )
+    kwargs = {k: _coerce(v, types_[k], prefix + k) for k, v in data.items()}
+    try:
+        return cls(**kwargs)
+    except (ValueError, TypeError) as exc:
+        raise SavlaError(f"invalid config{' ' + prefix.rstrip('.') if prefix else ''}: {exc}") from None
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    """A plain nested dict (JSON/YAML-safe) of a dataclass config."""
+    return dataclasses.asdict(cfg)
+
+
+def parse_overrides(overrides: list[str]) -> dict[str, Any]:
+    """Turn ``["a.b=1", "c=[1, 2]"]`` into a nested dict; values are parsed as YAML scalars."""
+    out: dict[str, Any] = {}
+    for item in overrides:
+        if "=" not in item:
+            raise SavlaError(f"override '{item}' is not of the form key=value")
+        key, raw = item.split("=", 1)
+        try:
+            value = yaml.safe_load(raw) if raw != "" else ""
+        except yaml.YAMLError:
+            raise SavlaError(f"override '{item}' has a value that is not valid YAML") from None
+        node = out
+        parts = key.strip().split(".")
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+            if not isinstance(node, dict):
+                raise SavlaError(f"override '{item}' conflicts with an earlier override of '{p}'")
+        node[parts[-1]] = value
+    return out
+
+
+def _merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
+    merged = dict(base)
+    for k, v in extra.items():
+        if isinstance(v, dict) and isinstance(merged.get(k), dict):
+            merged[k] = _merge(merged[k], v)
+        else:
+            merged[k] = v
+    return merged
+
+
+def load_yaml(path: str | Path) -> dict[str, Any]:
+    """Read a YAML preset; a missing or malformed file is a one-line error."""
+    path = Path(path)
+    if not path.is_file():
+        raise SavlaError(f"config file '{path}' does not exist; see configs/ for presets")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        line = getattr(getattr(exc, "problem_mark", None), "line", None)
+        where = f" (line {line + 1})" if line is not None else ""
+        raise SavlaError(f"config file '{path}' is not valid YAML{where}; fix it or pick a preset") from None
+    if not isinstance(data, dict):
+        raise SavlaError(f"config file '{path}' must hold a mapping at top level")
+    return data
+
+
+def resolve(cls: type[T], preset: str | Path | None = None, overrides: list[str] | None = None) -> T:
+    """defaults <- YAML preset <- ``key=value`` overrides, validated into ``cls``."""
+    data: dict[str, Any] = to_dict(cls())
+    if preset is not None:
+        data = _merge(data, load_yaml(preset))
+    if overrides:
+        data = _merge(data, parse_overrides(overrides))
+    return from_dict(cls, data)
+
+
+def save(cfg: Any, path: str | Path) -> None:
+    """Save the resolved config as YAML (and nothing else) so a run folder documents itself."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(yaml.safe_dump(json.loads(json.dumps(to_dict(cfg))), sort_keys=False))
