@@ -1,0 +1,60 @@
+"""The config system: defaults <- YAML <- overrides, typed, strict about unknown keys."""
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import pytest
+
+from savla import config
+from savla.errors import SavlaError
+
+
+@dataclass
+class Inner:
+    lr: float = 1e-3
+    steps: int = 10
+
+
+@dataclass
+class Outer:
+    name: str = "x"
+    noise: Literal["ode", "sde"] = "ode"
+    inner: Inner = field(default_factory=Inner)
+    tags: list[str] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        if self.inner.steps < 0:
+            raise ValueError("inner.steps must be >= 0")
+
+
+def test_overrides_and_yaml(tmp_path):
+    preset = tmp_path / "p.yaml"
+    preset.write_text("name: y\ninner:\n  lr: 0.5\n")
+    cfg = config.resolve(Outer, preset, ["inner.steps=3", "noise=sde", "tags=[a, b]"])
+    assert cfg == Outer(name="y", noise="sde", inner=Inner(lr=0.5, steps=3), tags=["a", "b"])
+    config.save(cfg, tmp_path / "run" / "config.yaml")
+    assert config.resolve(Outer, tmp_path / "run" / "config.yaml") == cfg
+
+
+@pytest.mark.parametrize(
+    "overrides, match",
+    [
+        (["inner.lrr=1"], "unknown config key 'inner.lrr'"),
+        (["noise=bogus"], "must be one of"),
+        (["inner.steps=abc"], "must be an integer"),
+        (["inner.steps=-1"], "inner.steps must be >= 0"),
+        (["novalue"], "key=value"),
+    ],
+)
+def test_bad_input_is_one_clear_error(overrides, match):
+    with pytest.raises(SavlaError, match=match):
+        config.resolve(Outer, None, overrides)
+
+
+def test_malformed_yaml(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("name: [unclosed\n")
+    with pytest.raises(SavlaError, match="not valid YAML"):
+        config.resolve(Outer, bad)
+    with pytest.raises(SavlaError, match="does not exist"):
+        config.resolve(Outer, tmp_path / "missing.yaml")
