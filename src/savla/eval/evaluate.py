@@ -1,0 +1,122 @@
+"""Run a policy over an evaluation set in parallel envs and return one record per episode.
+
+Every worker executes whole action chunks (the first ``n_exec`` actions of each sampled chunk);
+a worker whose episode ends mid-chunk holds still until the chunk boundary, then starts its next
+episode from the set. So the outcome of an episode never depends on which other episodes share
+the batch, and results are comparable across ``num_envs``.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from savla.envs.episodes import make_episode_vector_env
+
+log = logging.getLogger(__name__)
+
+# (observations batched over envs, rng) -> env actions (num_envs, H, 7); a policy's ``act``.
+ChunkPolicy = Callable[[dict[str, Any]], np.ndarray]
+
+
+@dataclass
+class EpisodeRecord:
+    """The outcome of one evaluation episode, with the spec that defines it."""
+
+    task: str
+    family: str
+    level: int
+    sample: int
+    success: bool
+    steps: int
+    frames: list[np.ndarray] = field(default_factory=list, repr=False)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {k: getattr(self, k) for k in ("task", "family", "level", "sample", "success", "steps")}
+
+
+def _family(spec: Any) -> str:
+    fam = getattr(spec, "family", None)
+    return "none" if fam in (None, "", "none") else str(fam)
+
+
+def evaluate(
+    act: ChunkPolicy,
+    specs: Sequence[Any],
+    *,
+    n_exec: int,
+    num_envs: int = 2,
+    seed: int = 0,
+    record_frames: int = 0,
+    asynchronous: bool = True,
+    progress: bool = True,
+    env_kwargs: dict[str, Any] | None = None,
+) -> list[EpisodeRecord]:
+    """Play every episode in ``specs`` once with ``act``; records come back in ``specs`` order.
+
+    ``record_frames``: keep the agentview frames of the first that-many episodes (for videos).
+    The env seed of episode ``i`` is ``seed + i``, so a set replays identically.
+    """
+    if not specs:
+        return []
+    num_envs = max(1, min(num_envs, len(specs)))
+    vec = make_episode_vector_env(list(specs[:num_envs]), asynchronous=asynchronous, **(env_kwargs or {}))
+    slot_episode = list(range(num_envs))  # which spec index each worker is playing, -1 = idle
+    next_episode = num_envs
+    records: dict[int, EpisodeRecord] = {}
+    steps = np.zeros(num_envs, dtype=np.int64)
+    frames: dict[int, list[np.ndarray]] = {i: [] for i in range(min(record_frames, len(specs)))}
+    bar = tqdm(total=len(specs), desc="eval", unit="ep", disable=not progress)
+    try:
+        obs, _ = vec.reset(seed=[seed + i for i in range(num_envs)])
+        while any(e >= 0 for e in slot_episode):
+            chunk = np.asarray(act(obs))  # (num_envs, H, 7)
+            done = np.zeros(num_envs, dtype=bool)
+            success = np.zeros(num_envs, dtype=bool)
+            for j in range(n_exec):
+                for w, e in enumerate(slot_episode):
+                    if e in frames and not done[w]:
+                        frames[e].append(np.array(obs["agentview"][w]))
+                obs, _, term, trunc, info = vec.step(chunk[:, j])
+                newly = (term | trunc) & ~done
+                geo_success = np.asarray(info["success"], dtype=bool)
+                success |= geo_success & ~done  # the predicate held at some step of the episode
+                steps += ~done
+                done |= newly
+                if done.all():
+                    break
+            finished = [w for w in range(num_envs) if done[w] and slot_episode[w] >= 0]
+            if not finished:
+                continue
+            for w in finished:
+                e = slot_episode[w]
+                spec = specs[e]
+                records[e] = EpisodeRecord(
+                    task=spec.task, family=_family(spec), level=int(getattr(spec, "level", 0) or 0),
+                    sample=int(spec.sample), success=bool(success[w]), steps=int(steps[w]),
+                    frames=frames.pop(e, []),
+                )
+                bar.update(1)
+                steps[w] = 0
+                if next_episode < len(specs):
+                    slot_episode[w] = next_episode
+                    next_episode += 1
+                else:
+                    slot_episode[w] = -1
+            restart = [w for w in finished if slot_episode[w] >= 0]
+            if restart:
+                pending = [specs[slot_episode[w]] if w in restart else None for w in range(num_envs)]
+                vec.set_attr("pending", pending)
+                mask = np.zeros(num_envs, dtype=bool)
+                mask[restart] = True
+                seeds = [seed + slot_episode[w] if w in restart else None for w in range(num_envs)]
+                obs, _ = vec.reset(seed=seeds, options={"reset_mask": mask})
+    finally:
+        bar.close()
+        vec.close()
+    return [records[i] for i in range(len(specs))]

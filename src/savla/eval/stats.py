@@ -1,0 +1,82 @@
+"""Success-rate statistics as the method reports them: mean +- std over seeds, 95% CI over episodes.
+
+Episodes are the unit of evidence: every number here comes with the count behind it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+
+@dataclass(frozen=True)
+class Rate:
+    """A success rate over ``n`` episodes with a Wilson 95% interval (sound at 0% and 100%)."""
+
+    successes: int
+    n: int
+
+    @property
+    def mean(self) -> float:
+        return self.successes / self.n if self.n else float("nan")
+
+    @property
+    def ci95(self) -> tuple[float, float]:
+        return wilson_interval(self.successes, self.n)
+
+    def to_dict(self) -> dict[str, Any]:
+        lo, hi = self.ci95
+        return {"success_rate": self.mean, "successes": self.successes, "episodes": self.n, "ci95": [lo, hi]}
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """Wilson score interval for a binomial proportion; (nan, nan) when there are no episodes."""
+    if n == 0:
+        return (float("nan"), float("nan"))
+    p = successes / n
+    denom = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def mean_std(values: Sequence[float]) -> tuple[float, float]:
+    """Mean and sample standard deviation (ddof=1; 0.0 for a single value) over seeds."""
+    if not values:
+        return (float("nan"), float("nan"))
+    m = sum(values) / len(values)
+    if len(values) == 1:
+        return (m, 0.0)
+    var = sum((v - m) ** 2 for v in values) / (len(values) - 1)
+    return (m, math.sqrt(var))
+
+
+def group_rates(records: Iterable[dict[str, Any]], key: str | tuple[str, ...]) -> dict[Any, Rate]:
+    """Success rate per value of ``key`` (a record field, or a tuple of fields) over episode records.
+
+    Each record has at least ``success`` (bool) and the grouping fields (e.g. task, family, level).
+    """
+    keys = (key,) if isinstance(key, str) else key
+    counts: dict[Any, list[int]] = defaultdict(lambda: [0, 0])
+    for rec in records:
+        k = rec[keys[0]] if len(keys) == 1 else tuple(rec[f] for f in keys)
+        counts[k][0] += int(bool(rec["success"]))
+        counts[k][1] += 1
+    return {k: Rate(s, n) for k, (s, n) in sorted(counts.items(), key=lambda kv: str(kv[0]))}
+
+
+def over_seeds(per_seed: dict[int, dict[Any, Rate]]) -> dict[Any, dict[str, Any]]:
+    """Combine per-seed grouped rates: mean +- std over seeds, and the pooled episode count."""
+    groups = sorted({g for rates in per_seed.values() for g in rates}, key=str)
+    out: dict[Any, dict[str, Any]] = {}
+    for g in groups:
+        vals = [rates[g].mean for rates in per_seed.values() if g in rates]
+        m, s = mean_std(vals)
+        succ = sum(rates[g].successes for rates in per_seed.values() if g in rates)
+        n = sum(rates[g].n for rates in per_seed.values() if g in rates)
+        lo, hi = wilson_interval(succ, n)
+        out[g] = {"mean": m, "std": s, "seeds": len(vals), "episodes": n, "ci95": [lo, hi]}
+    return out

@@ -1,0 +1,67 @@
+"""Turn episode records (per seed) into the numbers the method's tables show, and into markdown."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+from savla.eval.stats import group_rates, over_seeds
+
+FAMILY_TITLES = {"none": "Unperturbed", "camera": "View", "robot_init": "Init State", "layout": "Layout"}
+
+
+def summarize(records_by_seed: Mapping[int, Sequence[Mapping[str, Any]]]) -> dict[str, Any]:
+    """Success rates overall, per family, per (family, level) and per task: mean/std over seeds.
+
+    ``records_by_seed[seed]`` is a list of episode dicts with task, family, level, success.
+    """
+    def grouped(key):
+        per_seed = {s: group_rates(recs, key) for s, recs in records_by_seed.items() if recs}
+        return over_seeds(per_seed)
+
+    total = {s: group_rates([dict(r, all="all") for r in recs], "all") for s, recs in records_by_seed.items() if recs}
+    overall = over_seeds(total).get("all", {"mean": float("nan"), "std": float("nan"), "episodes": 0, "seeds": 0})
+    by_family = grouped("family")
+    by_level = {f"{f}:{lvl}": v for (f, lvl), v in grouped(("family", "level")).items()}
+    by_task = grouped("task")
+    return {
+        "success_rate": overall["mean"],
+        "success_std": overall["std"],
+        "episodes": overall["episodes"],
+        "seeds": overall["seeds"],
+        "ci95": overall.get("ci95"),
+        "by_family": {k: v["mean"] for k, v in by_family.items()},
+        "families": by_family,
+        "levels": by_level,
+        "tasks": by_task,
+    }
+
+
+def _cell(v: Mapping[str, Any] | None) -> str:
+    if not v:
+        return "-"
+    if v["seeds"] > 1:
+        return f"{100 * v['mean']:.1f} ± {100 * v['std']:.1f} (n={v['episodes']})"
+    return f"{100 * v['mean']:.1f} (n={v['episodes']})"
+
+
+def family_table(rows: Mapping[str, Mapping[str, Any]], families: Sequence[str]) -> str:
+    """Markdown table: one row per method/run, one column per family, plus Total.
+
+    ``rows[name]`` is a :func:`summarize` result.
+    """
+    head = ["Method"] + [FAMILY_TITLES.get(f, f) for f in families] + ["Total"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name, summ in rows.items():
+        total = {"mean": summ["success_rate"], "std": summ["success_std"], "episodes": summ["episodes"], "seeds": summ["seeds"]}
+        cells = [_cell(summ["families"].get(f)) for f in families] + [_cell(total)]
+        lines.append("| " + " | ".join([name] + cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def breakdown_table(summ: Mapping[str, Any], part: str = "levels") -> str:
+    """Markdown table of one breakdown (``levels`` or ``tasks``) of a :func:`summarize` result."""
+    lines = [f"| {'Family:level' if part == 'levels' else 'Task'} | Success % |", "|---|---|"]
+    for key, v in summ[part].items():
+        lines.append(f"| {key} | {_cell(v)} |")
+    return "\n".join(lines) + "\n"

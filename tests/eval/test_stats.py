@@ -1,0 +1,64 @@
+"""Evaluation arithmetic against hand-computed values."""
+
+import math
+
+import pytest
+
+from savla.eval.stats import Rate, group_rates, mean_std, over_seeds, wilson_interval
+
+
+def test_mean_std_sample_std():
+    m, s = mean_std([0.5, 0.7, 0.9])
+    assert m == pytest.approx(0.7)
+    assert s == pytest.approx(0.2)  # sqrt(((0.2)^2 + 0 + 0.2^2) / 2)
+    assert mean_std([0.3]) == (0.3, 0.0)
+
+
+def test_wilson_interval_known_values():
+    lo, hi = wilson_interval(8, 10)
+    # Wilson 95% for 8/10 is (0.4902, 0.9433)
+    assert lo == pytest.approx(0.4902, abs=1e-3)
+    assert hi == pytest.approx(0.9433, abs=1e-3)
+    lo0, hi0 = wilson_interval(0, 20)
+    assert lo0 == 0.0 and 0.1 < hi0 < 0.2
+    assert all(math.isnan(v) for v in wilson_interval(0, 0))
+
+
+def test_group_rates_by_family_and_level():
+    recs = [
+        {"family": "camera", "level": 1, "success": True},
+        {"family": "camera", "level": 1, "success": False},
+        {"family": "camera", "level": 2, "success": True},
+        {"family": "robot_init", "level": 1, "success": False},
+    ]
+    fam = group_rates(recs, "family")
+    assert fam["camera"] == Rate(2, 3)
+    assert fam["robot_init"] == Rate(0, 1)
+    cell = group_rates(recs, ("family", "level"))
+    assert cell[("camera", 1)].mean == 0.5
+
+
+def test_over_seeds_mean_std_and_pooled_count():
+    per_seed = {0: {"camera": Rate(6, 10)}, 1: {"camera": Rate(8, 10)}}
+    out = over_seeds(per_seed)["camera"]
+    assert out["mean"] == pytest.approx(0.7)
+    assert out["std"] == pytest.approx(math.sqrt(0.02))
+    assert out["episodes"] == 20 and out["seeds"] == 2
+
+
+def test_summarize_two_seeds_and_tables():
+    from savla.eval.summary import family_table, summarize
+
+    recs = {
+        0: [{"task": "a", "family": "camera", "level": 1, "success": True},
+            {"task": "a", "family": "robot_init", "level": 2, "success": False}],
+        1: [{"task": "a", "family": "camera", "level": 1, "success": False},
+            {"task": "a", "family": "robot_init", "level": 2, "success": False}],
+    }
+    s = summarize(recs)
+    assert s["success_rate"] == pytest.approx(0.25)
+    assert s["episodes"] == 4 and s["seeds"] == 2
+    assert s["by_family"] == {"camera": 0.5, "robot_init": 0.0}
+    assert s["levels"]["camera:1"]["std"] == pytest.approx(math.sqrt(0.5))
+    table = family_table({"SFT": s}, ["camera", "robot_init"])
+    assert "| SFT | 50.0 ± 70.7 (n=2) | 0.0 ± 0.0 (n=2) | 25.0 ± 35.4 (n=4) |" in table
