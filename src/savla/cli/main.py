@@ -17,6 +17,7 @@ from savla.errors import SavlaError
 COMMAND_MODULES = [
     "savla.cli.envs_cmd",
     "savla.cli.demos_cmd",
+    "savla.cli.plot_cmd",
     "savla.cli.train_cmd",
 ]
 

@@ -6,9 +6,9 @@ import argparse
 import importlib
 
 TRAIN_MODULES: list[str] = [
-    # "savla.cli.train_spatial_cmd",
-    # "savla.cli.train_sft_cmd",
-    # "savla.cli.train_rl_cmd",
+    "savla.cli.train_spatial_cmd",
+    "savla.cli.train_sft_cmd",
+    "savla.cli.train_rl_cmd",
 ]
 
 

@@ -1,0 +1,137 @@
+"""Environments: the observation/info contract, the tabletop suite, perturbations, vector envs, experts.
+
+Entry points other packages call:
+
+* :func:`make_env` -- one task as a ``gymnasium.Env`` (optionally perturbed);
+* :func:`make_vector_env` -- many tasks stepped together (``gymnasium.vector``);
+* :func:`make_expert` -- the scripted, privileged expert of an env;
+* :func:`list_tasks`, :data:`PERTURBATION_FAMILIES`, :func:`parse_perturb`.
+
+The Gymnasium ids ``savla/Tabletop-<task>-v0`` are registered on import, so
+``gymnasium.make("savla/Tabletop-left-cube-plate-v0")`` works too.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from typing import Any  # noqa: E402
+
+import gymnasium as gym  # noqa: E402
+
+from savla.envs.perturbations import LEVELS, PERTURBATION_FAMILIES, parse_perturb  # noqa: E402
+from savla.errors import SavlaError  # noqa: E402
+
+SUITES = ("tabletop",)
+
+__all__ = [
+    "LEVELS",
+    "PERTURBATION_FAMILIES",
+    "SUITES",
+    "gym_id",
+    "list_tasks",
+    "make_env",
+    "make_expert",
+    "make_vector_env",
+    "parse_perturb",
+]
+
+
+def _check_suite(suite: str) -> None:
+    if suite not in SUITES:
+        raise SavlaError(f"unknown suite '{suite}'; choose one of {', '.join(SUITES)}")
+
+
+def list_tasks(suite: str = "tabletop") -> list[str]:
+    """Task names of a suite, in a fixed order."""
+    _check_suite(suite)
+    from savla.envs.tabletop.tasks import TASKS
+
+    return list(TASKS)
+
+
+def task_instruction(task: str, suite: str = "tabletop") -> str:
+    """The language instruction of a task."""
+    _check_suite(suite)
+    from savla.envs.tabletop.tasks import TASKS
+
+    if task not in TASKS:
+        raise SavlaError(f"unknown tabletop task '{task}'; run 'savla envs list' to see the tasks")
+    return TASKS[task].instruction
+
+
+def gym_id(task: str) -> str:
+    """The Gymnasium id of a tabletop task."""
+    return f"savla/Tabletop-{task}-v0"
+
+
+def make_env(
+    task: str,
+    *,
+    suite: str = "tabletop",
+    perturb: str | None = None,
+    image_size: int = 64,
+    depth: bool = False,
+    camera_params: bool = False,
+    max_steps: int | None = None,
+    render_mode: str | None = None,
+    **kwargs: Any,
+) -> gym.Env:
+    """One task as a Gymnasium env; ``perturb`` is ``"family:level"`` (e.g. ``"camera:3"``) or None.
+
+    Extra keyword arguments go to :class:`~savla.envs.tabletop.env.TabletopEnv` (``shadows``,
+    ``msaa``, ``terminate_on_success``, ``control``).
+    """
+    _check_suite(suite)
+    # validate before the simulator and GL load, so bad input fails fast with one line
+    task_instruction(task, suite)
+    parse_perturb(perturb)
+    if not isinstance(image_size, int) or image_size <= 0:
+        raise SavlaError(f"image_size must be a positive integer, got {image_size!r}")
+    from savla.envs.tabletop.env import TabletopEnv
+
+    return TabletopEnv(
+        task,
+        perturb=perturb,
+        image_size=image_size,
+        depth=depth,
+        camera_params=camera_params,
+        max_steps=max_steps,
+        render_mode=render_mode,
+        **kwargs,
+    )
+
+
+def make_expert(env: gym.Env) -> Any:
+    """The scripted expert of ``env`` (``reset()``, ``act(obs, info) -> (7,) float32``)."""
+    from savla.envs.tabletop.env import TabletopEnv
+    from savla.envs.tabletop.expert import TabletopExpert
+
+    base = env.unwrapped
+    if not isinstance(base, TabletopEnv):
+        raise SavlaError(f"no scripted expert for {type(base).__name__}; experts exist for the tabletop suite")
+    return TabletopExpert(base)
+
+
+def make_vector_env(tasks: list[str], **kwargs: Any) -> gym.vector.VectorEnv:
+    """Many envs stepped together; see :func:`savla.envs.vector.make_vector_env`."""
+    from savla.envs.vector import make_vector_env as _make
+
+    return _make(tasks, **kwargs)
+
+
+def _register() -> None:
+    from savla.envs.tabletop.tasks import TASKS  # numpy only: importing the contract stays light
+
+    for task in TASKS:
+        if gym_id(task) not in gym.registry:
+            gym.register(
+                id=gym_id(task),
+                entry_point="savla.envs.tabletop.env:TabletopEnv",
+                kwargs={"task": task},
+            )
+
+
+_register()

@@ -1,0 +1,77 @@
+"""Deterministic evaluation sets: which (task, family, level, sample) episodes to run.
+
+An :class:`EpisodeSpec` names one episode completely; the env turns it into the same scene on any
+machine (``env.reset(**spec.reset_kwargs())``), so two evaluations of one set are comparable
+episode by episode and can be split across workers in any order.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from savla.envs.perturbations import LEVELS, PERTURBATION_FAMILIES
+from savla.errors import SavlaError
+
+NONE_FAMILY = "none"  # the unperturbed cell (level 0)
+
+
+@dataclasses.dataclass(frozen=True)
+class EpisodeSpec:
+    """One evaluation episode: ``family`` is a perturbation family or ``"none"`` (then level 0)."""
+
+    task: str
+    family: str
+    level: int
+    sample: int
+
+    @property
+    def perturb(self) -> str | None:
+        """The ``perturb`` string for :func:`savla.envs.make_env` / reset options (None = unperturbed)."""
+        return None if self.family == NONE_FAMILY else f"{self.family}:{self.level}"
+
+    def reset_kwargs(self) -> dict:
+        """Arguments for ``env.reset``: the sample also seeds the per-episode layout jitter."""
+        return {"seed": self.sample, "options": {"sample": self.sample, "perturb": self.perturb}}
+
+
+def make_eval_set(
+    tasks: list[str],
+    families: list[str],
+    levels: list[int],
+    samples_per_cell: int,
+    seed: int = 0,
+) -> list[EpisodeSpec]:
+    """Every task x family x level cell with ``samples_per_cell`` samples drawn from ``seed``.
+
+    ``"none"`` in ``families`` adds one unperturbed cell per task (level 0, levels ignored). The
+    samples of a cell depend only on ``(seed, task, family, level)``, so growing ``tasks`` or
+    ``levels`` keeps the episodes already in the set.
+    """
+    if samples_per_cell <= 0:
+        raise SavlaError(f"samples_per_cell must be positive, got {samples_per_cell}")
+    if not tasks:
+        raise SavlaError("an evaluation set needs at least one task")
+    for f in families:
+        if f != NONE_FAMILY and f not in PERTURBATION_FAMILIES:
+            raise SavlaError(f"unknown perturbation family '{f}'; choose from none, {', '.join(PERTURBATION_FAMILIES)}")
+    for lv in levels:
+        if lv not in LEVELS:
+            raise SavlaError(f"perturbation level {lv} is out of range; use 1-5")
+    from savla.envs import list_tasks
+
+    known = set(list_tasks())
+    for t in tasks:
+        if t not in known:
+            raise SavlaError(f"unknown tabletop task '{t}'; run 'savla envs list' to see the tasks")
+    specs: list[EpisodeSpec] = []
+    for task in tasks:
+        for family in families:
+            cell_levels = [0] if family == NONE_FAMILY else list(levels)
+            for level in cell_levels:
+                key = [int(seed) & 0xFFFFFFFF, *task.encode(), 0, *family.encode(), level]
+                rng = np.random.default_rng(key)
+                samples = rng.choice(2**31 - 1, size=samples_per_cell, replace=False)
+                specs.extend(EpisodeSpec(task, family, level, int(s)) for s in samples)
+    return specs

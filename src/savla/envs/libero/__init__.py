@@ -1,0 +1,92 @@
+"""LIBERO and LIBERO-PLUS as a savla env backend (same observation / ``info`` contract as tabletop).
+
+Importing this package needs no LIBERO package; the functions raise a one-line
+:class:`~savla.errors.SavlaError` that says how to install what is missing.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+
+from savla.envs.libero.setup import setup_libero
+from savla.envs.libero.tasks import (
+    FAMILIES,
+    LEVELS,
+    MAX_STEPS,
+    SUITES,
+    TASK_LISTS,
+    few_shot_tasks,
+    libero_task_list,
+    list_libero_tasks,
+    parse_task_name,
+    spatial_perturbation_tasks,
+)
+
+
+def make_libero_env(
+    task: str,
+    *,
+    suite: str,
+    image_size: int = 128,
+    fast_render: bool = False,
+    depth: bool = False,
+    camera_params: bool = False,
+    max_steps: int | None = None,
+    seed: int | None = None,
+    render: bool = True,
+    render_mode: str | None = None,
+) -> gym.Env:
+    """A LIBERO task (or LIBERO-PLUS task: a name with ``_view_..._initstate_k``) of ``suite``.
+
+    ``fast_render`` turns MSAA and reflections off (about 3x faster, different image statistics);
+    ``render=False`` skips the cameras (images are zeros) for privileged-state runs such as
+    measuring a scripted expert. ``max_steps`` defaults to LIBERO's limit for the suite.
+    """
+    from savla.envs.libero.env import LiberoEnv
+
+    return LiberoEnv(
+        task,
+        suite=suite,
+        image_size=image_size,
+        fast_render=fast_render,
+        depth=depth,
+        camera_params=camera_params,
+        max_steps=max_steps,
+        seed=seed,
+        render=render,
+        render_mode=render_mode,
+    )
+
+
+def make_libero_vector_env(tasks: list[str], *, suite: str, asynchronous: bool = True, **env_kwargs: Any) -> gym.vector.VectorEnv:
+    """One LIBERO env per entry of ``tasks`` (worker processes when ``asynchronous``)."""
+    from savla.envs.libero.vector import make_libero_vector_env as _make
+
+    return _make(tasks, suite=suite, asynchronous=asynchronous, **env_kwargs)
+
+
+def make_libero_expert(env: gym.Env) -> Any:
+    """The scripted pick-and-place expert for a LIBERO env (On/In goals)."""
+    from savla.envs.libero.expert import LiberoExpert
+
+    return LiberoExpert(env)
+
+
+__all__ = [
+    "FAMILIES",
+    "LEVELS",
+    "MAX_STEPS",
+    "SUITES",
+    "TASK_LISTS",
+    "few_shot_tasks",
+    "libero_task_list",
+    "list_libero_tasks",
+    "make_libero_env",
+    "make_libero_expert",
+    "make_libero_vector_env",
+    "parse_task_name",
+    "setup_libero",
+    "spatial_perturbation_tasks",
+]

@@ -1,0 +1,256 @@
+"""A scripted pick-and-place expert for LIBERO's On/In tasks, using privileged object poses.
+
+It drives OSC_POSE deltas through a fixed phase sequence (approach above the grasp point,
+descend, close, lift, carry over the destination, lower, open, retreat), holding the gripper
+pointing down with the fingers closing along world x. Bowls are grasped by their rim on the side
+facing the robot (a bowl is wider than the open gripper); other objects at their centre, a little
+below their top. Goals are worked placement by placement (see :mod:`savla.envs.libero.goals`).
+
+Actions keep LIBERO's scale: position delta 1.0 = 5 cm of controller goal, rotation 1.0 = 0.5 rad.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from pathlib import Path
+from typing import Any, Final
+
+import numpy as np
+
+from savla.envs import contract
+from savla.envs.libero.env import LiberoEnv
+from savla.envs.libero.goals import Placement
+
+log = logging.getLogger(__name__)
+
+POS_SCALE: Final = 0.05  # metres of OSC goal per unit of action
+ROT_SCALE: Final = 0.5  # radians of OSC goal per unit of action
+# Gripper down, fingers closing along world x: columns are the gripper's x, y, z axes in world.
+DOWN: Final = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+
+
+@dataclasses.dataclass(frozen=True)
+class ExpertConfig:
+    """Distances (m), gains and phase time limits (steps) of the scripted expert."""
+
+    clearance: float = 0.12  # approach / carry height above the higher of object and destination top
+    rim_inset: float = 0.043  # bowls: grasp point distance from the bowl centre (on the rim wall)
+    rim_height: float = 0.032  # bowls: grasp height above the bowl body origin
+    top_depth: float = 0.025  # other objects: grasp this far below the object's top
+    release_gap: float = 0.02  # lower the object until its origin is this far above the destination top
+    gain: float = 10.0  # position action per metre of error (clipped to [-1, 1])
+    slow_gain: float = 6.0  # gain for the last centimetres of descend / lower
+    rot_gain: float = 2.0  # rotation action per radian of error
+    tol: float = 0.008  # position tolerance that ends a move phase
+    close_steps: int = 12  # steps with the gripper closing before lifting
+    open_steps: int = 10  # steps with the gripper opening after lowering
+    phase_limit: int = 90  # a move phase gives up (moves on) after this many steps
+
+    def __post_init__(self) -> None:
+        for name in ("clearance", "rim_inset", "top_depth", "gain", "slow_gain", "rot_gain", "tol"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"ExpertConfig.{name} must be positive")
+        if min(self.close_steps, self.open_steps, self.phase_limit) <= 0:
+            raise ValueError("ExpertConfig step counts must be positive")
+
+
+def rotation_error(target: np.ndarray, current: np.ndarray) -> np.ndarray:
+    """World-frame axis-angle ``r`` with ``exp(r) @ current = target`` (both (3, 3) rotations)."""
+    delta = target @ current.T
+    cos = np.clip((np.trace(delta) - 1.0) / 2.0, -1.0, 1.0)
+    angle = float(np.arccos(cos))
+    if angle < 1e-6:
+        return np.zeros(3)
+    axis = np.array([delta[2, 1] - delta[1, 2], delta[0, 2] - delta[2, 0], delta[1, 0] - delta[0, 1]])
+    norm = float(np.linalg.norm(axis))
+    if norm < 1e-9:  # angle ~ pi: any axis from the symmetric part
+        w, v = np.linalg.eigh((delta + delta.T) / 2.0)
+        axis, norm = v[:, int(np.argmax(w))], 1.0
+    return axis / norm * angle
+
+
+class LiberoExpert:
+    """Scripted expert; call :meth:`reset` after ``env.reset`` and :meth:`act` every step."""
+
+    PHASES: Final = ("approach", "descend", "close", "lift", "carry", "lower", "open", "retreat")
+
+    def __init__(self, env: Any, config: ExpertConfig | None = None) -> None:
+        base = env.unwrapped
+        if not isinstance(base, LiberoEnv):
+            raise TypeError(f"LiberoExpert needs a LiberoEnv, got {type(base).__name__}")
+        base.goal.require_dense()
+        self.env = base
+        self.cfg = config or ExpertConfig()
+        self.phase = "approach"
+        self._t = 0
+        self._place: Placement | None = None
+        self._hold_offset = np.zeros(3)  # eef - object origin, measured when the grasp closes
+        self._done_placements: set[Placement] = set()
+
+    def reset(self) -> None:
+        self.phase = "approach"
+        self._t = 0
+        self._place = None
+        self._done_placements = set()
+
+    # --- privileged state ------------------------------------------------------------------------
+    def _top(self, name: str) -> float:
+        """Highest point (world z) of a body's collision geoms, or of a region site."""
+        inner = self.env.inner
+        m, d = self.env.sim.model, self.env.sim.data
+        if name not in inner.obj_body_id:
+            return float(self.env._geometry.position(name)[2])
+        b = inner.obj_body_id[name]
+        geoms = [g for g in range(m.ngeom) if m.geom_bodyid[g] == b and m.geom_contype[g]]
+        if not geoms:
+            return float(d.xpos[b][2])
+        return max(float(d.geom_xpos[g][2] + m.geom_rbound[g] * 0.5) for g in geoms)
+
+    def _grasp_point(self, obj: str) -> np.ndarray:
+        pos = self.env._geometry.position(obj)
+        if "bowl" in obj:
+            return pos + np.array([-self.cfg.rim_inset, 0.0, self.cfg.rim_height])
+        return np.array([pos[0], pos[1], self._top(obj) - self.cfg.top_depth])
+
+    def _move(self, eef: np.ndarray, goal: np.ndarray, rot: np.ndarray, grip: float, gain: float) -> np.ndarray:
+        a = np.zeros(contract.ACTION_DIM, dtype=np.float32)
+        a[0:3] = np.clip(gain * (goal - eef), -1.0, 1.0)
+        a[3:6] = np.clip(self.cfg.rot_gain * rotation_error(DOWN, rot), -1.0, 1.0)
+        a[contract.GRIPPER_INDEX] = grip
+        return a
+
+    def _enter(self, phase: str) -> None:
+        log.debug("expert %s -> %s", self.phase, phase)
+        self.phase = phase
+        self._t = 0
+
+    # --- policy ----------------------------------------------------------------------------------
+    def act(self, obs: dict[str, Any], info: dict[str, Any]) -> np.ndarray:
+        """The next action (7,) float32 from the privileged simulator state."""
+        cfg = self.cfg
+        g = self.env._geometry
+        if self._place is None or (self.phase == "approach" and self._t == 0):
+            self._place = g.current()
+        place = self._place
+        eef = g.eef_pos
+        rot = np.asarray(self.env.sim.data.site_xmat[self.env.inner.robots[0].eef_site_id]).reshape(3, 3)
+        obj = g.position(place.obj)
+        dest = g.position(place.dest)
+        safe_z = max(self._top(place.obj), self._top(place.dest), obj[2]) + cfg.clearance
+        self._t += 1
+        over = self._t > cfg.phase_limit
+
+        if self.phase == "approach":
+            grasp = self._grasp_point(place.obj)
+            goal = np.array([grasp[0], grasp[1], max(safe_z, grasp[2] + 0.06)])
+            if np.linalg.norm(goal - eef) < cfg.tol * 2 or over:
+                self._enter("descend")
+            return self._move(eef, goal, rot, -1.0, cfg.gain)
+        if self.phase == "descend":
+            goal = self._grasp_point(place.obj)
+            if np.linalg.norm(goal - eef) < cfg.tol or over:
+                self._enter("close")
+            return self._move(eef, goal, rot, -1.0, cfg.slow_gain)
+        if self.phase == "close":
+            if self._t >= cfg.close_steps:
+                self._hold_offset = eef - obj
+                self._enter("lift")
+            return self._move(eef, eef, rot, 1.0, cfg.gain)
+        if self.phase == "lift":
+            goal = np.array([eef[0], eef[1], safe_z])
+            if abs(goal[2] - eef[2]) < cfg.tol * 2 or over:
+                self._enter("carry")
+            return self._move(eef, goal, rot, 1.0, cfg.gain)
+        if self.phase == "carry":
+            # put the object origin over the destination, keeping the hold offset
+            goal = np.array([dest[0] + self._hold_offset[0], dest[1] + self._hold_offset[1], safe_z])
+            if np.linalg.norm(goal - eef) < cfg.tol or over:
+                self._enter("lower")
+            return self._move(eef, goal, rot, 1.0, cfg.gain)
+        if self.phase == "lower":
+            dest_top = self._top(place.dest) if place.predicate == "on" else dest[2]
+            z_obj = dest_top + cfg.release_gap
+            goal = np.array([dest[0] + self._hold_offset[0], dest[1] + self._hold_offset[1], z_obj + self._hold_offset[2]])
+            if np.linalg.norm(goal - eef) < cfg.tol or over:
+                self._enter("open")
+            return self._move(eef, goal, rot, 1.0, cfg.slow_gain)
+        if self.phase == "open":
+            if self._t >= cfg.open_steps:
+                self._enter("retreat")
+            return self._move(eef, eef, rot, -1.0, cfg.gain)
+        # retreat: go up, then start on the next placement (if the goal has several)
+        goal = np.array([eef[0], eef[1], safe_z])
+        if abs(goal[2] - eef[2]) < cfg.tol * 2 or over:
+            self._done_placements.add(place)
+            self._enter("approach")
+        return self._move(eef, goal, rot, -1.0, cfg.gain)
+
+
+@dataclasses.dataclass(frozen=True)
+class RolloutResult:
+    """Outcome of one scripted episode."""
+
+    task: str
+    sample: int
+    success: bool
+    steps: int
+
+
+def run_expert_episode(env: Any, expert: LiberoExpert, sample: int, recorder: Any | None = None) -> RolloutResult:
+    """Run one episode from init state ``sample``; record it into ``recorder`` when given.
+
+    ``recorder`` is a :class:`savla.data.EpisodeRecorder` (or anything with its ``add``).
+    """
+    obs, info = env.reset(options={"sample": sample})
+    expert.reset()
+    steps, success = 0, False
+    while True:
+        action = expert.act(obs, info)
+        next_obs, reward, terminated, truncated, info = env.step(action)
+        if recorder is not None:
+            recorder.add(obs, action, reward, terminated or truncated)
+        obs = next_obs
+        steps += 1
+        if terminated or truncated:
+            success = bool(info["success"])
+            break
+    return RolloutResult(task=env.unwrapped.task.name, sample=sample, success=success, steps=steps)
+
+
+def record_demos(
+    task: str,
+    suite: str,
+    path: str | Path,
+    samples: list[int],
+    *,
+    image_size: int = 128,
+    fast_render: bool = False,
+    keep_failures: bool = False,
+) -> list[RolloutResult]:
+    """Record scripted demos of ``task`` from the given init states into a LIBERO-layout HDF5 file.
+
+    Uses savla's demo writer (:class:`savla.data.DemoWriter`); failed episodes are dropped
+    unless ``keep_failures``.
+    """
+    from savla.data import DemoWriter, EpisodeRecorder
+    from savla.envs.libero import make_libero_env
+
+    env = make_libero_env(task, suite=suite, image_size=image_size, fast_render=fast_render)
+    expert = LiberoExpert(env)
+    recorder = EpisodeRecorder()
+    results: list[RolloutResult] = []
+    base = env.unwrapped
+    perturb = f"{base.task.family}:{base.task.level}" if base.task.family else None
+    env_args = {"env_name": "libero", "suite": suite, "task": task, "image_size": image_size, "fast_render": fast_render}
+    try:
+        with DemoWriter(path, env_args=env_args) as writer:
+            for sample in samples:
+                recorder.clear()
+                result = run_expert_episode(env, expert, sample, recorder)
+                results.append(result)
+                if result.success or keep_failures:
+                    writer.add(recorder.finish(task=task, instruction=base.instruction, perturb=perturb))
+    finally:
+        env.close()
+    return results

@@ -1,0 +1,67 @@
+"""Vectorised stepping over Gymnasium's vector API (subprocess workers or in-process).
+
+Each worker renders on the CPU rasteriser (Mesa llvmpipe under EGL); one env per core is the
+intended layout, so workers pin llvmpipe, OpenMP and BLAS to one thread each unless the caller
+set those variables. Observations gain a leading env axis; ``instruction`` becomes a tuple of
+str (Gymnasium batches a ``Text`` space as a ``Tuple``); ``info["geometry"]`` is batched per key.
+Autoreset mode is Gymnasium's default, NEXT_STEP: the step after an episode ends resets that env.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+from typing import Any
+
+import gymnasium as gym
+
+from savla.errors import SavlaError
+
+WORKER_THREAD_VARS = ("LP_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
+
+
+def _worker_env(task: str, render_threads: int, kwargs: dict[str, Any]) -> gym.Env:
+    """Runs inside the worker before any GL context exists, so the thread settings take effect."""
+    for var in WORKER_THREAD_VARS:
+        os.environ.setdefault(var, str(render_threads) if var == "LP_NUM_THREADS" else "1")
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from savla.envs import make_env
+
+    return make_env(task, **kwargs)
+
+
+def make_vector_env(
+    tasks: list[str],
+    *,
+    perturb: str | None = None,
+    image_size: int = 64,
+    asynchronous: bool = True,
+    context: str | None = "forkserver",
+    render_threads: int = 1,
+    **env_kwargs: Any,
+) -> gym.vector.VectorEnv:
+    """One env per entry of ``tasks`` (repeat a task to run it several times).
+
+    ``asynchronous`` picks ``AsyncVectorEnv`` (one subprocess per env; ``context`` is the
+    multiprocessing start method, forkserver by default so no GL state is inherited) or
+    ``SyncVectorEnv`` (in this process). ``render_threads`` sets llvmpipe threads per worker.
+    Other keyword arguments go to :func:`savla.envs.make_env`.
+    """
+    if not tasks:
+        raise SavlaError("make_vector_env needs at least one task")
+    from savla.envs import list_tasks
+
+    known = set(list_tasks(env_kwargs.get("suite", "tabletop")))
+    for t in tasks:
+        if t not in known:
+            raise SavlaError(f"unknown tabletop task '{t}'; run 'savla envs list' to see the tasks")
+    if render_threads <= 0:
+        raise SavlaError(f"render_threads must be positive, got {render_threads}")
+    kwargs = dict(env_kwargs, perturb=perturb, image_size=image_size)
+    if asynchronous:
+        fns = [functools.partial(_worker_env, t, render_threads, kwargs) for t in tasks]
+        # Text spaces cannot live in shared memory, so observations travel through the pipes.
+        return gym.vector.AsyncVectorEnv(fns, shared_memory=False, context=context)
+    from savla.envs import make_env
+
+    return gym.vector.SyncVectorEnv([functools.partial(make_env, t, **kwargs) for t in tasks])

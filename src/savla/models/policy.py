@@ -1,0 +1,369 @@
+"""The pi0-style flow-matching VLA policy.
+
+Prefix (computed once per observation): visual grid tokens of every view (frozen EfficientNet-Lite0
+or a small ViT, projected), optionally fused with frozen spatial-encoder tokens (Spatial Token
+Fusion) plus the projected global spatial tokens, frozen MiniLM token embeddings of the
+instruction (projected) and one proprio token, mixed by a small transformer.
+
+Action expert: predicts the flow velocity of noisy action chunks from the prefix. Flow matching
+(pi0 convention): ``x_t = t * noise + (1 - t) * action``, target ``u = noise - action``,
+``t ~ Beta(1.5, 1)`` scaled into (0.001, 1); sampling integrates from t = 1 (noise) to t = 0 with
+K Euler steps ``x_{t-dt} = x_t - dt * v``.
+
+In RL only the expert trains (:meth:`FlowMatchingPolicy.freeze_for_rl`); the prefix is frozen and
+can be cached in the rollout buffer as a :class:`Prefix`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from functools import lru_cache
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from savla.data.stats import NormMode, NormStats
+from savla.errors import SavlaError
+from savla.models.action_expert import ActionExpert, PrefixKV
+from savla.models.fusion import SpatialTokenFusion
+from savla.models.language import MINILM_DIM, MiniLMEncoder
+from savla.models.layers import SelfAttentionBlock
+from savla.models.normalize import Normalizer, identity_stats
+from savla.models.vision import make_backbone, to_float_images
+
+log = logging.getLogger(__name__)
+
+# Submodules re-built from their own packages/checkpoints, never stored in model.safetensors.
+PRETRAINED_PREFIXES = ("language.", "spatial.")
+
+
+@dataclass
+class PolicyConfig:
+    """Architecture and flow-matching settings; saved as ``config.json`` in every checkpoint."""
+
+    horizon: int = 8  # H: actions per predicted chunk
+    n_exec: int = 5  # actions of each chunk the env executes before re-planning
+    num_steps: int = 4  # K: Euler steps of the sampler (t = 1 -> 0)
+    action_dim: int = 7  # A
+    proprio_dim: int = 7
+    image_size: int = 64  # square camera images, pixels
+    views: list[str] = field(default_factory=lambda: ["agentview", "wrist"])  # observation keys, in order
+    vision: Literal["efficientnet", "vit"] = "efficientnet"  # frozen pretrained CNN or trainable ViT
+    vision_stride: int = 16  # EfficientNet feature stride (8 -> 8x8 grid, 16 -> 4x4 at 64 px)
+    vit_patch: int = 16  # ViT patch size in pixels
+    vit_width: int = 128
+    vit_depth: int = 2
+    width: int = 128  # D: token width of prefix transformer and expert
+    heads: int = 4
+    prefix_depth: int = 2  # prefix transformer blocks
+    expert_depth: int = 3  # action expert blocks
+    mlp_ratio: float = 4.0
+    max_lang_tokens: int = 24  # instruction tokens kept (MiniLM wordpieces incl. [CLS]/[SEP])
+    fusion: Literal["on", "off"] | bool = "off"  # Spatial Token Fusion (YAML `on`/`off` may arrive as bools)
+    spatial_checkpoint: str | None = None  # frozen spatial encoder folder; required when fusion is on
+    fusion_heads: int = 4
+    flow_samples: int = 2  # S: flow times sampled per observation in the SFT loss (amortises the prefix)
+    time_alpha: float = 1.5  # t ~ Beta(alpha, beta) scaled into (time_min, 1)
+    time_beta: float = 1.0
+    time_min: float = 0.001
+    action_norm: NormMode = "quantile"  # how actions are normalised (see savla.data.stats)
+    proprio_norm: NormMode = "mean_std"
+
+    def __post_init__(self) -> None:
+        if isinstance(self.fusion, bool):
+            self.fusion = "on" if self.fusion else "off"
+        if self.fusion not in ("on", "off"):
+            raise ValueError(f"fusion must be on or off, got {self.fusion!r}")
+        if self.fusion == "on" and not self.spatial_checkpoint:
+            raise ValueError("fusion on needs spatial_checkpoint (a folder written by `savla train spatial`)")
+        for name in ("horizon", "n_exec", "num_steps", "action_dim", "proprio_dim", "image_size", "width", "heads",
+                     "prefix_depth", "expert_depth", "max_lang_tokens", "flow_samples", "fusion_heads"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.n_exec > self.horizon:
+            raise ValueError(f"n_exec ({self.n_exec}) cannot exceed horizon ({self.horizon})")
+        if self.width % (2 * self.heads) or self.width % self.fusion_heads or self.width % 4:
+            raise ValueError(f"width {self.width} must be divisible by 4, 2*heads and fusion_heads")
+        if not self.views:
+            raise ValueError("views must name at least one camera")
+        if not 0.0 < self.time_min < 1.0:
+            raise ValueError(f"time_min must be in (0, 1), got {self.time_min}")
+
+
+@dataclass
+class Prefix:
+    """Prefix features of B observations: all the expert needs, cacheable in a rollout buffer."""
+
+    tokens: Tensor  # (B, T, D) prefix transformer output
+    mask: Tensor  # (B, T) bool, True = real token (language padding is False)
+    pooled: Tensor  # (B, D) masked mean of tokens
+
+    def __len__(self) -> int:
+        return int(self.tokens.shape[0])
+
+    def detach(self) -> Prefix:
+        return Prefix(self.tokens.detach(), self.mask.detach(), self.pooled.detach())
+
+    def index(self, idx: Tensor | slice | Sequence[int] | int) -> Prefix:
+        """Rows ``idx`` of the batch (an int keeps the batch axis)."""
+        if isinstance(idx, int):
+            idx = slice(idx, idx + 1)
+        return Prefix(self.tokens[idx], self.mask[idx], self.pooled[idx])
+
+    def to(self, device: torch.device | str) -> Prefix:
+        return Prefix(self.tokens.to(device), self.mask.to(device), self.pooled.to(device))
+
+    @classmethod
+    def cat(cls, prefixes: Sequence[Prefix]) -> Prefix:
+        """Concatenate along the batch axis (all prefixes come from one policy, so T agrees)."""
+        if not prefixes:
+            raise ValueError("Prefix.cat needs at least one prefix")
+        return cls(
+            torch.cat([p.tokens for p in prefixes]),
+            torch.cat([p.mask for p in prefixes]),
+            torch.cat([p.pooled for p in prefixes]),
+        )
+
+
+@lru_cache(maxsize=4)
+def _shared_minilm(max_tokens: int) -> MiniLMEncoder:
+    """One frozen MiniLM (and its per-instruction cache) per process, shared by all policies."""
+    return MiniLMEncoder(max_tokens)
+
+
+class FlowMatchingPolicy(nn.Module):
+    """Flow-matching VLA: ``encode_prefix`` once per observation, ``expert_velocity`` per chunk/step."""
+
+    def __init__(self, cfg: PolicyConfig, norm_stats: NormStats | None = None, spatial_encoder: nn.Module | None = None) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.set_norm_stats(norm_stats or identity_stats(cfg.action_dim, cfg.proprio_dim))
+        d, v = cfg.width, len(cfg.views)
+
+        self.backbone = make_backbone(
+            cfg.vision, cfg.image_size, stride=cfg.vision_stride, vit_patch=cfg.vit_patch,
+            vit_width=cfg.vit_width, vit_depth=cfg.vit_depth, heads=cfg.heads,
+        )
+        n_vis = self.backbone.grid_hw[0] * self.backbone.grid_hw[1]
+        self.vis_proj = nn.Linear(self.backbone.out_dim, d)
+        self.vis_pos = nn.Parameter(torch.randn(n_vis, d) * 0.02)
+        self.view_embed = nn.Parameter(torch.randn(v, d) * 0.02)
+        self.language = _shared_minilm(cfg.max_lang_tokens)
+        self.lang_proj = nn.Linear(MINILM_DIM, d)
+        self.proprio_proj = nn.Sequential(nn.Linear(cfg.proprio_dim, d), nn.SiLU(), nn.Linear(d, d))
+        self.type_embed = nn.Parameter(torch.randn(4, d) * 0.02)  # visual, global spatial, language, proprio
+
+        self.spatial: nn.Module | None = None
+        self.fusion: SpatialTokenFusion | None = None
+        if cfg.fusion == "on":
+            self.spatial = spatial_encoder if spatial_encoder is not None else _load_spatial(cfg.spatial_checkpoint)
+            self.spatial.requires_grad_(False)
+            self.spatial.eval()
+            probe = self._spatial_tokens(torch.zeros(1, v, 3, cfg.image_size, cfg.image_size))
+            self.spatial_hw: tuple[int, int] = tuple(probe.grid_hw)  # type: ignore[assignment]
+            self.fusion = SpatialTokenFusion(d, probe.grid.shape[-1], cfg.fusion_heads, max_views=v, mlp_ratio=cfg.mlp_ratio)
+
+        self.prefix_blocks = nn.ModuleList(SelfAttentionBlock(d, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.prefix_depth))
+        self.prefix_norm = nn.LayerNorm(d)
+        self.expert = ActionExpert(d, cfg.expert_depth, cfg.heads, cfg.horizon, cfg.action_dim, cfg.mlp_ratio)
+
+    # ------------------------------------------------------------------ bookkeeping
+    def set_norm_stats(self, stats: NormStats) -> None:
+        """Use ``stats`` (saved with the checkpoint) to normalise actions and proprio."""
+        stats.check_dims(self.cfg.action_dim, self.cfg.proprio_dim)
+        self.norm_stats = stats
+        device = self.action_normalizer.offset.device if hasattr(self, "action_normalizer") else torch.device("cpu")
+        self.action_normalizer = Normalizer(stats.action, self.cfg.action_norm).to(device)
+        self.proprio_normalizer = Normalizer(stats.proprio, self.cfg.proprio_norm).to(device)
+
+    @property
+    def device(self) -> torch.device:
+        return self.vis_proj.weight.device
+
+    def train(self, mode: bool = True) -> FlowMatchingPolicy:
+        super().train(mode)
+        if self.spatial is not None:
+            self.spatial.eval()  # frozen encoders always run in inference mode
+        return self
+
+    def frozen_pretrained_prefixes(self) -> tuple[str, ...]:
+        """State-dict key prefixes of modules re-loaded from packages/checkpoints, not saved."""
+        extra = ("backbone.",) if self.cfg.vision == "efficientnet" else ()
+        return PRETRAINED_PREFIXES + extra
+
+    def saved_state_dict(self) -> dict[str, Tensor]:
+        """What ``model.safetensors`` holds: everything except frozen pretrained backbones."""
+        skip = self.frozen_pretrained_prefixes()
+        return {k: v for k, v in self.state_dict().items() if not k.startswith(skip)}
+
+    def trainable_expert_parameters(self) -> list[nn.Parameter]:
+        """Parameters RL fine-tunes: the action expert (velocity head included)."""
+        return list(self.expert.parameters())
+
+    def freeze_for_rl(self) -> list[nn.Parameter]:
+        """Freeze vision, language, spatial encoder, fusion and prefix transformer; return the expert's parameters."""
+        self.requires_grad_(False)
+        params = self.trainable_expert_parameters()
+        for p in params:
+            p.requires_grad_(True)
+        return params
+
+    def sft_parameters(self) -> list[nn.Parameter]:
+        """Parameters SFT trains: all but the frozen pretrained encoders."""
+        skip = self.frozen_pretrained_prefixes()
+        return [p for n, p in self.named_parameters() if not n.startswith(skip) and p.requires_grad]
+
+    # ------------------------------------------------------------------ observations
+    def preprocess(self, obs: dict[str, Any]) -> dict[str, Any]:
+        """Env observation(s) -> batch: images (B, V, 3, H, W) uint8, proprio (B, P) raw, instruction list[str]."""
+        instr = obs["instruction"]
+        batched = not isinstance(instr, str)
+        missing = [k for k in (*self.cfg.views, "proprio") if k not in obs]
+        if missing:
+            raise SavlaError(f"observation lacks keys {missing}; the policy expects views {self.cfg.views} and proprio")
+        views = [np.asarray(obs[k]) for k in self.cfg.views]
+        imgs = np.stack(views, axis=1 if batched else 0)  # (B, V, H, W, 3) or (V, H, W, 3)
+        proprio = np.asarray(obs["proprio"], dtype=np.float32)
+        if not batched:
+            imgs, proprio, instr = imgs[None], proprio[None], [instr]
+        images = torch.from_numpy(np.ascontiguousarray(imgs)).permute(0, 1, 4, 2, 3).to(self.device)  # (B, V, 3, H, W)
+        return {"images": images, "proprio": torch.from_numpy(proprio).to(self.device), "instruction": [str(s) for s in instr]}
+
+    def normalize_actions(self, a: Tensor) -> Tensor:
+        return self.action_normalizer.normalize(a)
+
+    def unnormalize_actions(self, a: Tensor) -> Tensor:
+        return self.action_normalizer.unnormalize(a)
+
+    # ------------------------------------------------------------------ frozen encoders
+    def backbone_features(self, images: Tensor) -> Tensor:
+        """Visual grid features (B, V, N, C) of images (B, V, 3, H, W); cacheable when the backbone is frozen."""
+        return self.backbone(images.to(self.device))
+
+    @torch.no_grad()
+    def _spatial_tokens(self, images: Tensor) -> Any:
+        return self.spatial(to_float_images(images))  # type: ignore[misc]
+
+    @torch.no_grad()
+    def spatial_tokens(self, images: Tensor) -> tuple[Tensor, Tensor]:
+        """Read-only spatial tokens (grid (B, V, N_s, D_s), glob (B, V, G, D_s)) of images (B, V, 3, H, W)."""
+        if self.spatial is None:
+            raise SavlaError("this policy has fusion off; it has no spatial encoder")
+        tok = self._spatial_tokens(images.to(self.device))
+        return tok.grid, tok.glob
+
+    # ------------------------------------------------------------------ prefix
+    def encode_prefix(self, batch: dict[str, Any]) -> Prefix:
+        """Frozen encoders + fusion + prefix transformer.
+
+        ``batch`` holds ``images`` (B, V, 3, H, W) or cached ``vision_feats`` (B, V, N, C); with
+        fusion on, ``images`` or cached ``spatial_grid``/``spatial_glob``; ``proprio`` (B, P) raw;
+        ``instruction`` list of B strings.
+        """
+        feats = batch.get("vision_feats")
+        if feats is None:
+            feats = self.backbone_features(batch["images"])
+        feats = feats.to(self.device).float()
+        b, v = feats.shape[:2]
+        x = self.vis_proj(feats) + self.vis_pos + self.view_embed[:v, None]  # (B, V, N, D)
+        x = x.flatten(1, 2) + self.type_embed[0]  # (B, V*N, D)
+        parts, masks = [x], [torch.ones(x.shape[:2], dtype=torch.bool, device=self.device)]
+        if self.fusion is not None:
+            grid, glob = batch.get("spatial_grid"), batch.get("spatial_glob")
+            if grid is None or glob is None:
+                grid, glob = self.spatial_tokens(batch["images"])
+            grid, glob = grid.to(self.device).float().detach(), glob.to(self.device).float().detach()
+            parts[0] = self.fusion(x, grid, self.spatial_hw)  # (B, V*N, D)
+            g = self.fusion.global_tokens(glob) + self.type_embed[1]  # (B, V*G, D)
+            parts.append(g)
+            masks.append(torch.ones(g.shape[:2], dtype=torch.bool, device=self.device))
+        lang, lmask = self.language(list(batch["instruction"]))  # (B, L, 384), (B, L)
+        parts.append(self.lang_proj(lang.to(self.device)) + self.type_embed[2])
+        masks.append(lmask.to(self.device))
+        prop = self.proprio_normalizer.normalize(batch["proprio"].to(self.device))  # (B, P)
+        parts.append(self.proprio_proj(prop)[:, None] + self.type_embed[3])  # (B, 1, D)
+        masks.append(torch.ones(b, 1, dtype=torch.bool, device=self.device))
+        tokens, mask = torch.cat(parts, dim=1), torch.cat(masks, dim=1)  # (B, T, D), (B, T)
+        for blk in self.prefix_blocks:
+            tokens = blk(tokens, key_mask=mask)
+        tokens = self.prefix_norm(tokens)
+        w = mask.float()[..., None]  # (B, T, 1)
+        pooled = (tokens * w).sum(1) / w.sum(1)  # (B, D)
+        return Prefix(tokens, mask, pooled)
+
+    # ------------------------------------------------------------------ expert
+    def prefix_kv(self, prefix: Prefix) -> PrefixKV:
+        """The expert's per-layer cross-attention keys/values of a prefix; reuse them across Euler steps."""
+        return self.expert.prefix_kv(prefix.tokens)
+
+    def expert_velocity(self, prefix: Prefix, x_t: Tensor, t: Tensor, kv: PrefixKV | None = None) -> tuple[Tensor, Tensor]:
+        """Velocity of S chunks per observation: x_t (B, S, H, A), t (B, S) -> v (B, S, H, A), feats (B, S, H, D)."""
+        if x_t.dim() != 4 or t.shape != x_t.shape[:2]:
+            raise ValueError(f"expert_velocity wants x_t (B, S, H, A) and t (B, S); got {tuple(x_t.shape)}, {tuple(t.shape)}")
+        kv = kv if kv is not None else self.prefix_kv(prefix)
+        return self.expert(x_t, t, kv, prefix.mask, prefix.pooled)
+
+    def sample_time(self, shape: tuple[int, ...]) -> Tensor:
+        """Flow times t ~ Beta(alpha, beta) scaled into (time_min, 1) (pi0)."""
+        c = self.cfg
+        beta = torch.distributions.Beta(torch.tensor(c.time_alpha, device=self.device), torch.tensor(c.time_beta, device=self.device))
+        return c.time_min + (1.0 - c.time_min) * beta.sample(shape)
+
+    def loss(self, batch: dict[str, Any]) -> tuple[Tensor, dict[str, float]]:
+        """Flow-matching loss over ``flow_samples`` noisy copies of each chunk; padded actions are masked."""
+        prefix = self.encode_prefix(batch)
+        a = self.normalize_actions(batch["actions"].to(self.device))  # (B, H, A)
+        b, h, d = a.shape
+        s = self.cfg.flow_samples
+        noise = torch.randn(b, s, h, d, device=self.device)  # (B, S, H, A)
+        t = self.sample_time((b, s))  # (B, S)
+        tt = t[:, :, None, None]
+        x_t = tt * noise + (1.0 - tt) * a[:, None]  # (B, S, H, A)
+        u = noise - a[:, None]  # (B, S, H, A) target velocity
+        v, _ = self.expert_velocity(prefix, x_t, t)
+        err = ((v - u) ** 2).mean(-1)  # (B, S, H)
+        valid = batch.get("action_mask")
+        if valid is None:
+            loss = err.mean()
+        else:
+            w = valid.to(self.device).float()[:, None].expand_as(err)  # (B, S, H)
+            loss = (err * w).sum() / w.sum().clamp_min(1.0)
+        return loss, {"loss": float(loss.detach())}
+
+    @torch.no_grad()
+    def sample(self, prefix: Prefix, noise: Tensor | None = None, num_steps: int | None = None) -> Tensor:
+        """Deterministic Euler ODE from t = 1 (``noise``, default N(0, I)) to t = 0: chunks (B, H, A), normalised."""
+        k = num_steps or self.cfg.num_steps
+        b = len(prefix)
+        x = noise.to(self.device) if noise is not None else torch.randn(b, self.cfg.horizon, self.cfg.action_dim, device=self.device)
+        kv = self.prefix_kv(prefix)  # keys/values once for all K steps
+        dt = 1.0 / k
+        for i in range(k):
+            t = torch.full((b, 1), 1.0 - i * dt, device=self.device)  # (B, 1)
+            v, _ = self.expert_velocity(prefix, x[:, None], t, kv=kv)  # (B, 1, H, A)
+            x = x - dt * v[:, 0]
+        return x
+
+    @torch.no_grad()
+    def act(self, obs: dict[str, Any], noise: Tensor | None = None) -> np.ndarray:
+        """Env actions (B, H, A) in [-1, 1] for batched (or single) env observations."""
+        prefix = self.encode_prefix(self.preprocess(obs))
+        a = self.unnormalize_actions(self.sample(prefix, noise=noise))
+        return a.clamp(-1.0, 1.0).cpu().numpy()
+
+
+def _load_spatial(path: str | None) -> nn.Module:
+    if not path:
+        raise SavlaError("fusion on needs policy.spatial_checkpoint=PATH (a folder written by `savla train spatial`)")
+    from savla.models.spatial import load_spatial_encoder
+
+    return load_spatial_encoder(path)
+
+
+def policy_config_dict(cfg: PolicyConfig) -> dict[str, Any]:
+    return dataclasses.asdict(cfg)

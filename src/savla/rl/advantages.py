@@ -1,0 +1,39 @@
+"""Generalised advantage estimation over chunk-level transitions (one place, imported by PPO).
+
+Every transition t of env n carries the value of the state it *leads to* (``next_values``):
+the next chunk's observation while the episode goes on, the final observation when the episode was
+cut by a time limit (or by the end of the rollout), anything when it terminated (masked out).
+Keeping that explicit is what makes truncation bootstrap and termination differ by one flag.
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+def gae(
+    rewards: torch.Tensor,  # (T, N) chunk rewards
+    values: torch.Tensor,  # (T, N) V(s_t)
+    next_values: torch.Tensor,  # (T, N) V(s_{t+1}) of the same episode (final obs when truncated)
+    terminated: torch.Tensor,  # (T, N) bool: s_{t+1} is terminal, no bootstrap
+    episode_end: torch.Tensor,  # (T, N) bool: terminated or truncated, the recursion stops here
+    gamma: float,
+    gae_lambda: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Advantages and value targets (returns = advantages + values), both (T, N)."""
+    not_term = 1.0 - terminated.float()
+    not_end = 1.0 - episode_end.float()
+    deltas = rewards + gamma * next_values * not_term - values  # (T, N)
+    advantages = torch.zeros_like(rewards)
+    last = torch.zeros_like(rewards[0])  # (N,)
+    for t in reversed(range(rewards.shape[0])):
+        last = deltas[t] + gamma * gae_lambda * not_end[t] * last
+        advantages[t] = last
+    return advantages, advantages + values
+
+
+def normalize(x: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
+    """Zero-mean, unit-std (per minibatch, as in PPO's advantage normalisation)."""
+    if x.numel() < 2:
+        return x - x.mean()
+    return (x - x.mean()) / (x.std() + eps)

@@ -1,0 +1,108 @@
+"""Chunk-level rollout storage: one row per (chunk step t, env n), cached prefix features included.
+
+The prefix of every observation is stored (detached), so the PPO update re-runs only the action
+expert and the heads, never the frozen encoders. ``next_values`` is filled in as the rollout goes:
+V of the next chunk's observation, V of the final observation on truncation, 0 on termination.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+
+from savla.rl.advantages import gae
+
+
+@dataclass
+class Transitions:
+    """A flat (T*N, ...) view of one rollout, t-major, for minibatching."""
+
+    prefix: Any  # Prefix with batch T*N
+    chain: torch.Tensor  # (T*N, K+1, H, A)
+    stochastic: torch.Tensor  # (T*N, K) bool
+    log_prob: torch.Tensor  # (T*N,)
+    values: torch.Tensor  # (T*N,)
+    advantages: torch.Tensor  # (T*N,)
+    returns: torch.Tensor  # (T*N,)
+
+    def __len__(self) -> int:
+        return int(self.log_prob.shape[0])
+
+
+class RolloutBuffer:
+    """Collects T chunk steps of N envs; :meth:`finish` computes GAE and flattens."""
+
+    def __init__(self, num_envs: int) -> None:
+        self.num_envs = num_envs
+        self._prefix: list[Any] = []
+        self._chain: list[torch.Tensor] = []
+        self._stochastic: list[torch.Tensor] = []
+        self._log_prob: list[torch.Tensor] = []
+        self._values: list[torch.Tensor] = []
+        self._rewards: list[torch.Tensor] = []
+        self._terminated: list[torch.Tensor] = []
+        self._episode_end: list[torch.Tensor] = []
+        self._next_values: list[torch.Tensor] = []
+
+    def __len__(self) -> int:
+        return len(self._chain)
+
+    def add(
+        self,
+        prefix: Any,
+        chain: torch.Tensor,  # (N, K+1, H, A)
+        stochastic: torch.Tensor,  # (N, K)
+        log_prob: torch.Tensor,  # (N,)
+        values: torch.Tensor,  # (N,)
+        rewards: torch.Tensor,  # (N,) sum of the chunk's executed step rewards
+        terminated: torch.Tensor,  # (N,) bool
+        episode_end: torch.Tensor,  # (N,) bool: terminated, truncated, or cut by the rollout end
+        bootstrap: torch.Tensor,  # (N,) V(final obs) where truncated, else ignored
+    ) -> None:
+        """Store one chunk step; the previous step's next-value becomes this step's value."""
+        if self._values:
+            prev_end = self._episode_end[-1]
+            self._next_values[-1] = torch.where(prev_end, self._next_values[-1], values)
+        self._prefix.append(prefix.detach())
+        self._chain.append(chain)
+        self._stochastic.append(stochastic)
+        self._log_prob.append(log_prob)
+        self._values.append(values)
+        self._rewards.append(rewards)
+        self._terminated.append(terminated)
+        self._episode_end.append(episode_end)
+        self._next_values.append(torch.where(terminated, torch.zeros_like(bootstrap), bootstrap))
+
+    def finish(self, gamma: float, gae_lambda: float) -> Transitions:
+        """GAE over the (T, N) grid, then flatten t-major."""
+        if not self._chain:
+            raise ValueError("empty rollout buffer")
+        if not bool(self._episode_end[-1].all()):
+            raise ValueError("the last chunk step must end every episode (mark the rollout end as truncation)")
+        stack = lambda xs: torch.stack(xs)  # noqa: E731  (T, N, ...)
+        adv, ret = gae(
+            stack(self._rewards), stack(self._values), stack(self._next_values),
+            stack(self._terminated), stack(self._episode_end), gamma, gae_lambda,
+        )
+        prefix_cls = type(self._prefix[0])
+        return Transitions(
+            prefix=prefix_cls.cat(self._prefix),
+            chain=torch.cat(self._chain),
+            stochastic=torch.cat(self._stochastic),
+            log_prob=torch.cat(self._log_prob),
+            values=torch.cat(self._values),
+            advantages=adv.reshape(-1),
+            returns=ret.reshape(-1),
+        )
+
+    def raw(self) -> dict[str, torch.Tensor]:
+        """The (T, N) reward/flag grids, for tests and logging."""
+        return {
+            "rewards": torch.stack(self._rewards),
+            "values": torch.stack(self._values),
+            "next_values": torch.stack(self._next_values),
+            "terminated": torch.stack(self._terminated),
+            "episode_end": torch.stack(self._episode_end),
+        }

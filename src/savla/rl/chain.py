@@ -1,0 +1,168 @@
+"""The denoising chain as a stochastic policy: sample it at rollout, re-score it at update.
+
+A chunk is produced by K Euler steps x_1 (noise) -> x_{1-dt} -> ... -> x_0; with exploration
+noise every step is ``x_{t-dt} ~ N(mu_theta(x_t, t, obs), std^2)``. The chunk's log-probability is
+the sum of the per-step Gaussian log-probs of the stochastic steps, over the executed part of the
+chunk (its first ``n_exec`` actions). The rollout stores the whole chain (all x_k) and which steps
+were stochastic; the update re-evaluates all K steps in ONE ``expert_velocity`` call (S = K chunk
+queries per observation), so re-scoring costs one expert pass, not K.
+
+``stochastic_steps``: ``all`` (joint log-prob of every step) or ``one`` (a random step per chunk
+is stochastic, the rest follow the ODE exactly; the chosen step is stored in the mask).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Literal, Protocol
+
+import torch
+
+from savla.models.noise import ExplorationNoise
+
+StochasticSteps = Literal["all", "one"]
+
+
+class ChainPolicy(Protocol):
+    """What the chain needs of a flow-matching policy (``savla.models.policy.FlowMatchingPolicy``)."""
+
+    cfg: Any  # .horizon, .action_dim, .num_steps
+
+    def prefix_kv(self, prefix: Any) -> Any: ...
+
+    def expert_velocity(self, prefix: Any, x_t: torch.Tensor, t: torch.Tensor, kv: Any = None) -> tuple[torch.Tensor, torch.Tensor]: ...
+
+
+@dataclass
+class ChainSample:
+    """One sampled chain per observation."""
+
+    chain: torch.Tensor  # (B, K+1, H, A): x at t = 1, 1 - dt, ..., 0 (normalised action space)
+    stochastic: torch.Tensor  # (B, K) bool: which steps drew noise
+    log_prob: torch.Tensor  # (B,) chunk log-prob over the executed actions
+    std: torch.Tensor  # (B, K, H, A) the std of every step (0 where deterministic)
+
+    @property
+    def actions(self) -> torch.Tensor:
+        return self.chain[:, -1]  # (B, H, A) x_0
+
+
+@dataclass
+class ChainEval:
+    """Re-scored chain: differentiable w.r.t. the expert and the noise head."""
+
+    log_prob: torch.Tensor  # (B,)
+    entropy: torch.Tensor  # (B,) Gaussian entropy of the stochastic steps' executed part
+    std: torch.Tensor  # (B, K, H, A)
+
+
+def time_grid(num_steps: int) -> torch.Tensor:
+    """t_k = 1 - k / K for k = 0..K-1: the time of the input of step k."""
+    return 1.0 - torch.arange(num_steps, dtype=torch.float32) / num_steps  # (K,)
+
+
+def stochastic_mask(batch: int, num_steps: int, mode: StochasticSteps, generator: torch.Generator | None) -> torch.Tensor:
+    """(B, K) bool: all True, or exactly one True per row at a uniformly drawn step."""
+    if mode == "all":
+        return torch.ones(batch, num_steps, dtype=torch.bool)
+    k = torch.randint(num_steps, (batch,), generator=generator)  # (B,)
+    return torch.nn.functional.one_hot(k, num_steps).bool()  # (B, K)
+
+
+def step_gaussians(
+    noise: ExplorationNoise,
+    x_t: torch.Tensor,  # (B, S, H, A)
+    v: torch.Tensor,  # (B, S, H, A)
+    feats: torch.Tensor,  # (B, S, H, D)
+    t: torch.Tensor,  # (B, S)
+    dt: float,
+    train_step: int,
+    stochastic: torch.Tensor,  # (B, S) bool
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(mu, std) per step; deterministic steps take the plain ODE mean and std 0."""
+    mu, std = noise.step(x_t, v, feats, t, dt, train_step)  # (B, S, H, A) each
+    keep = stochastic[..., None, None]  # (B, S, 1, 1)
+    mu = torch.where(keep, mu, x_t - dt * v)
+    std = torch.where(keep, std, torch.zeros_like(std))
+    return mu, std
+
+
+def gaussian_log_prob(
+    x_next: torch.Tensor,  # (B, S, H, A)
+    mu: torch.Tensor,  # (B, S, H, A)
+    std: torch.Tensor,  # (B, S, H, A)
+    stochastic: torch.Tensor,  # (B, S) bool
+    n_exec: int,
+) -> torch.Tensor:
+    """Sum of N(mu, std^2) log-densities over stochastic steps and the first n_exec actions: (B,)."""
+    safe_std = torch.where(stochastic[..., None, None], std, torch.ones_like(std))
+    z = (x_next - mu) / safe_std
+    lp = -0.5 * z**2 - torch.log(safe_std) - 0.5 * math.log(2 * math.pi)  # (B, S, H, A)
+    lp = lp[:, :, :n_exec].sum(dim=(2, 3))  # (B, S)
+    return (lp * stochastic.float()).sum(dim=1)  # (B,)
+
+
+def gaussian_entropy(std: torch.Tensor, stochastic: torch.Tensor, n_exec: int) -> torch.Tensor:
+    """Entropy of the stochastic steps' Gaussians over the executed actions: (B,)."""
+    safe_std = torch.where(stochastic[..., None, None], std, torch.ones_like(std))
+    ent = (0.5 + 0.5 * math.log(2 * math.pi) + torch.log(safe_std))[:, :, :n_exec].sum(dim=(2, 3))  # (B, S)
+    return (ent * stochastic.float()).sum(dim=1)
+
+
+@torch.no_grad()
+def sample_chain(
+    policy: ChainPolicy,
+    noise: ExplorationNoise,
+    prefix: Any,
+    *,
+    batch: int,
+    n_exec: int,
+    train_step: int,
+    stochastic_steps: StochasticSteps = "all",
+    generator: torch.Generator | None = None,
+) -> ChainSample:
+    """Run the K steps one at a time (each needs the previous x), recording the whole chain."""
+    cfg = policy.cfg
+    K, H, A = cfg.num_steps, cfg.horizon, cfg.action_dim
+    dt = 1.0 / K
+    grid = time_grid(K)  # (K,)
+    mask = stochastic_mask(batch, K, stochastic_steps, generator)  # (B, K)
+    if noise.cfg.mode == "ode":
+        mask = torch.zeros_like(mask)
+    kv = policy.prefix_kv(prefix)  # prefix keys/values once for all K steps
+    x = torch.randn(batch, H, A, generator=generator)  # (B, H, A) x_1
+    chain, stds, log_prob = [x], [], torch.zeros(batch)
+    for k in range(K):
+        t = grid[k].expand(batch, 1)  # (B, 1)
+        v, feats = policy.expert_velocity(prefix, x[:, None], t, kv=kv)  # (B, 1, H, A), (B, 1, H, D)
+        mu, std = step_gaussians(noise, x[:, None], v, feats, t, dt, train_step, mask[:, k : k + 1])
+        eps = torch.randn(batch, 1, H, A, generator=generator)
+        x_next = mu + std * eps  # (B, 1, H, A); equals mu exactly where deterministic
+        log_prob += gaussian_log_prob(x_next, mu, std, mask[:, k : k + 1], n_exec)
+        x = x_next[:, 0]
+        chain.append(x)
+        stds.append(std[:, 0])
+    return ChainSample(chain=torch.stack(chain, 1), stochastic=mask, log_prob=log_prob, std=torch.stack(stds, 1))
+
+
+def chain_log_prob(
+    policy: ChainPolicy,
+    noise: ExplorationNoise,
+    prefix: Any,
+    chain: torch.Tensor,  # (B, K+1, H, A)
+    stochastic: torch.Tensor,  # (B, K) bool
+    *,
+    n_exec: int,
+    train_step: int,
+) -> ChainEval:
+    """Re-score stored chains with the current parameters, all K steps in one expert call."""
+    B, K1 = chain.shape[:2]
+    K = K1 - 1
+    dt = 1.0 / K
+    x_t = chain[:, :-1]  # (B, K, H, A)
+    t = time_grid(K).expand(B, K)  # (B, K)
+    v, feats = policy.expert_velocity(prefix, x_t, t)  # (B, K, H, A), (B, K, H, D)
+    mu, std = step_gaussians(noise, x_t, v, feats, t, dt, train_step, stochastic)
+    log_prob = gaussian_log_prob(chain[:, 1:], mu, std, stochastic, n_exec)
+    return ChainEval(log_prob=log_prob, entropy=gaussian_entropy(std, stochastic, n_exec), std=std)

@@ -1,0 +1,96 @@
+"""Resumable RL checkpoints, each one folder written atomically.
+
+Layout::
+
+    RUN/checkpoints/iter_000010/policy/         a policy folder (load_policy reads it as is)
+    RUN/checkpoints/iter_000010/heads.safetensors  noise head (noise.*) and value head (value.*)
+    RUN/checkpoints/iter_000010/trainer.pt      optimisers, RNG states (torch, numpy, python,
+                                                 chain-noise and minibatch generators), env seed counter
+    RUN/checkpoints/iter_000010/state.json      iteration count and the last metrics
+    RUN/checkpoints/latest                      name of the newest complete checkpoint
+
+A kill at any moment leaves either the previous or the new checkpoint, never a partial one: the
+folder is renamed into place, then ``latest`` is replaced.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import random
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from savla.errors import SavlaError
+from savla.models.checkpoint import load_policy, save_policy
+from savla.utils.atomic import atomic_dir, atomic_write_text
+
+LATEST = "latest"
+
+
+def global_rng_state() -> dict[str, Any]:
+    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
+
+
+def set_global_rng_state(state: dict[str, Any]) -> None:
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(state["numpy"])
+    random.setstate(state["python"])
+
+
+def save_rl_checkpoint(
+    ckpt_root: Path,
+    iteration: int,
+    policy: nn.Module,
+    heads: dict[str, nn.Module],
+    trainer_state: dict[str, Any],
+    metrics: dict[str, Any],
+    keep: int,
+) -> Path:
+    """Write ``ckpt_root/iter_{iteration:06d}`` and point ``latest`` at it; prune older ones."""
+    name = f"iter_{iteration:06d}"
+    path = ckpt_root / name
+    tensors = {f"{h}.{k}": v.detach().cpu().contiguous() for h, m in heads.items() for k, v in m.state_dict().items()}
+    buf = io.BytesIO()
+    torch.save({**trainer_state, "global_rng": global_rng_state()}, buf)
+    with atomic_dir(path) as tmp:
+        save_policy(policy, tmp / "policy")  # type: ignore[arg-type]
+        save_file(tensors or {"_empty": torch.zeros(0)}, str(tmp / "heads.safetensors"))
+        (tmp / "trainer.pt").write_bytes(buf.getvalue())
+        (tmp / "state.json").write_text(json.dumps({"iteration": iteration, "metrics": metrics}, indent=1, default=float))
+    atomic_write_text(ckpt_root / LATEST, name)
+    old = sorted(p for p in ckpt_root.glob("iter_*") if p.is_dir() and p.name != name)
+    for p in old[: max(0, len(old) - (keep - 1))]:
+        shutil.rmtree(p, ignore_errors=True)
+    return path
+
+
+def latest_checkpoint(ckpt_root: Path) -> Path | None:
+    pointer = ckpt_root / LATEST
+    if not pointer.is_file():
+        return None
+    path = ckpt_root / pointer.read_text().strip()
+    if not (path / "state.json").is_file():
+        raise SavlaError(f"checkpoint pointer '{pointer}' names a missing checkpoint; delete it to start over")
+    return path
+
+
+def load_rl_checkpoint(path: Path, device: str = "cpu") -> tuple[nn.Module, dict[str, torch.Tensor], dict[str, Any], int]:
+    """(policy, head tensors by '<head>.<key>', trainer state, iterations done)."""
+    policy = load_policy(path / "policy", device=device)
+    heads = load_file(str(path / "heads.safetensors"))
+    state = torch.load(path / "trainer.pt", weights_only=False)
+    iteration = int(json.loads((path / "state.json").read_text())["iteration"])
+    return policy, heads, state, iteration
+
+
+def load_head(module: nn.Module, tensors: dict[str, torch.Tensor], name: str) -> None:
+    """Strictly load ``module`` from the ``name.*`` tensors of a checkpoint."""
+    sub = {k[len(name) + 1 :]: v for k, v in tensors.items() if k.startswith(name + ".")}
+    module.load_state_dict(sub, strict=True)

@@ -1,0 +1,61 @@
+"""The RL fine-tuning run's config: one dataclass composed of the sections each module owns.
+
+Presets in ``configs/rl/*.yaml`` are short diffs over these defaults; the CLI resolves
+defaults <- preset <- ``key=value`` overrides and saves the result in the run folder.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+from savla.models.noise import NoiseConfig
+from savla.models.value import ValueHeadConfig
+from savla.rewards.config import DenseRewardConfig
+from savla.rl.ppo import PPOConfig
+from savla.rl.rollout import RolloutConfig
+
+
+@dataclass
+class RewardSection:
+    """The config switch ``reward: sparse|dense`` and the dense reward's constants."""
+
+    kind: Literal["sparse", "dense"] = "dense"
+    """sparse: success bonus only; dense: phase progress (Reach -> Place -> Leave) plus the bonus."""
+    dense: DenseRewardConfig = field(default_factory=DenseRewardConfig)
+    """Phase machine thresholds and weights (``success_bonus`` also sets the sparse reward)."""
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("sparse", "dense"):
+            raise ValueError(f"reward.kind must be sparse or dense, got {self.kind!r}")
+
+
+@dataclass
+class RLConfig:
+    """A PPO fine-tuning run of a flow-matching policy over its denoising chain."""
+
+    seed: int = 0
+    """Seeds weights of new heads, chain noise, episode choice and env resets."""
+    iterations: int = 100
+    """PPO iterations (one rollout + update each); also SCAN's training step k."""
+    checkpoint_every: int = 10
+    """Write a resumable checkpoint every this many iterations (and after the last)."""
+    keep_checkpoints: int = 2
+    """How many of the newest checkpoints to keep on disk."""
+    device: str = "cpu"
+    """Torch device of the policy and heads."""
+    tensorboard: bool = True
+    """Also write TensorBoard events beside metrics.jsonl."""
+    reward: RewardSection = field(default_factory=RewardSection)
+    noise: NoiseConfig = field(default_factory=NoiseConfig)
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    rollout: RolloutConfig = field(default_factory=RolloutConfig)
+    value: ValueHeadConfig = field(default_factory=ValueHeadConfig)
+
+    def __post_init__(self) -> None:
+        if self.iterations < 1:
+            raise ValueError("iterations must be >= 1")
+        if self.checkpoint_every < 1 or self.keep_checkpoints < 1:
+            raise ValueError("checkpoint_every and keep_checkpoints must be >= 1")
+        if self.noise.mode == "ode":
+            raise ValueError("noise.mode ode explores nothing and has no log-prob; use sde, flow_noise or scan")

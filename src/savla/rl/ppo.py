@@ -1,0 +1,210 @@
+"""PPO over the denoising chain, read top to bottom: rollout -> advantages -> loss -> update.
+
+The "action" of one PPO decision is a whole chain (x_1 ... x_0) whose first ``n_exec`` actions the
+env executes; its log-prob comes from :mod:`savla.rl.chain`, the advantages from
+:mod:`savla.rl.advantages` (chunk-level GAE). Only the action expert, the noise head and the value
+head train; the frozen prefix is cached in the buffer, so an update never re-runs the encoders.
+
+Loss (per minibatch), with r = exp(log pi_new(chain) - log pi_old(chain)):
+    pg   = max(-A r, -A clip(r, 1 - eps, 1 + eps)); dual clip caps it at -A * c for A < 0
+    v    = 0.5 * max((V - R)^2, (V_old + clip(V - V_old, -eps_v, eps_v) - R)^2)
+    loss = pg - ent_coef * H + vf_coef * v
+The policy (expert + noise head) and the critic have separate optimisers and learning rates.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import nn
+
+from savla.models.noise import ExplorationNoise
+from savla.models.value import ValueHead
+from savla.rl.advantages import normalize
+from savla.rl.buffer import Transitions
+from savla.rl.chain import chain_log_prob
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class PPOConfig:
+    """PPO hyper-parameters (names as in the PPO paper and CleanRL)."""
+
+    gamma: float = 0.99
+    """Discount per chunk (one decision = n_exec env steps)."""
+    gae_lambda: float = 0.95
+    """GAE lambda."""
+    clip_coef: float = 0.2
+    """Surrogate clipping epsilon."""
+    dual_clip: float | None = None
+    """Dual-clip constant c > 1 (caps the loss of negative-advantage samples at -c A); None disables."""
+    clip_vloss: bool = True
+    """Clip the value loss around the rollout's values."""
+    vf_clip: float = 0.2
+    """Value clipping range (in return units)."""
+    vf_coef: float = 0.5
+    """Weight of the value loss."""
+    ent_coef: float = 0.0
+    """Entropy bonus weight (only moves learned noise heads; sde's entropy is a constant)."""
+    norm_adv: bool = True
+    """Normalise advantages per minibatch."""
+    lr_policy: float = 1e-5
+    """Adam learning rate of the action expert."""
+    lr_noise: float = 1e-4
+    """Adam learning rate of the learned noise head (flow_noise, scan)."""
+    lr_value: float = 3e-4
+    """Adam learning rate of the value head."""
+    max_grad_norm: float = 1.0
+    """Gradient clipping (global norm, per optimiser)."""
+    update_epochs: int = 4
+    """Passes over the rollout per iteration."""
+    num_minibatches: int = 4
+    """Minibatches per epoch."""
+    target_kl: float | None = None
+    """Stop the epoch loop once approx-KL exceeds this; None never stops early."""
+
+    def __post_init__(self) -> None:
+        if not 0 < self.gamma <= 1 or not 0 <= self.gae_lambda <= 1:
+            raise ValueError("need 0 < gamma <= 1 and 0 <= gae_lambda <= 1")
+        if self.clip_coef <= 0 or self.vf_clip <= 0:
+            raise ValueError("clip_coef and vf_clip must be positive")
+        if self.dual_clip is not None and self.dual_clip <= 1:
+            raise ValueError("dual_clip must be > 1 (or null)")
+        for name in ("lr_policy", "lr_noise", "lr_value", "max_grad_norm"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be positive")
+        if self.update_epochs < 1 or self.num_minibatches < 1:
+            raise ValueError("update_epochs and num_minibatches must be >= 1")
+        if self.target_kl is not None and self.target_kl <= 0:
+            raise ValueError("target_kl must be positive (or null)")
+
+
+# ====================================================================== loss
+def ppo_loss(
+    new_log_prob: torch.Tensor,  # (M,)
+    old_log_prob: torch.Tensor,  # (M,)
+    advantages: torch.Tensor,  # (M,)
+    new_values: torch.Tensor,  # (M,)
+    old_values: torch.Tensor,  # (M,)
+    returns: torch.Tensor,  # (M,)
+    entropy: torch.Tensor,  # (M,)
+    cfg: PPOConfig,
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """The clipped PPO objective and its monitors (approx-KL, clip fraction, ratio)."""
+    logratio = new_log_prob - old_log_prob
+    ratio = logratio.exp()
+    with torch.no_grad():
+        approx_kl = ((ratio - 1) - logratio).mean()  # the k3 estimator: unbiased and >= 0
+        clipfrac = ((ratio - 1.0).abs() > cfg.clip_coef).float().mean()
+
+    if cfg.norm_adv:
+        advantages = normalize(advantages)
+    pg_loss1 = -advantages * ratio
+    pg_loss2 = -advantages * torch.clamp(ratio, 1 - cfg.clip_coef, 1 + cfg.clip_coef)
+    pg_loss = torch.max(pg_loss1, pg_loss2)
+    if cfg.dual_clip is not None:
+        pg_loss = torch.where(advantages < 0, torch.min(pg_loss, -cfg.dual_clip * advantages), pg_loss)
+    pg_loss = pg_loss.mean()
+
+    if cfg.clip_vloss:
+        v_clipped = old_values + torch.clamp(new_values - old_values, -cfg.vf_clip, cfg.vf_clip)
+        v_loss = 0.5 * torch.max((new_values - returns) ** 2, (v_clipped - returns) ** 2).mean()
+    else:
+        v_loss = 0.5 * ((new_values - returns) ** 2).mean()
+
+    ent = entropy.mean()
+    loss = pg_loss - cfg.ent_coef * ent + cfg.vf_coef * v_loss
+    stats = {
+        "pg_loss": pg_loss.detach(), "v_loss": v_loss.detach(), "entropy": ent.detach(),
+        "approx_kl": approx_kl, "clipfrac": clipfrac,
+        "ratio_mean": ratio.detach().mean(), "ratio_max_dev": (ratio.detach() - 1).abs().max(),
+    }
+    return loss, stats
+
+
+# ====================================================================== update
+class PPO:
+    """Optimisers and the minibatch update of the expert, the noise head and the critic."""
+
+    def __init__(self, policy: nn.Module, noise: ExplorationNoise, value: ValueHead, cfg: PPOConfig, n_exec: int) -> None:
+        self.policy, self.noise, self.value, self.cfg, self.n_exec = policy, noise, value, cfg, n_exec
+        self.policy_params = [p for p in policy.parameters() if p.requires_grad]
+        if not self.policy_params:
+            raise ValueError("the policy has no trainable parameters; call freeze_for_rl() first")
+        groups: list[dict[str, Any]] = [{"params": self.policy_params, "lr": cfg.lr_policy}]
+        self.noise_params = list(noise.parameters())
+        if self.noise_params:
+            groups.append({"params": self.noise_params, "lr": cfg.lr_noise})
+        self.policy_opt = torch.optim.Adam(groups, eps=1e-5)
+        self.value_opt = torch.optim.Adam(value.parameters(), lr=cfg.lr_value, eps=1e-5)
+
+    def update(self, data: Transitions, train_step: int, generator: torch.Generator) -> dict[str, float]:
+        """Several epochs of shuffled minibatches; returns mean monitors (and the first ratio)."""
+        cfg = self.cfg
+        n = len(data)
+        mb_size = max(1, n // cfg.num_minibatches)
+        sums: dict[str, float] = {}
+        count, first_ratio_dev, stopped = 0, None, False
+        for epoch in range(cfg.update_epochs):
+            perm = torch.randperm(n, generator=generator)
+            for start in range(0, n - mb_size + 1, mb_size):
+                idx = perm[start : start + mb_size]
+                ev = chain_log_prob(
+                    self.policy, self.noise, data.prefix.index(idx), data.chain[idx], data.stochastic[idx],
+                    n_exec=self.n_exec, train_step=train_step,
+                )
+                new_values = self.value(data.prefix.index(idx).pooled)  # (M,)
+                loss, stats = ppo_loss(
+                    ev.log_prob, data.log_prob[idx], data.advantages[idx], new_values,
+                    data.values[idx], data.returns[idx], ev.entropy, cfg,
+                )
+                if first_ratio_dev is None:
+                    first_ratio_dev = float(stats["ratio_max_dev"])
+                self.policy_opt.zero_grad(set_to_none=True)
+                self.value_opt.zero_grad(set_to_none=True)
+                loss.backward()
+                gn_pi = nn.utils.clip_grad_norm_(self.policy_params + self.noise_params, cfg.max_grad_norm)
+                gn_v = nn.utils.clip_grad_norm_(list(self.value.parameters()), cfg.max_grad_norm)
+                self.policy_opt.step()
+                self.value_opt.step()
+                stats["grad_norm_policy"], stats["grad_norm_value"] = gn_pi.detach(), gn_v.detach()
+                stats["std_mean"] = ev.std[data.stochastic[idx]].mean().detach() if data.stochastic[idx].any() else torch.tensor(0.0)
+                for k, v in stats.items():
+                    sums[k] = sums.get(k, 0.0) + float(v)
+                count += 1
+            if cfg.target_kl is not None and sums.get("approx_kl", 0.0) / max(count, 1) > cfg.target_kl:
+                log.info("early stop at epoch %d: approx_kl %.4f > %.4f", epoch, sums["approx_kl"] / count, cfg.target_kl)
+                stopped = True
+                break
+        out = {f"train/{k}": v / max(count, 1) for k, v in sums.items()}
+        with torch.no_grad():
+            var_y = data.returns.var()
+            out["train/explained_variance"] = float(1 - (data.returns - data.values).var() / var_y) if var_y > 0 else float("nan")
+        out["train/first_ratio_max_dev"] = float(first_ratio_dev or 0.0)
+        out["train/minibatches"] = float(count)
+        out["train/early_stop"] = float(stopped)
+        return out
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"policy_opt": self.policy_opt.state_dict(), "value_opt": self.value_opt.state_dict()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.policy_opt.load_state_dict(state["policy_opt"])
+        self.value_opt.load_state_dict(state["value_opt"])
+
+
+# ====================================================================== iteration
+def train_iteration(collector: Any, ppo: PPO, iteration: int, generator: torch.Generator) -> dict[str, float]:
+    """One PPO iteration: rollout -> advantages -> update. ``iteration`` is SCAN's training step k."""
+    # ---- rollout: chunk-level transitions from the vector env, prefix features cached
+    buffer, rollout_stats = collector.collect(iteration)
+    # ---- advantages: chunk-level GAE (truncation bootstrapped, termination not)
+    data = buffer.finish(ppo.cfg.gamma, ppo.cfg.gae_lambda)
+    # ---- loss + update: minibatches over the cached prefixes
+    train_stats = ppo.update(data, train_step=iteration, generator=generator)
+    return {**rollout_stats, **train_stats, "train/advantage_mean": float(data.advantages.mean()),
+            "train/return_mean": float(data.returns.mean())}

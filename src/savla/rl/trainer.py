@@ -1,0 +1,184 @@
+"""The RL run: wire env, reward, policy, heads and PPO; iterate, log, checkpoint, resume exactly.
+
+``train_rl`` is what ``savla train rl`` calls. A resumed run restores weights, optimisers, every
+RNG and the env seed counter from the newest checkpoint, truncates the metrics log back to it and
+re-plays the following iterations exactly as an uninterrupted run would (iterations start on fresh
+episodes, see :mod:`savla.rl.rollout`).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from savla import config as config_lib
+from savla.errors import SavlaError
+from savla.models.checkpoint import load_policy
+from savla.models.noise import ExplorationNoise
+from savla.models.value import ValueHead
+from savla.rewards import make_reward
+from savla.rl.checkpoint import latest_checkpoint, load_head, load_rl_checkpoint, save_rl_checkpoint, set_global_rng_state
+from savla.rl.config import RLConfig
+from savla.rl.ppo import PPO, train_iteration
+from savla.rl.rollout import RolloutCollector, RolloutConfig
+from savla.utils.run_dir import MetricsLogger, prepare_run_dir
+
+log = logging.getLogger(__name__)
+
+
+def training_specs(cfg: RolloutConfig) -> list[Any]:
+    """The few-shot training set: ``train_subset`` samples per (task, perturbation) cell."""
+    from savla.envs import list_tasks, parse_perturb
+    from savla.envs.eval_sets import make_eval_set
+
+    tasks = list(cfg.tasks) or list_tasks()
+    unknown = sorted(set(tasks) - set(list_tasks()))
+    if unknown:
+        raise SavlaError(f"unknown training task '{unknown[0]}'; see `savla envs list`")
+    specs: list[Any] = []
+    for cell in cfg.perturb:
+        if cell in ("none", ""):
+            specs += make_eval_set(tasks, ["none"], [], cfg.train_subset, cfg.subset_seed)
+        else:
+            family, level = parse_perturb(cell)
+            specs += make_eval_set(tasks, [family], [level], cfg.train_subset, cfg.subset_seed)
+    if not specs:
+        raise SavlaError("the training set is empty; set rollout.perturb to at least one cell (e.g. [none])")
+    return specs
+
+
+def episode_steps(cfg: RolloutConfig, task: str) -> int:
+    """The episode step limit (from the config, else the env's default)."""
+    if cfg.max_steps is not None:
+        return cfg.max_steps
+    from savla.envs import make_env
+
+    env = make_env(task, image_size=cfg.image_size)
+    try:
+        steps = getattr(env.unwrapped, "max_steps", None) or getattr(env.spec, "max_episode_steps", None)
+    finally:
+        env.close()
+    if not steps:
+        raise SavlaError("the env has no step limit; set rollout.max_steps or rollout.chunks_per_iter")
+    return int(steps)
+
+
+@dataclass
+class RLParts:
+    """Everything one run holds (built fresh or from a checkpoint)."""
+
+    policy: Any
+    noise: ExplorationNoise
+    value: ValueHead
+    ppo: PPO
+    collector: RolloutCollector
+    update_gen: torch.Generator
+    vec: Any
+
+
+def build(cfg: RLConfig, policy: Any, specs: list[Any], steps_per_episode: int) -> RLParts:
+    """Heads, optimisers, vector env, reward and collector around a loaded policy."""
+    from savla.envs.episodes import make_episode_vector_env
+
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed % 2**32)
+    if policy.cfg.image_size != cfg.rollout.image_size:
+        raise SavlaError(f"rollout.image_size={cfg.rollout.image_size} but the policy was trained at {policy.cfg.image_size}")
+    policy.to(cfg.device)
+    policy.freeze_for_rl()
+    policy.eval()
+    width = int(policy.cfg.width)
+    noise = ExplorationNoise(cfg.noise, width, int(policy.cfg.action_dim)).to(cfg.device)
+    value = ValueHead(width, cfg.value).to(cfg.device)
+    ppo = PPO(policy, noise, value, cfg.ppo, n_exec=int(policy.cfg.n_exec))
+    n = cfg.rollout.num_envs
+    env_kwargs: dict[str, Any] = {"image_size": cfg.rollout.image_size}
+    if cfg.rollout.max_steps is not None:
+        env_kwargs["max_steps"] = cfg.rollout.max_steps
+    vec = make_episode_vector_env([specs[i % len(specs)] for i in range(n)], asynchronous=cfg.rollout.asynchronous, **env_kwargs)
+    reward = make_reward(cfg.reward.kind, n, cfg.reward.dense)
+    collector = RolloutCollector(vec, policy, noise, value, reward, specs, cfg.rollout, seed=cfg.seed, episode_steps=steps_per_episode)
+    update_gen = torch.Generator().manual_seed(cfg.seed + 1)
+    return RLParts(policy, noise, value, ppo, collector, update_gen, vec)
+
+
+def _trainer_state(parts: RLParts) -> dict[str, Any]:
+    return {"ppo": parts.ppo.state_dict(), "collector": parts.collector.state_dict(), "update_gen": parts.update_gen.get_state()}
+
+
+def _public(metrics: dict[str, float]) -> dict[str, float]:
+    keep = ("rollout/success_rate", "rollout/success_any", "rollout/return_mean", "rollout/episodes",
+            "train/approx_kl", "train/clipfrac", "noise/std_mean")
+    return {k: metrics[k] for k in keep if k in metrics}
+
+
+def train_rl(cfg: RLConfig, init: str | Path | None, out: str | Path, resume: bool = False) -> dict[str, Any]:
+    """Run (or resume) RL fine-tuning into ``out``; returns final metrics and the checkpoint path."""
+    out = Path(out)
+    ckpt_root = out / "checkpoints"
+    start = 0
+    restored: tuple[dict[str, torch.Tensor], dict[str, Any]] | None = None
+    if resume:
+        ckpt = latest_checkpoint(ckpt_root)
+        if ckpt is None:
+            raise SavlaError(f"nothing to resume in '{out}' (no checkpoints/latest); run without --resume")
+        policy, heads, state, start = load_rl_checkpoint(ckpt, device=cfg.device)
+        restored = (heads, state)
+        log.info("resuming from %s (iteration %d)", ckpt, start)
+    else:
+        if init is None:
+            raise SavlaError("pass --init SFT_CHECKPOINT_DIR (a folder written by `savla train sft`)")
+        if latest_checkpoint(ckpt_root) is not None:
+            raise SavlaError(f"'{out}' already holds an RL run; pass --resume to continue it or pick another --out")
+        policy = load_policy(init, device=cfg.device)
+        prepare_run_dir(out, cfg)
+    specs = training_specs(cfg.rollout)
+    steps = episode_steps(cfg.rollout, specs[0].task) if not cfg.rollout.chunks_per_iter else cfg.rollout.chunks_per_iter * int(policy.cfg.n_exec)
+    parts = build(cfg, policy, specs, steps)
+    if restored is not None:
+        heads, state = restored
+        load_head(parts.noise, heads, "noise")
+        load_head(parts.value, heads, "value")
+        parts.ppo.load_state_dict(state["ppo"])
+        parts.collector.load_state_dict(state["collector"])
+        parts.update_gen.set_state(state["update_gen"])
+        set_global_rng_state(state["global_rng"])
+    logger = MetricsLogger(out, tensorboard=cfg.tensorboard)
+    if resume:
+        logger.truncate_after(start - 1)
+    metrics: dict[str, float] = {}
+    ckpt_path: Path | None = latest_checkpoint(ckpt_root) if resume else None
+    try:
+        for it in range(start, cfg.iterations):
+            metrics = train_iteration(parts.collector, parts.ppo, it, parts.update_gen)
+            logger.log(it, metrics)
+            log.info("iter %d success %.3f return %.3f kl %.4f", it, metrics.get("rollout/success_rate", math.nan),
+                     metrics.get("rollout/return_mean", math.nan), metrics.get("train/approx_kl", math.nan))
+            done = it + 1
+            if done % cfg.checkpoint_every == 0 or done == cfg.iterations:
+                ckpt_path = save_rl_checkpoint(
+                    ckpt_root, done, parts.policy, {"noise": parts.noise, "value": parts.value},
+                    _trainer_state(parts), _public(metrics), cfg.keep_checkpoints,
+                )
+    finally:
+        logger.close()
+        parts.vec.close()
+    return {"iterations": cfg.iterations, "checkpoint": str(ckpt_path) if ckpt_path else None, **_public(metrics)}
+
+
+def resolve_config(preset: str | Path | None, overrides: list[str], out: Path, resume: bool) -> RLConfig:
+    """The run's config: on resume the one saved in the run folder (overrides are not allowed)."""
+    if resume:
+        saved = out / "config.yaml"
+        if not saved.is_file():
+            raise SavlaError(f"'{out}' has no config.yaml; it is not an RL run folder")
+        if overrides:
+            raise SavlaError("--resume continues the saved config exactly; drop the key=value overrides")
+        return config_lib.resolve(RLConfig, saved)
+    return config_lib.resolve(RLConfig, preset, overrides)

@@ -1,0 +1,352 @@
+"""Supervised fine-tuning of the flow-matching policy on demonstrations (``savla train sft``).
+
+Read top to bottom: config -> data (+ cached frozen features) -> optimiser/schedule/EMA -> loop
+(loss, clip, step, log, validate, evaluate, checkpoint) -> final checkpoint + evaluation.
+
+Frozen encoders (EfficientNet-Lite0, the spatial encoder) see every demo frame once: their
+outputs are computed before training and the loop only runs the trainable part. ``--resume``
+restores model, optimiser, scheduler, EMA, every RNG and the step from ``RUN/checkpoints/last``.
+"""
+
+from __future__ import annotations
+
+import io
+import logging
+import math
+import random
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from savla.data.dataset import ChunkDataset, collate
+from savla.errors import SavlaError
+from savla.models.checkpoint import load_policy, load_weights_strict, save_policy
+from savla.models.policy import FlowMatchingPolicy, PolicyConfig
+from savla.train.sft_eval import evaluate_success
+from savla.utils.run_dir import MetricsLogger, prepare_run_dir
+
+log = logging.getLogger(__name__)
+
+TRAIN_STATE = "train_state.pt"
+
+
+@dataclass
+class SFTConfig:
+    """Everything an SFT run needs besides the demo files; saved as RUN/config.yaml."""
+
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    steps: int = 20_000  # optimiser steps
+    batch_size: int = 64  # observations per step (each with policy.flow_samples flow times)
+    lr: float = 3e-4  # peak AdamW learning rate
+    weight_decay: float = 0.01
+    warmup_steps: int = 500  # linear warm-up, then cosine decay to min_lr_ratio * lr
+    min_lr_ratio: float = 0.05
+    grad_clip: float = 1.0  # global grad-norm clip; 0 = off
+    ema_decay: float = 0.999  # EMA of weights used for eval and the final checkpoint; 0 = off
+    cache_features: bool = True  # precompute frozen backbone / spatial features of every demo frame
+    tasks: list[str] = field(default_factory=list)  # demo tasks to train on; empty = all in the file
+    val_fraction: float = 0.05  # share of demos held out for the validation loss
+    val_every: int = 1000  # steps between validation losses; 0 = never
+    log_every: int = 50
+    eval_every: int = 0  # steps between success-rate evaluations; 0 = only at the end
+    eval_episodes: int = 5  # episodes per task in periodic evaluations
+    final_eval_episodes: int = 10  # episodes per task at the end; 0 = skip
+    eval_tasks: list[str] = field(default_factory=list)  # empty = the tasks of the demos
+    eval_max_steps: int | None = None  # env step limit in evaluation; None = the env default
+    ckpt_every: int = 2000  # steps between resumable checkpoints (RUN/checkpoints/last)
+    seed: int = 0
+    device: str = "cpu"
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "batch_size", "log_every", "ckpt_every"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        for name in ("warmup_steps", "val_every", "eval_every", "eval_episodes", "final_eval_episodes"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
+        if self.lr <= 0 or not 0.0 <= self.min_lr_ratio <= 1.0:
+            raise ValueError("lr must be > 0 and min_lr_ratio in [0, 1]")
+
+
+# ----------------------------------------------------------------------------- data
+class DemoBatches:
+    """Training / validation batches from a :class:`ChunkDataset`, with frozen features cached once."""
+
+    def __init__(self, dataset: ChunkDataset, policy: FlowMatchingPolicy, cfg: SFTConfig) -> None:
+        self.ds = dataset
+        self.views = policy.cfg.views
+        n_ep = dataset.num_episodes
+        n_val = int(round(cfg.val_fraction * n_ep)) if n_ep > 1 else 0
+        perm = np.random.default_rng(cfg.seed).permutation(n_ep)
+        val_eps = set(perm[:n_val].tolist())
+        episode_of = np.array([dataset[i]["episode"] for i in range(len(dataset))])  # (N,)
+        is_val = np.isin(episode_of, sorted(val_eps))
+        self.train_idx = np.flatnonzero(~is_val)
+        self.val_idx = np.flatnonzero(is_val)
+        self.cache: dict[str, torch.Tensor] = {}
+        if cfg.cache_features:
+            self._build_cache(policy)
+        vision_cached = "vision_feats" in self.cache
+        spatial_cached = policy.fusion is None or "spatial_grid" in self.cache
+        self.need_images = not (vision_cached and spatial_cached)
+
+    @torch.no_grad()
+    def _build_cache(self, policy: FlowMatchingPolicy, chunk: int = 256) -> None:
+        frozen_vision = policy.cfg.vision == "efficientnet"
+        fusion = policy.fusion is not None
+        if not (frozen_vision or fusion):
+            return
+        t0 = time.perf_counter()
+        parts: dict[str, list[torch.Tensor]] = {}
+        for start in tqdm(range(0, len(self.ds), chunk), desc="caching frozen features", mininterval=10):
+            images = self._images(range(start, min(start + chunk, len(self.ds))))  # (b, V, 3, H, W)
+            if frozen_vision:
+                parts.setdefault("vision_feats", []).append(policy.backbone_features(images).half())
+            if fusion:
+                grid, glob = policy.spatial_tokens(images)
+                parts.setdefault("spatial_grid", []).append(grid.half())
+                parts.setdefault("spatial_glob", []).append(glob.half())
+        self.cache = {k: torch.cat(v) for k, v in parts.items()}
+        mb = sum(v.numel() * v.element_size() for v in self.cache.values()) / 2**20
+        log.info("cached %s for %d frames (%.0f MiB) in %.0f s", sorted(self.cache), len(self.ds), mb, time.perf_counter() - t0)
+
+    def _images(self, indices: Any) -> torch.Tensor:
+        items = [self.ds[int(i)] for i in indices]
+        return torch.stack([torch.stack([it[v] for v in self.views]) for it in items])  # (b, V, 3, H, W)
+
+    def batch(self, indices: np.ndarray) -> dict[str, Any]:
+        items = collate([self.ds[int(i)] for i in indices])
+        out: dict[str, Any] = {
+            "proprio": items["proprio"],
+            "instruction": items["instruction"],
+            "actions": items["actions"],
+            "action_mask": ~items["action_is_pad"],
+        }
+        if self.need_images:
+            out["images"] = torch.stack([items[v] for v in self.views], dim=1)  # (B, V, 3, H, W)
+        idx = torch.as_tensor(indices, dtype=torch.long)
+        for key, table in self.cache.items():
+            out[key] = table[idx]
+        return out
+
+    def sample(self, batch_size: int, gen: torch.Generator) -> dict[str, Any]:
+        pick = torch.randint(len(self.train_idx), (batch_size,), generator=gen).numpy()
+        return self.batch(self.train_idx[pick])
+
+
+# ----------------------------------------------------------------------------- optimisation
+def lr_lambda(cfg: SFTConfig):  # noqa: ANN201 -- a schedule function for LambdaLR
+    def f(step: int) -> float:
+        if step < cfg.warmup_steps:
+            return (step + 1) / cfg.warmup_steps
+        progress = min(1.0, (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps))
+        return cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
+
+    return f
+
+
+class EMA:
+    """Exponential moving average of the trained parameters (evaluated and saved at the end)."""
+
+    def __init__(self, params: dict[str, torch.nn.Parameter], decay: float) -> None:
+        self.decay = decay
+        self.shadow = {k: p.detach().clone() for k, p in params.items()}
+
+    @torch.no_grad()
+    def update(self, params: dict[str, torch.nn.Parameter]) -> None:
+        for k, p in params.items():
+            self.shadow[k].lerp_(p.detach(), 1.0 - self.decay)
+
+    @torch.no_grad()
+    def swap(self, params: dict[str, torch.nn.Parameter]) -> None:
+        """Exchange live and averaged weights (call twice to undo)."""
+        for k, p in params.items():
+            tmp = p.detach().clone()
+            p.copy_(self.shadow[k])
+            self.shadow[k] = tmp
+
+
+def _rng_state(gen: torch.Generator) -> dict[str, Any]:
+    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate(), "sampler": gen.get_state()}
+
+
+def _set_rng_state(state: dict[str, Any], gen: torch.Generator) -> None:
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(state["numpy"])
+    random.setstate(state["python"])
+    gen.set_state(state["sampler"])
+
+
+# ----------------------------------------------------------------------------- the run
+@torch.no_grad()
+def validation_loss(policy: FlowMatchingPolicy, data: DemoBatches, batch_size: int, max_batches: int = 8) -> float | None:
+    """Mean flow-matching loss on held-out demos with fixed noise (comparable across steps and runs)."""
+    if len(data.val_idx) == 0:
+        return None
+    was = policy.training
+    policy.eval()
+    idx = data.val_idx[np.linspace(0, len(data.val_idx) - 1, min(len(data.val_idx), batch_size * max_batches)).astype(int)]
+    losses = []
+    with torch.random.fork_rng():
+        torch.manual_seed(1234)
+        for start in range(0, len(idx), batch_size):
+            loss, _ = policy.loss(data.batch(idx[start : start + batch_size]))
+            losses.append(float(loss))
+    policy.train(was)
+    return float(np.mean(losses))
+
+
+def run_sft(
+    cfg: SFTConfig, data_paths: list[str], out_dir: str | Path, resume: bool = False, stop_at: int | None = None
+) -> dict[str, Any]:
+    """Train, checkpoint and evaluate; returns the summary (final loss, success rate, checkpoint).
+
+    ``stop_at``: leave after this step with a resumable checkpoint (a time-boxed slice of a run).
+    """
+    out = Path(out_dir)
+    last = out / "checkpoints" / "last"
+    if resume and not (last / TRAIN_STATE).is_file():
+        raise SavlaError(f"cannot resume: '{last}' has no {TRAIN_STATE}; start without --resume")
+    if not resume and (last / TRAIN_STATE).is_file():
+        raise SavlaError(f"run folder '{out}' already holds a checkpoint; pass --resume or another --out")
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    random.seed(cfg.seed)
+    prepare_run_dir(out, cfg)
+
+    dataset = ChunkDataset(data_paths, horizon=cfg.policy.horizon, image_size=cfg.policy.image_size, tasks=cfg.tasks or None)
+    policy = FlowMatchingPolicy(cfg.policy, dataset.compute_stats()).to(cfg.device)
+    data = DemoBatches(dataset, policy, cfg)
+    log.info("%d train / %d val steps from %d demos", len(data.train_idx), len(data.val_idx), dataset.num_episodes)
+    params = {n: p for n, p in policy.named_parameters() if p.requires_grad and not n.startswith(policy.frozen_pretrained_prefixes())}
+    log.info("trainable parameters: %.2fM", sum(p.numel() for p in params.values()) / 1e6)
+    decay = [p for n, p in params.items() if p.dim() >= 2]
+    no_decay = [p for n, p in params.items() if p.dim() < 2]
+    opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(cfg))
+    ema = EMA(params, cfg.ema_decay) if cfg.ema_decay > 0 else None
+    gen = torch.Generator().manual_seed(cfg.seed)
+    metrics = MetricsLogger(out)
+    step = 0
+    if resume:
+        step = _restore(last, policy, opt, sched, ema, gen)
+        metrics.truncate_after(step)
+        log.info("resumed from %s at step %d", last, step)
+    eval_tasks = cfg.eval_tasks or sorted(set(dataset.tasks))
+
+    policy.train()
+    loss_avg = float("nan")
+    window: list[float] = []
+    bar = tqdm(total=cfg.steps, initial=step, desc="sft", mininterval=30)
+    try:
+        while step < cfg.steps:
+            # ---- one optimiser step
+            loss, _ = policy.loss(data.sample(cfg.batch_size, gen))
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            gnorm = torch.nn.utils.clip_grad_norm_(params.values(), cfg.grad_clip if cfg.grad_clip > 0 else float("inf"))
+            opt.step()
+            sched.step()
+            if ema is not None:
+                ema.update(params)
+            step += 1
+            bar.update(1)
+            window.append(loss.item())
+            # ---- logging, validation, evaluation, checkpoints
+            if step % cfg.log_every == 0:
+                loss_avg = float(np.mean(window))
+                window.clear()
+                metrics.log(step, {"train/loss": loss_avg, "train/grad_norm": float(gnorm), "train/lr": sched.get_last_lr()[0]})
+                bar.set_postfix(loss=f"{loss_avg:.4f}")
+            if cfg.val_every and step % cfg.val_every == 0:
+                _with_ema(ema, params, lambda: _log_val(policy, data, cfg, metrics, step))
+            if cfg.eval_every and step % cfg.eval_every == 0 and step < cfg.steps:
+                res = _with_ema(ema, params, lambda: evaluate_success(policy, eval_tasks, cfg.eval_episodes, max_steps=cfg.eval_max_steps))
+                metrics.log(step, {"eval/success_rate": res.success_rate, "eval/episodes": res.episodes})
+            if step % cfg.ckpt_every == 0 or step == cfg.steps or step == stop_at:
+                _save_resumable(last, policy, opt, sched, ema, gen, step)
+            if step == stop_at:
+                break
+    finally:
+        bar.close()
+    if step < cfg.steps:
+        metrics.close()
+        return {"final_loss": float(np.mean(window)) if window else loss_avg, "steps": step, "checkpoint": str(last)}
+
+    # ---- final policy (EMA weights) and evaluation
+    if window:
+        loss_avg = float(np.mean(window))
+    if ema is not None:
+        ema.swap(params)
+    final = save_policy(policy, out / "checkpoints" / "final")
+    summary: dict[str, Any] = {"final_loss": loss_avg, "steps": step, "checkpoint": str(final)}
+    val = validation_loss(policy, data, cfg.batch_size)
+    if val is not None:
+        summary["val_loss"] = val
+        metrics.log(step, {"val/loss": val})
+    if cfg.final_eval_episodes > 0:
+        res = evaluate_success(load_policy(final, cfg.device), eval_tasks, cfg.final_eval_episodes, max_steps=cfg.eval_max_steps)
+        summary.update(success_rate=res.success_rate, eval_episodes=res.episodes, per_task=res.to_dict()["per_task"])
+        metrics.log(step, {"eval/success_rate": res.success_rate, "eval/episodes": res.episodes})
+    if ema is not None:
+        ema.swap(params)
+    metrics.close()
+    return summary
+
+
+def _with_ema(ema: EMA | None, params: dict[str, torch.nn.Parameter], fn):  # noqa: ANN001, ANN202
+    if ema is None:
+        return fn()
+    ema.swap(params)
+    try:
+        return fn()
+    finally:
+        ema.swap(params)
+
+
+def _log_val(policy: FlowMatchingPolicy, data: DemoBatches, cfg: SFTConfig, metrics: MetricsLogger, step: int) -> None:
+    val = validation_loss(policy, data, cfg.batch_size)
+    if val is not None:
+        metrics.log(step, {"val/loss": val})
+
+
+def _save_resumable(path: Path, policy, opt, sched, ema, gen, step: int) -> None:  # noqa: ANN001
+    buf = io.BytesIO()
+    torch.save(
+        {
+            "step": step,
+            "optimizer": opt.state_dict(),
+            "scheduler": sched.state_dict(),
+            "ema": None if ema is None else ema.shadow,
+            "rng": _rng_state(gen),
+        },
+        buf,
+    )
+    save_policy(policy, path, extra_files={TRAIN_STATE: buf.getvalue()})
+
+
+def _restore(path: Path, policy, opt, sched, ema, gen) -> int:  # noqa: ANN001
+    from safetensors.torch import load_file
+
+    try:
+        state = torch.load(path / TRAIN_STATE, map_location="cpu", weights_only=False)
+    except (OSError, RuntimeError, EOFError) as exc:
+        raise SavlaError(f"cannot resume: '{path / TRAIN_STATE}' is corrupt ({exc}); start a new run") from None
+    load_weights_strict(policy, load_file(str(path / "model.safetensors")), str(path))
+    opt.load_state_dict(state["optimizer"])
+    sched.load_state_dict(state["scheduler"])
+    if ema is not None:
+        if state["ema"] is None:
+            raise SavlaError("cannot resume: the checkpoint was trained without EMA; set ema_decay=0")
+        ema.shadow = {k: v.clone() for k, v in state["ema"].items()}
+    _set_rng_state(state["rng"], gen)
+    return int(state["step"])

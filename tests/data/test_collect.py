@@ -1,0 +1,79 @@
+"""Collecting scripted-expert demos from the real tabletop env, via the library and the CLI."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from savla.data import inspect_demos, read_demos
+from savla.data.collect import collect_demos
+from savla.data.dataset import ChunkDataset
+from savla.errors import SavlaError
+
+
+def test_collect_balances_tasks_and_loads(tmp_path):
+    out = tmp_path / "demos.hdf5"
+    tasks = ["left-cube-plate", "green-can-plate"]
+    result = collect_demos(tasks, 3, out, perturb="robot_init:2", image_size=16, progress=False)
+    assert result["episodes"] == 3 and result["successes"] == 3 and result["success_rate"] == 1.0
+    assert result["saved"] == 3
+    eps = read_demos(out)
+    assert [ep.task for ep in eps] == ["left-cube-plate", "green-can-plate", "left-cube-plate"]
+    for ep in eps:
+        assert ep.perturb == "robot_init:2" and ep.image_size == (16, 16)
+        assert ep.dones[-1] and not ep.dones[:-1].any() and ep.rewards[-1] == 1.0  # ends on success
+        assert np.abs(ep.actions).max() <= 1.0 and ep.agentview.std() > 0  # real renders, bounded actions
+        assert "plate" in ep.instruction
+    assert sum(len(ep) for ep in eps) == result["steps"]
+    info = inspect_demos(out)
+    assert info.env_args["perturb"] == "robot_init:2" and info.env_args["tasks"] == tasks
+    ds = ChunkDataset(out, horizon=4, image_size=16)
+    assert len(ds) == result["steps"] and ds[0]["agentview"].shape == (3, 16, 16)
+    with pytest.raises(SavlaError, match="16x16 images but 64x64"):
+        ChunkDataset(out, image_size=64)
+
+
+def test_collect_is_reproducible(tmp_path):
+    a = collect_demos(["left-cube-plate"], 1, tmp_path / "a.hdf5", seed=3, image_size=8, progress=False)
+    b = collect_demos(["left-cube-plate"], 1, tmp_path / "b.hdf5", seed=3, image_size=8, progress=False)
+    assert a["steps"] == b["steps"]
+    (ea,), (eb,) = read_demos(tmp_path / "a.hdf5"), read_demos(tmp_path / "b.hdf5")
+    np.testing.assert_array_equal(ea.actions, eb.actions)
+    np.testing.assert_array_equal(ea.agentview, eb.agentview)
+
+
+def test_collect_errors(tmp_path):
+    with pytest.raises(SavlaError, match="unknown tabletop task"):
+        collect_demos(["nope"], 1, tmp_path / "x.hdf5", progress=False)
+    with pytest.raises(SavlaError, match="episodes"):
+        collect_demos(None, 0, tmp_path / "x.hdf5", progress=False)
+    with pytest.raises(SavlaError):
+        collect_demos(["left-cube-plate"], 1, tmp_path / "x.hdf5", perturb="camera:9", progress=False)
+    assert not any(tmp_path.iterdir())  # nothing written on bad input
+
+
+def _savla(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "savla.cli.main", *args], capture_output=True, text=True, timeout=120)
+
+
+def test_cli_collect_and_info(tmp_path):
+    out = tmp_path / "d.hdf5"
+    proc = _savla("demos", "collect", "--suite", "tabletop", "--episodes", "2", "--tasks", "left-cube-plate",
+                  "--out", str(out), "--image-size", "16", "--seed", "1")
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert (result["episodes"], result["successes"], result["success_rate"]) == (2, 2, 1.0)
+    assert "collect" in proc.stderr  # the progress bar
+    info = _savla("demos", "info", str(out), "--json")
+    assert info.returncode == 0, info.stderr
+    summary = json.loads(info.stdout)
+    assert summary["demos"] == 2 and summary["image_size"] == [16, 16]
+    assert summary["tasks"]["left-cube-plate"]["demos"] == 2
+    table = _savla("demos", "info", str(out))
+    assert "left-cube-plate" in table.stdout and "16x16" in table.stdout
+    bad = _savla("demos", "info", str(tmp_path / "missing.hdf5"))
+    assert bad.returncode == 2 and bad.stderr.strip().count("\n") == 0 and "does not exist" in bad.stderr

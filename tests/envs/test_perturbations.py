@@ -1,0 +1,117 @@
+"""Each perturbation family changes what it should, deterministically per (task, family, level, sample)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from savla.envs import LEVELS, PERTURBATION_FAMILIES
+from savla.envs import perturbations as pert
+from savla.envs.eval_sets import EpisodeSpec, make_eval_set
+from savla.envs.tabletop.tasks import TASKS, layout_violation
+from savla.errors import SavlaError
+
+
+def _state(env, seed: int, sample: int, perturb: str | None):
+    obs, info = env.reset(seed=seed, options={"sample": sample, "perturb": perturb})
+    base = env.unwrapped
+    objects = np.concatenate([base.object_pos(o.name) for o in base.task.objects])
+    cam = np.concatenate([base.model.cam_pos[base.cam_ids["agentview"]], base.model.cam_quat[base.cam_ids["agentview"]]])
+    return obs, info["geometry"]["eef_pos"].copy(), objects, cam
+
+
+def test_camera_moves_the_image_not_the_scene(small_env):
+    env = small_env("between-cube-plate", image_size=32)
+    obs0, eef0, obj0, cam0 = _state(env, 5, 0, None)
+    obs1, eef1, obj1, cam1 = _state(env, 5, 7, "camera:3")
+    np.testing.assert_array_equal(eef0, eef1)
+    np.testing.assert_array_equal(obj0, obj1)
+    assert not np.allclose(cam0, cam1)
+    assert np.abs(obs0["agentview"].astype(int) - obs1["agentview"]).mean() > 5
+    np.testing.assert_array_equal(obs0["wrist"], obs1["wrist"])  # the wrist camera rides on the hand
+
+
+def test_robot_init_moves_the_hand_only(small_env):
+    env = small_env("left-cube-plate")
+    _, eef0, obj0, cam0 = _state(env, 5, 0, None)
+    _, eef1, obj1, cam1 = _state(env, 5, 7, "robot_init:4")
+    assert np.linalg.norm(eef1 - eef0) > 0.08
+    np.testing.assert_array_equal(obj0, obj1)
+    np.testing.assert_array_equal(cam0, cam1)
+
+
+def test_layout_moves_objects_only(small_env):
+    env = small_env("middle-cube-plate")
+    _, eef0, obj0, cam0 = _state(env, 5, 0, None)
+    _, eef1, obj1, cam1 = _state(env, 5, 7, "layout:4")
+    moved = np.linalg.norm((obj1 - obj0).reshape(-1, 3)[:, :2], axis=1)
+    assert moved.max() > 0.04
+    np.testing.assert_array_equal(eef0, eef1)
+    np.testing.assert_array_equal(cam0, cam1)
+
+
+@pytest.mark.parametrize("family", PERTURBATION_FAMILIES)
+def test_same_sample_same_perturbation_other_sample_differs(small_env, family):
+    env = small_env("cube-right-tray")
+    a = _state(env, 1, 11, f"{family}:3")
+    b = _state(env, 1, 11, f"{family}:3")
+    c = _state(env, 1, 12, f"{family}:3")
+    for x, y in zip(a[1:], b[1:]):
+        np.testing.assert_array_equal(x, y)
+    np.testing.assert_array_equal(a[0]["agentview"], b[0]["agentview"])
+    assert any(not np.allclose(x, y) for x, y in zip(a[1:], c[1:]))
+
+
+def test_perturbation_offset_is_independent_of_the_seed(small_env):
+    """The camera offset is named by the sample alone; the seed only jitters the layout."""
+    env = small_env("left-cube-plate")
+    *_, cam_a = _state(env, 1, 4, "camera:5")
+    *_, cam_b = _state(env, 2, 4, "camera:5")
+    np.testing.assert_array_equal(cam_a, cam_b)
+
+
+def test_levels_grow():
+    az = [np.mean([abs(pert.camera_offset("t", lv, s).azimuth) for s in range(50)]) for lv in LEVELS]
+    dist = [np.mean([pert.camera_offset("t", lv, s).distance_scale for s in range(50)]) for lv in LEVELS]
+    rob = [np.mean([np.linalg.norm(pert.robot_init_offset("t", lv, s).dpos) for s in range(50)]) for lv in LEVELS]
+    assert az == sorted(az) and 60 <= max(abs(pert.camera_offset("t", 5, s).azimuth) for s in range(50)) <= 75
+    assert dist == sorted(dist) and max(dist) <= 2.0
+    assert rob == sorted(rob) and rob[-1] > 0.1
+
+
+def test_every_layout_keeps_its_instruction_true():
+    """Perturbed layouts never break the referring expression or overlap objects."""
+    for task in TASKS.values():
+        for level in (1, 5):
+            for sample in range(5):
+                from savla.envs.tabletop.tasks import sample_layout
+
+                layout = sample_layout(task, np.random.default_rng(sample), pert.perturbation_rng(task.name, "layout", level, sample), level)
+                assert layout_violation(task, layout.pos, 0.0) <= 0
+
+
+def test_eval_set_is_deterministic_and_complete():
+    a = make_eval_set(["left-cube-plate", "right-cube-tray"], ["none", "camera", "layout"], [1, 5], 3, seed=0)
+    b = make_eval_set(["left-cube-plate", "right-cube-tray"], ["none", "camera", "layout"], [1, 5], 3, seed=0)
+    c = make_eval_set(["left-cube-plate", "right-cube-tray"], ["none", "camera", "layout"], [1, 5], 3, seed=1)
+    assert a == b and a != c
+    assert len(a) == 2 * (1 + 2 + 2) * 3
+    assert EpisodeSpec("left-cube-plate", "camera", 5, a[0].sample).perturb == "camera:5"
+    assert a[0].family == "none" and a[0].perturb is None
+    # growing the set keeps the episodes already in it
+    bigger = make_eval_set(["left-cube-plate", "right-cube-tray", "can-left-plate"], ["none", "camera", "layout"], [1, 5], 3, seed=0)
+    assert set(a) <= set(bigger)
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        (["left-cube-plate"], ["wind"], [1], 1),
+        (["left-cube-plate"], ["camera"], [0], 1),
+        (["left-cube-plate"], ["camera"], [1], 0),
+        (["nope"], ["camera"], [1], 1),
+    ],
+)
+def test_eval_set_bad_input(args):
+    with pytest.raises(SavlaError):
+        make_eval_set(*args, seed=0)

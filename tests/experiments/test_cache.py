@@ -1,0 +1,32 @@
+"""A finished stage is reused for the same payload and rerun for a different one."""
+
+from savla.experiments.cache import config_hash, run_stage
+
+
+def test_stage_reused_only_for_same_payload(tmp_path):
+    calls = []
+
+    def fn(folder):
+        calls.append(folder)
+        (folder / "artefact.txt").write_text("x")
+        return {"value": len(calls)}
+
+    f1, r1, reused1 = run_stage(tmp_path, "demo", {"a": 1, "b": 2}, fn)
+    f2, r2, reused2 = run_stage(tmp_path, "demo", {"b": 2, "a": 1}, fn)
+    f3, r3, reused3 = run_stage(tmp_path, "demo", {"a": 2, "b": 2}, fn)
+    assert (reused1, reused2, reused3) == (False, True, False)
+    assert f1 == f2 != f3 and r1 == r2 == {"value": 1} and r3 == {"value": 2}
+    assert len(calls) == 2
+
+
+def test_interrupted_stage_runs_again(tmp_path):
+    def boom(folder):
+        raise RuntimeError("killed")
+
+    try:
+        run_stage(tmp_path, "s", {"x": 1}, boom)
+    except RuntimeError:
+        pass
+    _, result, reused = run_stage(tmp_path, "s", {"x": 1}, lambda folder: {"ok": True})
+    assert result == {"ok": True} and not reused
+    assert config_hash({"x": 1}) == config_hash({"x": 1})

@@ -1,0 +1,79 @@
+"""Chain log-probs: a sum of Normal log-probs; re-scoring with S=K matches the rollout exactly."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torch.distributions import Normal
+
+from double import DoublePolicy
+from savla.models.noise import ExplorationNoise, NoiseConfig
+from savla.rl.chain import chain_log_prob, sample_chain, time_grid
+
+MODES = ["sde", "flow_noise", "scan"]
+
+
+def _setup(mode: str, seed: int = 0):
+    torch.manual_seed(seed)
+    policy = DoublePolicy()
+    noise = ExplorationNoise(NoiseConfig(mode=mode), policy.cfg.dim, policy.cfg.action_dim)
+    if noise.head is not None:
+        torch.nn.init.normal_(noise.head.net[-1].weight, std=0.5)
+    prefix = policy.encode_prefix(torch.randn(6, policy.cfg.obs_dim))
+    return policy, noise, prefix
+
+
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("steps", ["all", "one"])
+def test_log_prob_is_sum_of_normal_log_probs(mode: str, steps: str) -> None:
+    policy, noise, prefix = _setup(mode)
+    g = torch.Generator().manual_seed(1)
+    s = sample_chain(policy, noise, prefix, batch=6, n_exec=5, train_step=3, stochastic_steps=steps, generator=g)
+    K = policy.cfg.num_steps
+    grid = time_grid(K)
+    expected = torch.zeros(6)
+    with torch.no_grad():
+        for k in range(K):
+            x = s.chain[:, k : k + 1]
+            t = grid[k].expand(6, 1)
+            v, feats = policy.expert_velocity(prefix, x, t)
+            mu, std = noise.step(x, v, feats, t, 1 / K, 3)
+            for b in range(6):
+                if s.stochastic[b, k]:
+                    expected[b] += Normal(mu[b, 0, :5], std[b, 0, :5]).log_prob(s.chain[b, k + 1, :5]).sum()
+                else:  # deterministic steps follow the ODE exactly
+                    torch.testing.assert_close(s.chain[b, k + 1], x[b, 0] - v[b, 0] / K)
+    torch.testing.assert_close(s.log_prob, expected, rtol=1e-5, atol=1e-4)
+    if steps == "one":
+        assert (s.stochastic.sum(1) == 1).all()
+    else:
+        assert s.stochastic.all()
+
+
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("steps", ["all", "one"])
+def test_rescoring_in_one_call_matches_rollout(mode: str, steps: str) -> None:
+    policy, noise, prefix = _setup(mode)
+    s = sample_chain(policy, noise, prefix, batch=6, n_exec=5, train_step=7, stochastic_steps=steps,
+                     generator=torch.Generator().manual_seed(2))
+    ev = chain_log_prob(policy, noise, prefix, s.chain, s.stochastic, n_exec=5, train_step=7)
+    torch.testing.assert_close(ev.log_prob, s.log_prob, rtol=1e-5, atol=1e-4)
+    torch.testing.assert_close(torch.exp(ev.log_prob - s.log_prob), torch.ones(6), rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(ev.std, s.std)
+
+
+def test_log_prob_gradient_reaches_expert_and_head() -> None:
+    policy, noise, prefix = _setup("flow_noise")
+    s = sample_chain(policy, noise, prefix, batch=6, n_exec=5, train_step=0, generator=torch.Generator().manual_seed(0))
+    ev = chain_log_prob(policy, noise, prefix.detach(), s.chain, s.stochastic, n_exec=5, train_step=0)
+    (ev.log_prob.sum() + ev.entropy.sum()).backward()
+    assert policy.out.weight.grad.abs().sum() > 0
+    assert noise.head.net[0].weight.grad.abs().sum() > 0
+
+
+def test_ode_chain_is_deterministic() -> None:
+    policy, noise, prefix = _setup("ode")
+    a = sample_chain(policy, noise, prefix, batch=6, n_exec=5, train_step=0, generator=torch.Generator().manual_seed(0))
+    b = sample_chain(policy, noise, prefix, batch=6, n_exec=5, train_step=0, generator=torch.Generator().manual_seed(0))
+    assert not a.stochastic.any() and (a.log_prob == 0).all()
+    torch.testing.assert_close(a.actions, b.actions)

@@ -1,0 +1,101 @@
+"""The collector on a scripted env: mid-chunk ends, termination vs truncation, bootstrap values."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from double import DoubleConfig, DoubleVLA
+from savla.envs.episodes import EpisodeEnv
+from savla.models.noise import ExplorationNoise, NoiseConfig
+from savla.models.value import ValueHead
+from savla.rewards import make_reward
+from savla.rl.ppo import PPO, PPOConfig, train_iteration
+from savla.rl.rollout import RolloutCollector, RolloutConfig
+
+
+@dataclass(frozen=True)
+class Spec:
+    task: str
+    family: str = "none"
+    level: int = 0
+    sample: int = 0
+
+
+class ScriptedEnv(gym.Env):
+    """Even reset seeds: success (terminated) at step 7; odd seeds: time limit at step 12."""
+
+    def __init__(self, task: str, perturb: str | None = None) -> None:
+        self.observation_space = gym.spaces.Dict({"proprio": gym.spaces.Box(-np.inf, np.inf, (7,), np.float32)})
+        self.action_space = gym.spaces.Box(-1, 1, (7,), np.float32)
+
+    def _obs(self):
+        return {"proprio": np.array([self.steps / 10, self.kind, 0.3, -0.2, 0.1, 0, 0], np.float32)}
+
+    def _info(self, success: bool):
+        z = np.zeros(3, np.float32)
+        geo = {"eef_pos": z, "obj_pos": z, "dest_pos": z + 1, "gripper_opening": 1.0, "grasped": False,
+               "obj_contact": False, "success": success}
+        return {"geometry": geo, "success": success}
+
+    def reset(self, *, seed=None, options=None):
+        self.kind, self.steps = (seed or 0) % 2, 0
+        return self._obs(), self._info(False)
+
+    def step(self, action):
+        self.steps += 1
+        success = self.kind == 0 and self.steps == 7
+        return self._obs(), 0.0, success, self.kind == 1 and self.steps == 12, self._info(success)
+
+
+def _collector(chunks: int = 4, mode: str = "sde"):
+    torch.manual_seed(0)
+    # async: gymnasium's SyncVectorEnv refuses to step a finished env with autoreset disabled
+    vec = gym.vector.AsyncVectorEnv([lambda: EpisodeEnv(Spec("t"), ScriptedEnv) for _ in range(2)],
+                                    autoreset_mode=gym.vector.AutoresetMode.DISABLED, context="fork")
+    policy = DoubleVLA(DoubleConfig())
+    noise = ExplorationNoise(NoiseConfig(mode=mode), policy.cfg.dim, 7)
+    value = ValueHead(policy.cfg.dim)
+    torch.nn.init.normal_(value.net[-1].weight)
+    cfg = RolloutConfig(num_envs=2, chunks_per_iter=chunks, asynchronous=False)
+    return RolloutCollector(vec, policy, noise, value, make_reward("sparse", 2), [Spec("t")], cfg, seed=0, episode_steps=12)
+
+
+def test_chunk_boundaries_termination_and_truncation() -> None:
+    col = _collector()
+    try:
+        buf, stats = col.collect(0)
+    finally:
+        col.vec.close()
+    raw = buf.raw()
+    # env 0: terminates mid-chunk 1 (step 7), restarts at chunk 2, terminates again in chunk 3
+    assert raw["terminated"][:, 0].tolist() == [False, True, False, True]
+    assert raw["episode_end"][:, 0].tolist() == [False, True, False, True]
+    assert raw["rewards"][:, 0].tolist() == [0.0, 1.0, 0.0, 1.0]
+    assert raw["next_values"][1, 0] == 0 and raw["next_values"][3, 0] == 0
+    # env 1: time limit mid-chunk 2 (step 12): bootstrapped with V(final obs), not V(next episode start)
+    assert not raw["terminated"][:, 1].any()
+    assert raw["episode_end"][:, 1].tolist() == [False, False, True, True]
+    torch.testing.assert_close(raw["next_values"][:2, 1], raw["values"][1:3, 1])
+    final_obs = {"proprio": np.array([[1.2, 1, 0.3, -0.2, 0.1, 0, 0]], np.float32)}
+    v_final = col.value(col.policy.encode_prefix(col.policy.preprocess(final_obs)).pooled)[0]
+    torch.testing.assert_close(raw["next_values"][2, 1], v_final)
+    assert raw["next_values"][2, 1] != raw["values"][3, 1]
+    assert stats["rollout/episodes"] == 3 and stats["rollout/success_rate"] == 2 / 3
+    assert stats["rollout/env_steps"] == 7 + 7 + 12 + 5
+
+
+def test_first_minibatch_ratio_is_one_and_update_moves_policy() -> None:
+    col = _collector(mode="flow_noise")
+    ppo = PPO(col.policy, col.noise, col.value, PPOConfig(lr_policy=1e-3, num_minibatches=2, update_epochs=2), n_exec=5)
+    before = [p.clone() for p in col.policy.parameters()]
+    try:
+        stats = train_iteration(col, ppo, 0, torch.Generator().manual_seed(0))
+    finally:
+        col.vec.close()
+    assert stats["train/first_ratio_max_dev"] < 1e-4
+    assert stats["train/minibatches"] == 4
+    assert any((a != b).any() for a, b in zip(before, col.policy.parameters()))

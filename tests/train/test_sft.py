@@ -1,0 +1,118 @@
+"""SFT: a tiny run trains, checkpoints, evaluates, and --resume continues exactly."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from savla.config import resolve
+from savla.data.episode import Episode
+from savla.data.hdf5 import write_demos
+from savla.errors import SavlaError
+from savla.models.checkpoint import load_policy
+from savla.train.sft import SFTConfig, lr_lambda, run_sft
+
+TINY = [
+    "policy.image_size=32", "policy.vision=vit", "policy.vit_patch=16", "policy.vit_width=32", "policy.vit_depth=1",
+    "policy.width=32", "policy.heads=2", "policy.prefix_depth=1", "policy.expert_depth=1", "policy.max_lang_tokens=12",
+    "policy.fusion_heads=2", "batch_size=8", "warmup_steps=2", "log_every=1", "val_every=3", "val_fraction=0.25",
+    "final_eval_episodes=0", "ema_decay=0.9",
+]
+
+
+@pytest.fixture(scope="module")
+def demo_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    rng = np.random.default_rng(0)
+    eps = []
+    for i in range(4):
+        t = 12
+        eps.append(
+            Episode(
+                agentview=rng.integers(0, 256, (t, 32, 32, 3), dtype=np.uint8),
+                wrist=rng.integers(0, 256, (t, 32, 32, 3), dtype=np.uint8),
+                proprio=rng.standard_normal((t, 7)).astype(np.float32),
+                actions=np.clip(rng.standard_normal((t, 7)) * 0.3, -1, 1).astype(np.float32),
+                rewards=np.zeros(t, np.float32),
+                dones=np.arange(t) == t - 1,
+                task="left-cube-plate" if i % 2 == 0 else "right-cube-tray",
+                instruction="pick up the left red cube" if i % 2 == 0 else "put the cube in the tray",
+            )
+        )
+    return write_demos(tmp_path_factory.mktemp("demos") / "tiny.hdf5", eps)
+
+
+def _cfg(*extra: str) -> SFTConfig:
+    return resolve(SFTConfig, None, [*TINY, *extra])
+
+
+def test_schedule_warms_up_then_decays() -> None:
+    f = lr_lambda(_cfg("steps=100", "warmup_steps=10", "min_lr_ratio=0.1"))
+    assert f(0) == pytest.approx(0.1) and f(9) == pytest.approx(1.0)
+    assert f(55) < f(20) and f(100) == pytest.approx(0.1)
+
+
+def test_tiny_run_trains_and_saves_a_loadable_policy(demo_file: Path, tmp_path: Path) -> None:
+    summary = run_sft(_cfg("steps=6", "lr=0.003"), [str(demo_file)], tmp_path / "run")
+    assert summary["steps"] == 6 and np.isfinite(summary["final_loss"]) and "val_loss" in summary
+    policy = load_policy(summary["checkpoint"])
+    assert policy.norm_stats.num_samples == 48
+    lines = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert [x["step"] for x in lines if "train/loss" in x] == [1, 2, 3, 4, 5, 6]
+    assert any("val/loss" in x for x in lines)
+    assert (tmp_path / "run" / "config.yaml").is_file() and (tmp_path / "run" / "tb").is_dir()
+
+
+def test_resume_continues_exactly(demo_file: Path, tmp_path: Path) -> None:
+    cfg = _cfg("steps=6", "ckpt_every=2", "lr=0.003")
+    straight = run_sft(cfg, [str(demo_file)], tmp_path / "a")
+    part = run_sft(cfg, [str(demo_file)], tmp_path / "b", stop_at=3)
+    assert part["steps"] == 3
+    with pytest.raises(SavlaError, match="--resume"):
+        run_sft(cfg, [str(demo_file)], tmp_path / "b")
+    resumed = run_sft(cfg, [str(demo_file)], tmp_path / "b", resume=True)
+    assert resumed["steps"] == 6
+    wa = load_file(str(Path(straight["checkpoint"]) / "model.safetensors"))
+    wb = load_file(str(Path(resumed["checkpoint"]) / "model.safetensors"))
+    assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
+    la = [json.loads(x) for x in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
+    lb = [json.loads(x) for x in (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()]
+    assert la == lb
+
+
+def test_resume_without_checkpoint_is_a_savla_error(demo_file: Path, tmp_path: Path) -> None:
+    with pytest.raises(SavlaError, match="cannot resume"):
+        run_sft(_cfg("steps=2"), [str(demo_file)], tmp_path / "empty", resume=True)
+
+
+def test_cached_efficientnet_features_train(demo_file: Path, tmp_path: Path) -> None:
+    cfg = _cfg("steps=2", "policy.vision=efficientnet", "val_every=0")
+    summary = run_sft(cfg, [str(demo_file)], tmp_path / "run")
+    assert summary["steps"] == 2 and np.isfinite(summary["final_loss"])
+
+
+def test_cli_smoke_prints_one_json_line(demo_file: Path, tmp_path: Path) -> None:
+    out = tmp_path / "cli"
+    cmd = [sys.executable, "-m", "savla.cli.main", "train", "sft", "--config", "configs/sft/quick.yaml",
+           "--data", str(demo_file), "--out", str(out), *TINY, "steps=2", "val_every=0"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    root = Path(__file__).resolve().parents[2]
+    res = subprocess.run(cmd, capture_output=True, text=True, cwd=root, env=env, timeout=120)
+    assert res.returncode == 0, res.stderr[-2000:]
+    last = json.loads(res.stdout.strip().splitlines()[-1])
+    assert last["steps"] == 2 and Path(last["checkpoint"]).is_dir()
+
+
+def test_cli_missing_demo_file_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from savla.cli.main import main
+
+    rc = main(["train", "sft", "--config", "configs/sft/quick.yaml", "--data", str(tmp_path / "missing.hdf5")])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("\n") == 1 and "does not exist" in err

@@ -1,0 +1,166 @@
+"""Spatial pretraining: held-out split, baseline, resume, a tiny real run that lowers the loss, CLI."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from savla import config as config_lib
+from savla.errors import SavlaError
+from savla.models.spatial import load_spatial_encoder
+from savla.train.spatial import (
+    SpatialDataConfig,
+    SpatialDataset,
+    SpatialPretrainConfig,
+    cache_path,
+    draw_camera,
+    is_heldout_azimuth,
+    load_or_generate,
+    mean_depth_map,
+    pretrain,
+)
+from savla.utils.atomic import atomic_write_bytes
+from savla.utils.run_dir import read_metrics
+
+ROOT = Path(__file__).resolve().parents[2]
+TINY = [
+    "encoder.dim=32",
+    "encoder.depth=2",
+    "encoder.heads=2",
+    "encoder.num_registers=2",
+    "heads.head_dim=16",
+    "heads.hook_blocks=2",
+    "batch_size=4",
+    "eval_batch_size=8",
+    "warmup_steps=3",
+    "log_every=2",
+    "eval_every=0",
+    "ckpt_every=5",
+    "tensorboard=false",
+]
+
+
+def _cfg(tmp_path: Path, *extra: str) -> SpatialPretrainConfig:
+    return config_lib.resolve(SpatialPretrainConfig, None, [*TINY, f"data.cache_dir={tmp_path / 'cache'}", *extra])
+
+
+def _synthetic(n: int, seed: int) -> SpatialDataset:
+    """Geometrically consistent renders of fronto-parallel planes (depth shows in the image)."""
+    rng = np.random.default_rng(seed)
+    k = np.array([[60.0, 0, 32], [0, 60.0, 32], [0, 0, 1]], np.float32)
+    t = np.tile(np.eye(4, dtype=np.float32), (n, 2, 1, 1))
+    t[:, 1, :3, 3] = rng.normal(size=(n, 3)) * 0.1
+    depth = np.broadcast_to(rng.uniform(0.5, 2.0, size=(n, 2, 1, 1)), (n, 2, 64, 64)).astype(np.float32)
+    images = (np.repeat(depth[..., None] / 2.0, 3, axis=-1) * 255).astype(np.uint8)
+    return SpatialDataset(
+        images=images, depth=depth, K=np.tile(k, (n, 2, 1, 1)), T=t,
+        camera=np.zeros((n, 6), np.float32), task=np.zeros(n, np.int16), tasks=["synthetic"],
+    )
+
+
+def _write_cache(cfg: SpatialPretrainConfig) -> None:
+    atomic_write_bytes(cache_path(cfg.data, "train"), _synthetic(cfg.data.train_samples, 0).to_bytes())
+    atomic_write_bytes(cache_path(cfg.data, "test"), _synthetic(cfg.data.test_samples, 1).to_bytes())
+
+
+def test_heldout_azimuth_bands_are_disjoint():
+    cfg = SpatialDataConfig()
+    rng = np.random.default_rng(0)
+    train = [draw_camera(rng, cfg, heldout=False)["azimuth"] for _ in range(300)]
+    test = [draw_camera(rng, cfg, heldout=True)["azimuth"] for _ in range(300)]
+    assert not any(is_heldout_azimuth(a, cfg) for a in train)
+    assert all(is_heldout_azimuth(a, cfg) for a in test)
+    assert max(abs(a) for a in train) > 75.0  # beyond the strongest camera perturbation
+    # every held-out band is a whole band: no training azimuth inside any test band
+    bands = {int((a + cfg.azimuth_deg) // cfg.heldout_band_deg) for a in test}
+    assert bands and all(int((a + cfg.azimuth_deg) // cfg.heldout_band_deg) not in bands for a in train)
+
+
+def test_cache_path_depends_on_split_and_renders_only():
+    a, b = SpatialDataConfig(), SpatialDataConfig(cache_dir="elsewhere", test_samples=7)
+    assert cache_path(a, "train").name == cache_path(b, "train").name
+    assert cache_path(a, "test").name != cache_path(b, "test").name
+    assert cache_path(a, "train") != cache_path(a, "test")
+
+
+def test_mean_depth_baseline_ignores_invalid_pixels():
+    data = _synthetic(3, 0)
+    data.depth[0, 0, 0, 0] = np.inf
+    data.depth[1, 0, 0, 0] = 50.0  # beyond max_depth
+    base = mean_depth_map(data, max_depth=10.0)
+    assert base.shape == (2, 64, 64)
+    assert np.isclose(base[0, 0, 0], data.depth[2, 0, 0, 0])
+    assert np.isclose(base[1, 5, 5], data.depth[:, 1, 5, 5].mean())
+
+
+def test_config_validation():
+    with pytest.raises(SavlaError, match="image_size"):
+        config_lib.resolve(SpatialPretrainConfig, None, ["data.image_size=32"])
+    with pytest.raises(SavlaError, match="unknown config key"):
+        config_lib.resolve(SpatialPretrainConfig, None, ["stepz=3"])
+    for preset in ("quick", "default"):
+        config_lib.resolve(SpatialPretrainConfig, ROOT / "configs" / "spatial" / f"{preset}.yaml")
+
+
+def test_resume_is_exact(tmp_path):
+    cfg = _cfg(tmp_path, "steps=8", "data.train_samples=8", "data.test_samples=4")
+    _write_cache(cfg)
+    torch.manual_seed(123)
+    full = pretrain(cfg, tmp_path / "full", progress=False)
+    assert pretrain(cfg, tmp_path / "cut", progress=False, stop_after=3) == {"step": 3}
+    with pytest.raises(SavlaError, match="--resume"):
+        pretrain(cfg, tmp_path / "cut", progress=False)
+    resumed = pretrain(cfg, tmp_path / "cut", progress=False, resume=True)
+    assert resumed["abs_rel"] == full["abs_rel"]
+    a, b = load_spatial_encoder(full["checkpoint"]), load_spatial_encoder(resumed["checkpoint"])
+    for (k, p), (_, q) in zip(a.state_dict().items(), b.state_dict().items()):
+        assert torch.equal(p, q), k
+    strip = lambda rows: [{k: v for k, v in r.items() if k != "sec_per_step"} for r in rows]  # noqa: E731
+    assert strip(read_metrics(tmp_path / "full")) == strip(read_metrics(tmp_path / "cut"))
+
+
+def test_tiny_real_run_lowers_loss(tmp_path):
+    """Render a handful of real scenes, train a tiny model on them: the loss must go down."""
+    cfg = _cfg(tmp_path, "steps=40", "lr=0.003", "data.train_samples=8", "data.test_samples=4", "data.max_random_steps=3",
+               "data.tasks=[left-cube-plate, tray-cube-plate]")
+    train, test = load_or_generate(cfg.data, progress=False)
+    assert train.images.shape == (8, 2, 64, 64, 3) and train.images.dtype == np.uint8
+    assert np.isfinite(train.depth).all() and (train.depth > 0).all()
+    assert len(set(np.round(train.camera[:, 0], 3))) == 8  # a new camera pose per sample
+    # agentview poses differ across samples, the wrist camera is not the agentview camera
+    assert not np.allclose(train.T[0, 0], train.T[1, 0])
+    assert not np.allclose(train.T[:, 0], train.T[:, 1])
+    result = pretrain(cfg, tmp_path / "run", progress=False)
+    rows = [r for r in read_metrics(tmp_path / "run") if "loss" in r]
+    first = np.mean([r["loss"] for r in rows[:3]])
+    last = np.mean([r["loss"] for r in rows[-3:]])
+    assert last < 0.8 * first, (first, last)
+    assert set(result) >= {"abs_rel", "abs_rel_baseline", "ratio", "checkpoint"}
+    enc = load_spatial_encoder(result["checkpoint"])
+    assert enc.out_dim == 32 and not any(p.requires_grad for p in enc.parameters())
+
+
+def _cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    return subprocess.run([sys.executable, "-m", "savla.cli.main", "train", "spatial", *args],
+                          cwd=cwd, env=env, capture_output=True, text=True, timeout=120)
+
+
+def test_cli_prints_result_json_last(tmp_path):
+    cfg = _cfg(tmp_path, "steps=4", "data.train_samples=8", "data.test_samples=4")
+    _write_cache(cfg)
+    overrides = [*TINY, f"data.cache_dir={tmp_path / 'cache'}", "steps=4", "data.train_samples=8", "data.test_samples=4"]
+    proc = _cli("--config", str(ROOT / "configs/spatial/quick.yaml"), "--out", str(tmp_path / "run"), "--no-progress", *overrides, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    last = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert set(last) == {"abs_rel", "abs_rel_baseline", "ratio", "checkpoint"}
+    assert Path(last["checkpoint"], "model.safetensors").is_file()
+    bad = _cli("--config", str(tmp_path / "nope.yaml"), cwd=tmp_path)
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1
