@@ -24,7 +24,7 @@ TINY = [
     "policy.image_size=32", "policy.vision=vit", "policy.vit_patch=16", "policy.vit_width=32", "policy.vit_depth=1",
     "policy.width=32", "policy.heads=2", "policy.prefix_depth=1", "policy.expert_depth=1", "policy.max_lang_tokens=12",
     "policy.fusion_heads=2", "batch_size=8", "warmup_steps=2", "log_every=1", "val_every=3", "val_fraction=0.25",
-    "final_eval_episodes=0", "ema_decay=0.9",
+    "final_eval_episodes=0", "ema_decay=0.9", "feature_cache_dir=null",
 ]
 
 
@@ -92,10 +92,15 @@ def test_resume_without_checkpoint_is_a_savla_error(demo_file: Path, tmp_path: P
         run_sft(_cfg("steps=2"), [str(demo_file)], tmp_path / "empty", resume=True)
 
 
-def test_cached_efficientnet_features_train(demo_file: Path, tmp_path: Path) -> None:
-    cfg = _cfg("steps=2", "policy.vision=efficientnet", "val_every=0")
-    summary = run_sft(cfg, [str(demo_file)], tmp_path / "run")
-    assert summary["steps"] == 2 and np.isfinite(summary["final_loss"])
+def test_cached_efficientnet_features_train_and_are_reused(demo_file: Path, tmp_path: Path) -> None:
+    cfg = _cfg("steps=2", "policy.vision=efficientnet", "val_every=0", f"feature_cache_dir={tmp_path / 'cache'}")
+    first = run_sft(cfg, [str(demo_file)], tmp_path / "run1")
+    (entry,) = (tmp_path / "cache").iterdir()
+    assert entry.name.startswith("vision-")
+    stamp = entry.stat().st_mtime_ns
+    second = run_sft(cfg, [str(demo_file)], tmp_path / "run2")
+    assert entry.stat().st_mtime_ns == stamp  # loaded, not recomputed
+    assert first["final_loss"] == second["final_loss"]
 
 
 def test_cli_smoke_prints_one_json_line(demo_file: Path, tmp_path: Path) -> None:

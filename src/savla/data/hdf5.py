@@ -22,6 +22,7 @@ import os
 import re
 import tempfile
 from collections import Counter
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
@@ -67,7 +68,11 @@ class DemoWriter:
         fd, tmp = tempfile.mkstemp(dir=self.path.parent, prefix=f".{self.path.name}.", suffix=".tmp")
         os.close(fd)
         self._tmp = Path(tmp)
-        self._file: h5py.File | None = h5py.File(self._tmp, "w")
+        try:
+            self._file: h5py.File | None = h5py.File(self._tmp, "w")
+        except OSError:
+            self._tmp.unlink(missing_ok=True)
+            raise SavlaError(f"cannot create a demo file next to '{self.path}'; check the folder is writable") from None
         self._data = self._file.create_group("data")
         self._tasks: dict[str, str] = {}  # task -> instruction, in order of first appearance
         self._total = 0
@@ -204,7 +209,7 @@ class DemoFileInfo:
 
 
 @contextlib.contextmanager
-def _open(path: str | Path):  # noqa: ANN202 -- yields an h5py.File
+def _open(path: str | Path) -> Iterator[h5py.File]:
     """Open a demo file read-only; every failure becomes one SavlaError line."""
     path = Path(path)
     if not path.is_file():

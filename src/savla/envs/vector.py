@@ -4,7 +4,9 @@ Each worker renders on the CPU rasteriser (Mesa llvmpipe under EGL); one env per
 intended layout, so workers pin llvmpipe, OpenMP and BLAS to one thread each unless the caller
 set those variables. Observations gain a leading env axis; ``instruction`` becomes a tuple of
 str (Gymnasium batches a ``Text`` space as a ``Tuple``); ``info["geometry"]`` is batched per key.
-Autoreset mode is Gymnasium's default, NEXT_STEP: the step after an episode ends resets that env.
+Autoreset mode is Gymnasium's default, NEXT_STEP: the step after an episode ends resets that env
+(with a fresh random sample). Per-env reset options go as lists, one entry per env:
+``venv.reset(seed=[1, 2], options={"sample": [1, 2], "perturb": ["camera:3", None]})``.
 """
 
 from __future__ import annotations
@@ -20,14 +22,14 @@ from savla.errors import SavlaError
 WORKER_THREAD_VARS = ("LP_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
 
 
-def _worker_env(task: str, render_threads: int, kwargs: dict[str, Any]) -> gym.Env:
+def _worker_env(task: str, index: int, render_threads: int, kwargs: dict[str, Any]) -> gym.Env:
     """Runs inside the worker before any GL context exists, so the thread settings take effect."""
     for var in WORKER_THREAD_VARS:
         os.environ.setdefault(var, str(render_threads) if var == "LP_NUM_THREADS" else "1")
     os.environ.setdefault("MUJOCO_GL", "egl")
     from savla.envs import make_env
 
-    return make_env(task, **kwargs)
+    return make_env(task, vector_index=index, **kwargs)
 
 
 def make_vector_env(
@@ -59,9 +61,9 @@ def make_vector_env(
         raise SavlaError(f"render_threads must be positive, got {render_threads}")
     kwargs = dict(env_kwargs, perturb=perturb, image_size=image_size)
     if asynchronous:
-        fns = [functools.partial(_worker_env, t, render_threads, kwargs) for t in tasks]
+        fns = [functools.partial(_worker_env, t, i, render_threads, kwargs) for i, t in enumerate(tasks)]
         # Text spaces cannot live in shared memory, so observations travel through the pipes.
         return gym.vector.AsyncVectorEnv(fns, shared_memory=False, context=context)
     from savla.envs import make_env
 
-    return gym.vector.SyncVectorEnv([functools.partial(make_env, t, **kwargs) for t in tasks])
+    return gym.vector.SyncVectorEnv([functools.partial(make_env, t, vector_index=i, **kwargs) for i, t in enumerate(tasks)])

@@ -39,7 +39,7 @@ class EvalConfig:
     image_size: int = 64
     videos: int = 2  # episodes per seed saved as video + keyframe strip
     noise: str = "ode"  # evaluation is deterministic
-    eval_offset: int = 1000  # samples used for evaluation start here, disjoint from few-shot training samples
+    eval_offset: int = 1000  # evaluation sets are drawn from seed + eval_offset, apart from training subsets
     out_dir: str = "runs/eval"
 
     def __post_init__(self) -> None:
@@ -91,7 +91,11 @@ def run_evaluation(cfg: EvalConfig, policy: Any | None = None) -> dict[str, Any]
     records_by_seed: dict[int, list[dict[str, Any]]] = {}
     t0 = time.time()
     for seed in cfg.seeds:
-        specs = make_eval_set(tasks, cells, cfg.samples_per_cell, seed=seed, offset=cfg.eval_offset)
+        specs = [
+            spec
+            for fam, lvl in cells
+            for spec in make_eval_set(tasks, [fam], [max(lvl, 1)], cfg.samples_per_cell, seed=seed + cfg.eval_offset)
+        ]
         records = evaluate(
             lambda obs: policy.act(obs),
             specs,

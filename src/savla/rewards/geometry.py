@@ -12,10 +12,12 @@ from typing import Any
 
 import numpy as np
 
+from savla.envs.contract import GEOMETRY_KEYS
 from savla.errors import SavlaError
 
-_VEC_KEYS = ("eef_pos", "obj_pos", "dest_pos")
-REQUIRED_KEYS = (*_VEC_KEYS, "gripper_opening", "success")
+# The geometry keys rewards read: a subset of the contract's, checked at import so they cannot drift.
+REQUIRED_KEYS = ("eef_pos", "obj_pos", "dest_pos", "gripper_opening", "success")
+assert set(REQUIRED_KEYS) <= set(GEOMETRY_KEYS), "rewards read geometry keys the env contract does not define"
 
 
 @dataclass

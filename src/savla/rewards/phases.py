@@ -51,7 +51,8 @@ class PhaseMachine:
         self._opening = np.zeros((num_envs, w))  # (N, W)
         self._d_ro = np.zeros((num_envs, w))  # (N, W)
         self._at_dest = np.zeros((num_envs, w), dtype=bool)  # (N, W)
-        self._success = np.zeros((num_envs, w), dtype=bool)  # (N, W) task predicate per step
+        self._success_now = np.zeros(num_envs, dtype=bool)  # (N,) task predicate at the latest step
+        self._pos = np.zeros(num_envs, dtype=np.int64)  # (N,) next write position in the windows
         self._filled = np.zeros(num_envs, dtype=np.int64)  # (N,) valid window entries (<= W)
         self._since_switch = np.zeros(num_envs, dtype=np.int64)  # (N,) steps since the last switch/reset
         self.ever_held = np.zeros(num_envs, dtype=bool)  # (N,)
@@ -61,23 +62,27 @@ class PhaseMachine:
         m = np.ones(self.n, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
         self.phase[m] = Phase.REACH
         self._filled[m] = 0
+        self._pos[m] = 0
         self._since_switch[m] = 0
         self.ever_held[m] = False
         self._push(geom, m)
 
     def _push(self, geom: GeometryBatch, mask: np.ndarray) -> None:
-        """Append this step to the windows of the envs in ``mask`` (a ring buffer by rolling)."""
-        for buf, new in (
-            (self._rel, geom.obj_pos - geom.eef_pos),
-            (self._obj, geom.obj_pos),
-            (self._opening, geom.gripper_opening),
-            (self._d_ro, geom.d_ro),
-            (self._at_dest, geom.success | (geom.d_od < self.cfg.dest_radius)),
-            (self._success, geom.success),
-        ):
-            buf[mask] = np.roll(buf[mask], -1, axis=1)
-            buf[mask, -1] = new[mask]
-        self._filled[mask] = np.minimum(self._filled[mask] + 1, self.cfg.window)
+        """Write this step into the ring-buffer windows of the envs in ``mask``.
+
+        Every window statistic (all, range, deviation from the mean) ignores order, so a per-env
+        write position replaces shifting the buffers.
+        """
+        idx = np.flatnonzero(mask)  # (M,)
+        col = self._pos[idx]  # (M,)
+        self._rel[idx, col] = (geom.obj_pos - geom.eef_pos)[idx]
+        self._obj[idx, col] = geom.obj_pos[idx]
+        self._opening[idx, col] = geom.gripper_opening[idx]
+        self._d_ro[idx, col] = geom.d_ro[idx]
+        self._at_dest[idx, col] = (geom.success | (geom.d_od < self.cfg.dest_radius))[idx]
+        self._success_now[idx] = geom.success[idx]
+        self._pos[idx] = (col + 1) % self.cfg.window
+        self._filled[idx] = np.minimum(self._filled[idx] + 1, self.cfg.window)
 
     def conditions(self) -> dict[str, np.ndarray]:
         """(N,) bool evidence over the current window: held, released, still, at_dest."""
@@ -107,7 +112,7 @@ class PhaseMachine:
         rest = c["released"] & c["still"]
         placed = rest & c["at_dest"]
         if self.cfg.leave_on_success:
-            placed |= self._success[:, -1]
+            placed |= self._success_now
         to_leave = can & (self.phase != Phase.LEAVE) & self.ever_held & placed
         to_place = can & (self.phase == Phase.REACH) & c["held"] & ~to_leave
         to_reach = can & (self.phase == Phase.PLACE) & rest & c["away"] & ~to_leave

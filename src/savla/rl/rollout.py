@@ -194,27 +194,25 @@ class RolloutCollector:
             t1 = time.perf_counter()
             t_policy += t1 - t0
 
-            # ---- env: execute the first n_exec actions; a worker that ends holds still
+            # ---- env: each worker executes its chunk and stops early if the episode ends
+            obs, _, te, tr, info = self.vec.step(np.ascontiguousarray(actions[:, :n_exec]))
+            term, trunc = np.asarray(te, bool), np.asarray(tr, bool) & ~np.asarray(te, bool)
+            done = term | trunc
+            executed = np.asarray(info["executed"], dtype=np.int64)  # (N,)
+            geometry = info["geometry"]  # {key: (N, n_exec, ...)}
+            step_success = np.asarray(info["success"], dtype=bool)  # (N, n_exec)
             chunk_reward = np.zeros(n)
-            done, term, trunc = np.zeros(n, bool), np.zeros(n, bool), np.zeros(n, bool)
             for j in range(n_exec):
+                live = j < executed  # (N,) this step happened
                 phase_before = getattr(self.reward, "phase", None)
-                obs, _, te, tr, info = self.vec.step(actions[:, j])
-                r, rinfo = self.reward.step(info["geometry"])
-                live = ~done
+                r, rinfo = self.reward.step({k: np.asarray(v)[:, j] for k, v in geometry.items() if not k.startswith("_")})
                 chunk_reward += np.where(live, r, 0.0)
-                ep.length += live
-                ep.success |= live & np.asarray(info["success"], dtype=bool)
+                ep.success |= live & step_success[:, j]
                 if phase_before is not None and "dense" in rinfo:
                     for p, name in enumerate(PHASES):
                         phase_totals[name] += float(np.sum(rinfo["dense"] * (live & (phase_before == p))))
                 success_reward += float(np.sum(np.asarray(rinfo.get("success", 0.0)) * live))
-                te, tr = np.asarray(te, bool), np.asarray(tr, bool)
-                term |= te & live
-                trunc |= tr & ~te & live
-                done |= (te | tr) & live
-                if done.all():
-                    break
+            ep.length += executed
             ep.ret += chunk_reward
             t_env += time.perf_counter() - t1
 

@@ -10,7 +10,9 @@ restores model, optimiser, scheduler, EMA, every RNG and the step from ``RUN/che
 
 from __future__ import annotations
 
+import hashlib
 import io
+import json
 import logging
 import math
 import random
@@ -28,6 +30,7 @@ from savla.errors import SavlaError
 from savla.models.checkpoint import load_policy, load_weights_strict, save_policy
 from savla.models.policy import FlowMatchingPolicy, PolicyConfig
 from savla.train.sft_eval import evaluate_success
+from savla.utils.atomic import atomic_write_bytes
 from savla.utils.run_dir import MetricsLogger, prepare_run_dir
 
 log = logging.getLogger(__name__)
@@ -49,6 +52,7 @@ class SFTConfig:
     grad_clip: float = 1.0  # global grad-norm clip; 0 = off
     ema_decay: float = 0.999  # EMA of weights used for eval and the final checkpoint; 0 = off
     cache_features: bool = True  # precompute frozen backbone / spatial features of every demo frame
+    feature_cache_dir: str | None = "runs/cache/sft_features"  # keep them on disk for later runs; None = memory only
     tasks: list[str] = field(default_factory=list)  # demo tasks to train on; empty = all in the file
     val_fraction: float = 0.05  # share of demos held out for the validation loss
     val_every: int = 1000  # steps between validation losses; 0 = never
@@ -81,7 +85,7 @@ class SFTConfig:
 class DemoBatches:
     """Training / validation batches from a :class:`ChunkDataset`, with frozen features cached once."""
 
-    def __init__(self, dataset: ChunkDataset, policy: FlowMatchingPolicy, cfg: SFTConfig) -> None:
+    def __init__(self, dataset: ChunkDataset, policy: FlowMatchingPolicy, cfg: SFTConfig, data_paths: list[str]) -> None:
         self.ds = dataset
         self.views = policy.cfg.views
         n_ep = dataset.num_episodes
@@ -94,30 +98,53 @@ class DemoBatches:
         self.val_idx = np.flatnonzero(is_val)
         self.cache: dict[str, torch.Tensor] = {}
         if cfg.cache_features:
-            self._build_cache(policy)
+            self._load_or_build_cache(policy, cfg, data_paths)
         vision_cached = "vision_feats" in self.cache
         spatial_cached = policy.fusion is None or "spatial_grid" in self.cache
         self.need_images = not (vision_cached and spatial_cached)
 
+    def _load_or_build_cache(self, policy: FlowMatchingPolicy, cfg: SFTConfig, data_paths: list[str]) -> None:
+        """One cache entry per frozen encoder, keyed by the demo files and the encoder's identity."""
+        groups: dict[str, dict[str, Any]] = {}
+        if policy.cfg.vision == "efficientnet":
+            groups["vision"] = {"backbone": "efficientnet-lite0", "stride": policy.cfg.vision_stride}
+        if policy.fusion is not None:
+            ckpt = Path(str(policy.cfg.spatial_checkpoint)).resolve()
+            groups["spatial"] = {"spatial": str(ckpt), "mtime": _mtime(ckpt / "model.safetensors")}
+        files = [{"path": str(Path(p).resolve()), "size": Path(p).stat().st_size, "mtime": _mtime(Path(p))} for p in data_paths]
+        for group, ident in groups.items():
+            key = {**ident, "files": files, "tasks": sorted(cfg.tasks), "views": policy.cfg.views, "image_size": policy.cfg.image_size}
+            digest = hashlib.sha1(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
+            path = Path(cfg.feature_cache_dir) / f"{group}-{digest}.pt" if cfg.feature_cache_dir else None
+            if path is not None and path.is_file():
+                tables = torch.load(path, map_location="cpu", weights_only=True)
+                log.info("loaded cached %s features from %s", group, path)
+            else:
+                tables = self._compute(policy, group)
+                if path is not None:
+                    buf = io.BytesIO()
+                    torch.save(tables, buf)
+                    atomic_write_bytes(path, buf.getvalue())
+            if any(len(v) != len(self.ds) for v in tables.values()):
+                raise SavlaError(f"feature cache {path} does not match the demo files; delete it and rerun")
+            self.cache.update(tables)
+
     @torch.no_grad()
-    def _build_cache(self, policy: FlowMatchingPolicy, chunk: int = 256) -> None:
-        frozen_vision = policy.cfg.vision == "efficientnet"
-        fusion = policy.fusion is not None
-        if not (frozen_vision or fusion):
-            return
+    def _compute(self, policy: FlowMatchingPolicy, group: str, chunk: int = 256) -> dict[str, torch.Tensor]:
         t0 = time.perf_counter()
         parts: dict[str, list[torch.Tensor]] = {}
-        for start in tqdm(range(0, len(self.ds), chunk), desc="caching frozen features", mininterval=10):
+        for start in tqdm(range(0, len(self.ds), chunk), desc=f"caching {group} features", mininterval=30):
             images = self._images(range(start, min(start + chunk, len(self.ds))))  # (b, V, 3, H, W)
-            if frozen_vision:
+            if group == "vision":
                 parts.setdefault("vision_feats", []).append(policy.backbone_features(images).half())
-            if fusion:
+            else:
                 grid, glob = policy.spatial_tokens(images)
                 parts.setdefault("spatial_grid", []).append(grid.half())
                 parts.setdefault("spatial_glob", []).append(glob.half())
-        self.cache = {k: torch.cat(v) for k, v in parts.items()}
-        mb = sum(v.numel() * v.element_size() for v in self.cache.values()) / 2**20
-        log.info("cached %s for %d frames (%.0f MiB) in %.0f s", sorted(self.cache), len(self.ds), mb, time.perf_counter() - t0)
+        tables = {k: torch.cat(v) for k, v in parts.items()}
+        mb = sum(v.numel() * v.element_size() for v in tables.values()) / 2**20
+        log.info("computed %s features of %d frames (%.0f MiB) in %.0f s", group, len(self.ds), mb, time.perf_counter() - t0)
+        return tables
 
     def _images(self, indices: Any) -> torch.Tensor:
         items = [self.ds[int(i)] for i in indices]
@@ -141,6 +168,10 @@ class DemoBatches:
     def sample(self, batch_size: int, gen: torch.Generator) -> dict[str, Any]:
         pick = torch.randint(len(self.train_idx), (batch_size,), generator=gen).numpy()
         return self.batch(self.train_idx[pick])
+
+
+def _mtime(path: Path) -> int:
+    return int(path.stat().st_mtime_ns) if path.exists() else 0
 
 
 # ----------------------------------------------------------------------------- optimisation
@@ -225,7 +256,7 @@ def run_sft(
 
     dataset = ChunkDataset(data_paths, horizon=cfg.policy.horizon, image_size=cfg.policy.image_size, tasks=cfg.tasks or None)
     policy = FlowMatchingPolicy(cfg.policy, dataset.compute_stats()).to(cfg.device)
-    data = DemoBatches(dataset, policy, cfg)
+    data = DemoBatches(dataset, policy, cfg, data_paths)
     log.info("%d train / %d val steps from %d demos", len(data.train_idx), len(data.val_idx), dataset.num_episodes)
     params = {n: p for n, p in policy.named_parameters() if p.requires_grad and not n.startswith(policy.frozen_pretrained_prefixes())}
     log.info("trainable parameters: %.2fM", sum(p.numel() for p in params.values()) / 1e6)
@@ -237,6 +268,8 @@ def run_sft(
     gen = torch.Generator().manual_seed(cfg.seed)
     metrics = MetricsLogger(out)
     step = 0
+    if not resume:
+        metrics.truncate_after(-1)  # a fresh run in an old folder starts a fresh log
     if resume:
         step = _restore(last, policy, opt, sched, ema, gen)
         metrics.truncate_after(step)

@@ -2,9 +2,9 @@
 
 It drives OSC_POSE deltas through a fixed phase sequence (approach above the grasp point,
 descend, close, lift, carry over the destination, lower, open, retreat), holding the gripper
-pointing down with the fingers closing along world x. Bowls are grasped by their rim on the side
-facing the robot (a bowl is wider than the open gripper); other objects at their centre, a little
-below their top. Goals are worked placement by placement (see :mod:`savla.envs.libero.goals`).
+pointing down with the fingers closing along world y (LIBERO's start orientation). Bowls are
+grasped by their rim wall at the +y or -y side, whichever is farther from the other objects (a
+bowl is wider than the open gripper); other objects at their centre, a little below their top. Goals are worked placement by placement (see :mod:`savla.envs.libero.goals`).
 
 Actions keep LIBERO's scale: position delta 1.0 = 5 cm of controller goal, rotation 1.0 = 0.5 rad.
 """
@@ -26,7 +26,7 @@ log = logging.getLogger(__name__)
 
 POS_SCALE: Final = 0.05  # metres of OSC goal per unit of action
 ROT_SCALE: Final = 0.5  # radians of OSC goal per unit of action
-# Gripper down, fingers closing along world x: columns are the gripper's x, y, z axes in world.
+# Gripper down, finger pads on either side along world y: columns are the gripper's x, y, z axes in world.
 DOWN: Final = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 
 
@@ -35,8 +35,8 @@ class ExpertConfig:
     """Distances (m), gains and phase time limits (steps) of the scripted expert."""
 
     clearance: float = 0.12  # approach / carry height above the higher of object and destination top
-    rim_inset: float = 0.043  # bowls: grasp point distance from the bowl centre (on the rim wall)
-    rim_height: float = 0.032  # bowls: grasp height above the bowl body origin
+    rim_inset: float = 0.047  # bowls: grasp point distance from the bowl centre (on the rim wall)
+    rim_height: float = 0.035  # bowls: grasp height above the bowl body origin (pads stay above the bottom)
     top_depth: float = 0.025  # other objects: grasp this far below the object's top
     release_gap: float = 0.02  # lower the object until its origin is this far above the destination top
     gain: float = 10.0  # position action per metre of error (clipped to [-1, 1])
@@ -86,13 +86,14 @@ class LiberoExpert:
         self._t = 0
         self._place: Placement | None = None
         self._hold_offset = np.zeros(3)  # eef - object origin, measured when the grasp closes
-        self._done_placements: set[Placement] = set()
+        self._side: float | None = None  # bowls: which rim side (world y) is grasped
+        self._safe_z = 0.0  # travel height of the current placement (world z)
 
     def reset(self) -> None:
         self.phase = "approach"
         self._t = 0
         self._place = None
-        self._done_placements = set()
+        self._side = None
 
     # --- privileged state ------------------------------------------------------------------------
     def _top(self, name: str) -> float:
@@ -107,10 +108,25 @@ class LiberoExpert:
             return float(d.xpos[b][2])
         return max(float(d.geom_xpos[g][2] + m.geom_rbound[g] * 0.5) for g in geoms)
 
+    def _rim_side(self, obj: str) -> float:
+        """+1 or -1: the side (world y) of the bowl whose rim is farther from every other body."""
+        inner, d = self.env.inner, self.env.sim.data
+        pos = self.env._geometry.position(obj)
+        others = [d.xpos[b][:2] for name, b in inner.obj_body_id.items() if name != obj]
+        if not others:
+            return 1.0
+        clearance = []
+        for side in (1.0, -1.0):
+            point = pos[:2] + np.array([0.0, side * self.cfg.rim_inset])
+            clearance.append(min(float(np.linalg.norm(point - o)) for o in others))
+        return 1.0 if clearance[0] >= clearance[1] else -1.0
+
     def _grasp_point(self, obj: str) -> np.ndarray:
         pos = self.env._geometry.position(obj)
         if "bowl" in obj:
-            return pos + np.array([-self.cfg.rim_inset, 0.0, self.cfg.rim_height])
+            if self._side is None:
+                self._side = self._rim_side(obj)
+            return pos + np.array([0.0, self._side * self.cfg.rim_inset, self.cfg.rim_height])
         return np.array([pos[0], pos[1], self._top(obj) - self.cfg.top_depth])
 
     def _move(self, eef: np.ndarray, goal: np.ndarray, rot: np.ndarray, grip: float, gain: float) -> np.ndarray:
@@ -132,12 +148,14 @@ class LiberoExpert:
         g = self.env._geometry
         if self._place is None or (self.phase == "approach" and self._t == 0):
             self._place = g.current()
+            # travel height, fixed per placement (the object's own top rises once it is lifted)
+            self._safe_z = max(self._top(self._place.obj), self._top(self._place.dest)) + cfg.clearance
         place = self._place
+        safe_z = self._safe_z
         eef = g.eef_pos
         rot = np.asarray(self.env.sim.data.site_xmat[self.env.inner.robots[0].eef_site_id]).reshape(3, 3)
         obj = g.position(place.obj)
         dest = g.position(place.dest)
-        safe_z = max(self._top(place.obj), self._top(place.dest), obj[2]) + cfg.clearance
         self._t += 1
         over = self._t > cfg.phase_limit
 
@@ -182,7 +200,7 @@ class LiberoExpert:
         # retreat: go up, then start on the next placement (if the goal has several)
         goal = np.array([eef[0], eef[1], safe_z])
         if abs(goal[2] - eef[2]) < cfg.tol * 2 or over:
-            self._done_placements.add(place)
+            self._side = None
             self._enter("approach")
         return self._move(eef, goal, rot, -1.0, cfg.gain)
 

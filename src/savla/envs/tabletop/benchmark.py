@@ -50,6 +50,7 @@ def run_bench(
     finally:
         venv.close()
     cores = min(num_envs, os.cpu_count() or 1)
+    cpu_ms = max(float(np.mean([t["cpu_ms"] for t in timings])), 1e-6)
     steps_per_s = num_envs * steps / wall
     return {
         "suite": suite,
@@ -63,4 +64,8 @@ def run_bench(
         "steps_per_s_per_core": round(steps_per_s / cores, 1),
         "render_ms": round(float(np.mean([t["render_ms"] for t in timings])), 3),
         "physics_ms": round(float(np.mean([t["physics_ms"] for t in timings])), 3),
+        # CPU time per env step inside the env (process time, all threads): what a core can do
+        # when the machine is not shared, independent of other load
+        "cpu_ms": round(cpu_ms, 3),
+        "steps_per_s_per_core_cpu": round(1e3 / cpu_ms, 1),
     }

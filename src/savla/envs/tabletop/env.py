@@ -12,6 +12,9 @@ import logging
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+# CPU rasteriser (Mesa llvmpipe): one render thread is fastest for small images and for one env
+# per core; set LP_NUM_THREADS before the first env is made to change it.
+os.environ.setdefault("LP_NUM_THREADS", "1")
 logging.getLogger("OpenGL").setLevel(logging.WARNING)  # PyOpenGL announces optional speedups at INFO
 
 import string  # noqa: E402
@@ -63,6 +66,7 @@ class TabletopEnv(gym.Env):
         msaa: int = 0,
         terminate_on_success: bool = True,
         control: ControlConfig | None = None,
+        vector_index: int | None = None,
     ) -> None:
         if task not in TASKS:
             raise SavlaError(f"unknown tabletop task '{task}'; run 'savla envs list' to see the {len(TASKS)} tasks")
@@ -82,6 +86,7 @@ class TabletopEnv(gym.Env):
         self.max_steps = max_steps or DEFAULT_MAX_STEPS
         self.render_mode = render_mode
         self.terminate_on_success = terminate_on_success
+        self.vector_index = vector_index  # position in a vector env: picks per-env reset options
         self.render_settings = RenderSettings(shadows=shadows, msaa=msaa, max_size=max(640, image_size))
 
         control = control or ControlConfig()
@@ -100,7 +105,7 @@ class TabletopEnv(gym.Env):
         self.observation_space = self._make_observation_space()
         self._steps = 0
         self._last_obs: dict[str, Any] | None = None
-        self._timing = {"physics_s": 0.0, "render_s": 0.0, "steps": 0}
+        self._timing = {"physics_s": 0.0, "render_s": 0.0, "cpu_s": 0.0, "steps": 0}
         self.sample: int = 0
         self.episode_perturb: tuple[str, int] | None = self.perturb
         self.camera_offset = pert.CameraOffset()
@@ -151,12 +156,19 @@ class TabletopEnv(gym.Env):
         ``perturb`` ("family:level" or None, overrides the env's perturbation for this episode),
         ``camera`` (dict of :class:`~savla.envs.perturbations.CameraOffset` fields: offsets from the
         nominal agentview pose in degrees / a distance ratio; overrides any camera perturbation).
+        In a vector env each option may also be a list with one entry per env (the same options
+        dict reaches every worker; each env takes the entry at its ``vector_index``).
         """
         super().reset(seed=seed)
         options = dict(options or {})
         unknown = sorted(set(options) - {"sample", "perturb", "camera"})
         if unknown:
             raise SavlaError(f"unknown reset option '{unknown[0]}'; known: sample, perturb, camera")
+        for key, value in list(options.items()):
+            if isinstance(value, (list, tuple)):
+                if self.vector_index is None or not 0 <= self.vector_index < len(value):
+                    raise SavlaError(f"reset option '{key}' is a list: give one entry per env of the vector env")
+                options[key] = value[self.vector_index]
         # independent streams, so that how much one part draws never shifts another part
         sample_seed, layout_seed, robot_seed = self.np_random.integers(0, 2**63 - 1, size=3)
         self.sample = int(options["sample"]) if "sample" in options else int(sample_seed % (2**31 - 1))
@@ -205,6 +217,7 @@ class TabletopEnv(gym.Env):
         action = np.asarray(action, dtype=np.float32)
         if action.shape != (contract.ACTION_DIM,):
             raise SavlaError(f"action must have shape ({contract.ACTION_DIM},), got {action.shape}")
+        c0 = time.process_time()
         t0 = time.perf_counter()
         self.robot.step(action)
         self.robot.update_cosmetics()
@@ -217,6 +230,7 @@ class TabletopEnv(gym.Env):
         success = bool(geometry["success"])
         terminated = success and self.terminate_on_success
         truncated = self._steps >= self.max_steps and not terminated
+        self._timing["cpu_s"] += time.process_time() - c0
         return obs, float(success), terminated, truncated, self._info(geometry)
 
     # --- observation / info ----------------------------------------------------------------------
@@ -303,11 +317,18 @@ class TabletopEnv(gym.Env):
         return np.concatenate([self._last_obs[v] for v in contract.VIEWS], axis=1)
 
     def timing(self, reset: bool = True) -> dict[str, float]:
-        """Mean physics and render milliseconds per step since the last call (for benchmarks)."""
-        n = max(int(self._timing["steps"]), 1)
-        out = {"physics_ms": 1e3 * self._timing["physics_s"] / n, "render_ms": 1e3 * self._timing["render_s"] / n, "steps": float(self._timing["steps"])}
+        """Mean wall milliseconds per step in physics and rendering since the last call, and the
+        process CPU milliseconds per ``step`` (all threads; robust to other load on the machine)."""
+        t = self._timing
+        n = max(int(t["steps"]), 1)
+        out = {
+            "physics_ms": 1e3 * t["physics_s"] / n,
+            "render_ms": 1e3 * t["render_s"] / n,
+            "cpu_ms": 1e3 * t["cpu_s"] / n,
+            "steps": float(t["steps"]),
+        }
         if reset:
-            self._timing = {"physics_s": 0.0, "render_s": 0.0, "steps": 0}
+            self._timing = {"physics_s": 0.0, "render_s": 0.0, "cpu_s": 0.0, "steps": 0}
         return out
 
     def close(self) -> None:

@@ -1,0 +1,96 @@
+"""Workers that execute a whole action chunk per call: one round trip per policy decision.
+
+An RL step is a chunk (the first ``n_exec`` actions of a sampled chain), so a worker that takes
+the chunk and steps its env ``n_exec`` times costs one pipe round trip instead of ``n_exec`` and
+never steps an episode past its end: the chunk stops at termination or truncation, and the caller
+resets that worker at the chunk boundary (autoreset disabled). Per-step geometry and success come
+back stacked (padded with the final step), so dense rewards still see every step.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+from collections.abc import Sequence
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from savla.envs.episodes import EpisodeEnv
+
+
+class ChunkEnv(gym.Env):
+    """Steps an :class:`EpisodeEnv` through ``(n_exec, A)`` action chunks.
+
+    ``step`` returns the last observation, the summed env reward, the episode's end flags and
+    ``info = {"geometry": {key: (n_exec, ...)}, "success": (n_exec,), "executed": int}``.
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, inner: gym.Env, n_exec: int) -> None:
+        self.inner = inner
+        self.n_exec = n_exec
+        self.observation_space = inner.observation_space
+        space = inner.action_space
+        self.action_space = gym.spaces.Box(
+            np.broadcast_to(space.low, (n_exec, *space.shape)), np.broadcast_to(space.high, (n_exec, *space.shape)),
+            dtype=space.dtype,
+        )
+
+    @property
+    def pending(self) -> Any:
+        return getattr(self.inner, "pending", None)
+
+    @pending.setter
+    def pending(self, spec: Any) -> None:
+        self.inner.pending = spec
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        return self.inner.reset(seed=seed, options=options)
+
+    def step(self, chunk: np.ndarray):
+        geos: list[dict[str, Any]] = []
+        success: list[bool] = []
+        total = 0.0
+        terminated = truncated = False
+        obs: Any = None
+        for action in np.asarray(chunk)[: self.n_exec]:
+            obs, reward, terminated, truncated, info = self.inner.step(action)
+            total += float(reward)
+            geos.append(info["geometry"])
+            success.append(bool(info.get("success", info["geometry"]["success"])))
+            if terminated or truncated:
+                break
+        executed = len(geos)
+        geos += [geos[-1]] * (self.n_exec - executed)
+        success += [success[-1]] * (self.n_exec - executed)
+        geometry = {k: np.stack([np.asarray(g[k]) for g in geos]) for k in geos[0]}
+        return obs, total, terminated, truncated, {"geometry": geometry, "success": np.asarray(success), "executed": executed}
+
+    def close(self) -> None:
+        self.inner.close()
+
+
+def _chunk_worker(spec: Any, n_exec: int, env_kwargs: dict[str, Any]) -> ChunkEnv:
+    """Runs in the worker: one thread for the renderer and BLAS (one worker per core)."""
+    from savla.envs import make_env
+    from savla.envs.vector import WORKER_THREAD_VARS
+
+    for var in WORKER_THREAD_VARS:
+        os.environ.setdefault(var, "1")
+    return ChunkEnv(EpisodeEnv(spec, make_env, env_kwargs), n_exec)
+
+
+def make_chunk_vector_env(
+    first_specs: Sequence[Any], n_exec: int, *, asynchronous: bool = True, **env_kwargs: Any
+) -> gym.vector.VectorEnv:
+    """One chunk-stepping worker per spec (their first episodes); autoreset off."""
+    fns = [functools.partial(_chunk_worker, s, n_exec, dict(env_kwargs)) for s in first_specs]
+    mode = gym.vector.AutoresetMode.DISABLED
+    if asynchronous and len(fns) > 1:
+        # Text spaces (the instruction) cannot live in shared memory; forkserver inherits no GL state.
+        return gym.vector.AsyncVectorEnv(fns, shared_memory=False, context="forkserver", autoreset_mode=mode)
+    return gym.vector.SyncVectorEnv(fns, autoreset_mode=mode)
