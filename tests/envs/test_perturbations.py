@@ -115,3 +115,21 @@ def test_eval_set_is_deterministic_and_complete():
 def test_eval_set_bad_input(args):
     with pytest.raises(SavlaError):
         make_eval_set(*args, seed=0)
+
+
+def test_camera_reset_option_places_the_agentview_camera(small_env):
+    """``options["camera"]`` sets the pose relative to the nominal one; T reports where it went."""
+    from savla.envs.tabletop.camera import LOOKAT, NOMINAL_DISTANCE, NOMINAL_ELEVATION
+
+    env = small_env("left-cube-plate", camera_params=True)
+    obs, _ = env.reset(seed=0, options={"camera": {"azimuth": 90.0, "elevation": 10.0, "distance_scale": 1.5}})
+    T = obs["agentview_T"].astype(np.float64)
+    offset = T[:3, 3] - LOOKAT
+    assert np.linalg.norm(offset) == pytest.approx(1.5 * NOMINAL_DISTANCE, abs=1e-4)
+    assert np.rad2deg(np.arcsin(offset[2] / np.linalg.norm(offset))) == pytest.approx(NOMINAL_ELEVATION + 10.0, abs=1e-3)
+    assert offset[0] > 0 and abs(offset[1]) < 1e-4  # azimuth +90: on the +x side of the table
+    forward = T[:3, 2]  # OpenCV z looks at the table centre
+    np.testing.assert_allclose(forward, -offset / np.linalg.norm(offset), atol=1e-5)
+    obs0, _ = env.reset(seed=0, options={"camera": {}})
+    obs1, _ = env.reset(seed=0)
+    np.testing.assert_array_equal(obs0["agentview"], obs1["agentview"])

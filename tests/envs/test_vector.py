@@ -69,3 +69,20 @@ def test_per_env_reset_options_as_lists():
             venv.reset(seed=0, options={"sample": [1, 2, 3][:1]})
     finally:
         venv.close()
+
+
+def test_expert_actions_through_the_vector_api():
+    """Workers carry their own expert: demos can be collected from a vector env."""
+    venv = make_vector_env(["left-cube-plate", "green-can-plate"], image_size=8, asynchronous=False)
+    try:
+        venv.reset(seed=[0, 1])
+        done = np.zeros(2, bool)
+        for _ in range(120):
+            actions = np.stack(venv.call("expert_action"))  # (2, 7)
+            _, _, terminated, _, info = venv.step(actions)
+            done |= terminated
+            if done.all():
+                break
+        assert done.all()
+    finally:
+        venv.close()

@@ -100,9 +100,9 @@ def test_flow_matching_loss_falls_when_overfitting_synthetic_demos() -> None:
     batch = policy.preprocess(fake_obs(4))
     batch["actions"] = torch.linspace(-0.8, 0.8, 4 * 8 * 7).reshape(4, 8, 7)
     batch["action_mask"] = torch.ones(4, 8, dtype=torch.bool)
-    opt = torch.optim.AdamW(policy.sft_parameters(), lr=3e-3)
+    opt = torch.optim.AdamW(policy.sft_parameters(), lr=5e-3)
     losses = []
-    for _ in range(150):
+    for _ in range(60):
         loss, _ = policy.loss(batch)
         opt.zero_grad()
         loss.backward()

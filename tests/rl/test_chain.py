@@ -77,3 +77,27 @@ def test_ode_chain_is_deterministic() -> None:
     b = sample_chain(policy, noise, prefix, batch=6, n_exec=5, train_step=0, generator=torch.Generator().manual_seed(0))
     assert not a.stochastic.any() and (a.log_prob == 0).all()
     torch.testing.assert_close(a.actions, b.actions)
+
+
+def test_real_policy_rescoring_matches_rollout() -> None:
+    """With the real action expert, S=K re-scoring in one call equals the step-by-step rollout."""
+    from savla.models.policy import FlowMatchingPolicy, PolicyConfig
+
+    torch.manual_seed(0)
+    policy = FlowMatchingPolicy(PolicyConfig(vision="vit", vit_width=32, vit_depth=1, width=32, heads=2,
+                                             prefix_depth=1, expert_depth=2, max_lang_tokens=8, fusion_heads=2)).eval()
+    params = policy.freeze_for_rl()
+    noise = ExplorationNoise(NoiseConfig(mode="scan"), policy.cfg.width, policy.cfg.action_dim)
+    torch.nn.init.normal_(noise.head.net[-1].weight, std=0.5)
+    g = torch.Generator().manual_seed(0)
+    obs = {"agentview": torch.randint(0, 255, (3, 64, 64, 3), generator=g, dtype=torch.uint8).numpy(),
+           "wrist": torch.randint(0, 255, (3, 64, 64, 3), generator=g, dtype=torch.uint8).numpy(),
+           "proprio": torch.randn(3, 7, generator=g).numpy(), "instruction": ("put the cube on the plate",) * 3}
+    with torch.no_grad():
+        prefix = policy.encode_prefix(policy.preprocess(obs))
+    s = sample_chain(policy, noise, prefix, batch=3, n_exec=5, train_step=1, generator=g)
+    ev = chain_log_prob(policy, noise, prefix, s.chain, s.stochastic, n_exec=5, train_step=1)
+    torch.testing.assert_close(ev.log_prob, s.log_prob, rtol=1e-5, atol=1e-3)
+    ev.log_prob.sum().backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in params)
+    assert all(p.grad is None for n, p in policy.named_parameters() if not n.startswith("expert."))

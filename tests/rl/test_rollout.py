@@ -13,6 +13,7 @@ from savla.envs.episodes import EpisodeEnv
 from savla.models.noise import ExplorationNoise, NoiseConfig
 from savla.models.value import ValueHead
 from savla.rewards import make_reward
+from savla.rl.chunk_env import ChunkEnv
 from savla.rl.ppo import PPO, PPOConfig, train_iteration
 from savla.rl.rollout import RolloutCollector, RolloutConfig
 
@@ -53,9 +54,8 @@ class ScriptedEnv(gym.Env):
 
 def _collector(chunks: int = 4, mode: str = "sde"):
     torch.manual_seed(0)
-    # async: gymnasium's SyncVectorEnv refuses to step a finished env with autoreset disabled
-    vec = gym.vector.AsyncVectorEnv([lambda: EpisodeEnv(Spec("t"), ScriptedEnv) for _ in range(2)],
-                                    autoreset_mode=gym.vector.AutoresetMode.DISABLED, context="fork")
+    vec = gym.vector.SyncVectorEnv([lambda: ChunkEnv(EpisodeEnv(Spec("t"), ScriptedEnv), 5) for _ in range(2)],
+                                   autoreset_mode=gym.vector.AutoresetMode.DISABLED)
     policy = DoubleVLA(DoubleConfig())
     noise = ExplorationNoise(NoiseConfig(mode=mode), policy.cfg.dim, 7)
     value = ValueHead(policy.cfg.dim)

@@ -8,7 +8,9 @@ Entry points other packages call:
 * :func:`list_tasks`, :data:`PERTURBATION_FAMILIES`, :func:`parse_perturb`.
 
 The Gymnasium ids ``savla/Tabletop-<task>-v0`` are registered on import, so
-``gymnasium.make("savla/Tabletop-left-cube-plate-v0")`` works too.
+``gymnasium.make("savla/Tabletop-left-cube-plate-v0")`` works too. The LIBERO suites
+(``libero_spatial``, ...) go to :mod:`savla.envs.libero` through the same functions; there a
+perturbation is part of the LIBERO-PLUS task name, so ``perturb`` must be None.
 """
 
 from __future__ import annotations
@@ -24,7 +26,16 @@ import gymnasium as gym  # noqa: E402
 from savla.envs.perturbations import LEVELS, PERTURBATION_FAMILIES, parse_perturb  # noqa: E402
 from savla.errors import SavlaError  # noqa: E402
 
-SUITES = ("tabletop",)
+TABLETOP = "tabletop"
+
+
+def _libero_suites() -> tuple[str, ...]:
+    from savla.envs.libero.tasks import SUITES as LIBERO_SUITES  # no LIBERO package needed
+
+    return tuple(LIBERO_SUITES)
+
+
+SUITES = (TABLETOP, *_libero_suites())
 
 __all__ = [
     "LEVELS",
@@ -47,14 +58,20 @@ def _check_suite(suite: str) -> None:
 def list_tasks(suite: str = "tabletop") -> list[str]:
     """Task names of a suite, in a fixed order."""
     _check_suite(suite)
+    if suite != TABLETOP:
+        from savla.envs.libero import list_libero_tasks
+
+        return list_libero_tasks(suite)
     from savla.envs.tabletop.tasks import TASKS
 
     return list(TASKS)
 
 
 def task_instruction(task: str, suite: str = "tabletop") -> str:
-    """The language instruction of a task."""
+    """The language instruction of a tabletop task (LIBERO names spell theirs with underscores)."""
     _check_suite(suite)
+    if suite != TABLETOP:
+        return task.split("_view_")[0].replace("_", " ")
     from savla.envs.tabletop.tasks import TASKS
 
     if task not in TASKS:
@@ -85,6 +102,15 @@ def make_env(
     ``msaa``, ``terminate_on_success``, ``control``).
     """
     _check_suite(suite)
+    if suite != TABLETOP:
+        if parse_perturb(perturb) is not None:
+            raise SavlaError("LIBERO perturbations are LIBERO-PLUS task names (see 'savla envs list'); use perturb=None")
+        from savla.envs.libero import make_libero_env
+
+        return make_libero_env(
+            task, suite=suite, image_size=image_size, depth=depth, camera_params=camera_params,
+            max_steps=max_steps, render_mode=render_mode, **kwargs,
+        )
     # validate before the simulator and GL load, so bad input fails fast with one line
     task_instruction(task, suite)
     parse_perturb(perturb)
@@ -110,6 +136,10 @@ def make_expert(env: gym.Env) -> Any:
     from savla.envs.tabletop.expert import TabletopExpert
 
     base = env.unwrapped
+    if type(base).__module__.startswith("savla.envs.libero"):
+        from savla.envs.libero import make_libero_expert
+
+        return make_libero_expert(env)
     if not isinstance(base, TabletopEnv):
         raise SavlaError(f"no scripted expert for {type(base).__name__}; experts exist for the tabletop suite")
     return TabletopExpert(base)
@@ -117,6 +147,14 @@ def make_expert(env: gym.Env) -> Any:
 
 def make_vector_env(tasks: list[str], **kwargs: Any) -> gym.vector.VectorEnv:
     """Many envs stepped together; see :func:`savla.envs.vector.make_vector_env`."""
+    suite = kwargs.get("suite", TABLETOP)
+    _check_suite(suite)
+    if suite != TABLETOP:
+        from savla.envs.libero import make_libero_vector_env
+
+        if parse_perturb(kwargs.pop("perturb", None)) is not None:
+            raise SavlaError("LIBERO perturbations are LIBERO-PLUS task names; use perturb=None")
+        return make_libero_vector_env(tasks, **kwargs)
     from savla.envs.vector import make_vector_env as _make
 
     return _make(tasks, **kwargs)

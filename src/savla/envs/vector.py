@@ -47,7 +47,8 @@ def make_vector_env(
     ``asynchronous`` picks ``AsyncVectorEnv`` (one subprocess per env; ``context`` is the
     multiprocessing start method, forkserver by default so no GL state is inherited) or
     ``SyncVectorEnv`` (in this process). ``render_threads`` sets llvmpipe threads per worker.
-    Other keyword arguments go to :func:`savla.envs.make_env`.
+    Other keyword arguments go to :func:`savla.envs.make_env`. As with any forkserver/spawn
+    pool, a script that builds an asynchronous vector env needs ``if __name__ == "__main__":``.
     """
     if not tasks:
         raise SavlaError("make_vector_env needs at least one task")
@@ -62,7 +63,8 @@ def make_vector_env(
     kwargs = dict(env_kwargs, perturb=perturb, image_size=image_size)
     if asynchronous:
         fns = [functools.partial(_worker_env, t, i, render_threads, kwargs) for i, t in enumerate(tasks)]
-        # Text spaces cannot live in shared memory, so observations travel through the pipes.
+        # Observations travel through the pipes: Gymnasium 1.x shared memory garbles Text spaces
+        # (instructions come back as padding), and 64x64 images are cheap to pickle.
         return gym.vector.AsyncVectorEnv(fns, shared_memory=False, context=context)
     from savla.envs import make_env
 

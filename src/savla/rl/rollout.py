@@ -3,9 +3,9 @@
 Every iteration starts all workers on fresh episodes, so an iteration depends only on the saved
 state (weights, optimisers, RNGs, episode counter): that is what makes ``--resume`` exact. Per chunk
 step: encode the batched observations once (frozen prefix, cached in the buffer), sample one chain
-per env, execute its first ``n_exec`` actions. A worker whose episode ends mid-chunk holds its
-final observation (autoreset off, see :mod:`savla.envs.episodes`) and is reset at the chunk
-boundary, so every episode starts on a fresh chunk. The chunk reward is the sum of its executed
+per env, execute its first ``n_exec`` actions in one worker call (:mod:`savla.rl.chunk_env`). A
+worker whose episode ends mid-chunk stops there and is reset at the chunk boundary (autoreset
+off), so every episode starts on a fresh chunk. The chunk reward is the sum of its executed
 step rewards; a time-limit end (or the end of the rollout) is bootstrapped with V(final obs).
 """
 

@@ -84,7 +84,7 @@ class RLParts:
 
 def build(cfg: RLConfig, policy: Any, specs: list[Any], steps_per_episode: int) -> RLParts:
     """Heads, optimisers, vector env, reward and collector around a loaded policy."""
-    from savla.envs.episodes import make_episode_vector_env
+    from savla.rl.chunk_env import make_chunk_vector_env
 
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed % 2**32)
@@ -101,7 +101,8 @@ def build(cfg: RLConfig, policy: Any, specs: list[Any], steps_per_episode: int) 
     env_kwargs: dict[str, Any] = {"image_size": cfg.rollout.image_size}
     if cfg.rollout.max_steps is not None:
         env_kwargs["max_steps"] = cfg.rollout.max_steps
-    vec = make_episode_vector_env([specs[i % len(specs)] for i in range(n)], asynchronous=cfg.rollout.asynchronous, **env_kwargs)
+    first = [specs[i % len(specs)] for i in range(n)]
+    vec = make_chunk_vector_env(first, int(policy.cfg.n_exec), asynchronous=cfg.rollout.asynchronous, **env_kwargs)
     reward = make_reward(cfg.reward.kind, n, cfg.reward.dense)
     collector = RolloutCollector(vec, policy, noise, value, reward, specs, cfg.rollout, seed=cfg.seed, episode_steps=steps_per_episode)
     update_gen = torch.Generator().manual_seed(cfg.seed + 1)
@@ -115,7 +116,7 @@ def _trainer_state(parts: RLParts) -> dict[str, Any]:
 def _public(metrics: dict[str, float]) -> dict[str, float]:
     keep = ("rollout/success_rate", "rollout/success_any", "rollout/return_mean", "rollout/episodes",
             "train/approx_kl", "train/clipfrac", "noise/std_mean")
-    return {k: metrics[k] for k in keep if k in metrics}
+    return {k: (None if math.isnan(metrics[k]) else metrics[k]) for k in keep if k in metrics}  # NaN is not JSON
 
 
 def train_rl(cfg: RLConfig, init: str | Path | None, out: str | Path, resume: bool = False) -> dict[str, Any]:

@@ -101,3 +101,28 @@ def evaluate_success(
     result = EvalResult(episodes=len(specs), successes=int(success.sum()), per_task=per_task, perturb=perturb)
     log.info("eval %s: success %.3f over %d episodes", perturb or "unperturbed", result.success_rate, result.episodes)
     return result
+
+
+def main(argv: list[str] | None = None) -> None:
+    """``python -m savla.train.sft_eval CKPT [--perturb camera:3] [--episodes 10]``: one JSON line."""
+    import argparse
+    import json
+
+    from savla.envs import list_tasks
+    from savla.models.checkpoint import load_policy
+
+    ap = argparse.ArgumentParser(description="success rate of a policy checkpoint on the tabletop suite")
+    ap.add_argument("checkpoint")
+    ap.add_argument("--episodes", type=int, default=10, help="episodes per task")
+    ap.add_argument("--perturb", default=None, help="family:level, e.g. camera:3")
+    ap.add_argument("--tasks", default=None, help="comma-separated tasks (default: all)")
+    ap.add_argument("--seed", type=int, default=10_000)
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO)
+    tasks = args.tasks.split(",") if args.tasks else list_tasks()
+    res = evaluate_success(load_policy(args.checkpoint), tasks, args.episodes, perturb=args.perturb, seed=args.seed)
+    print(json.dumps({"checkpoint": args.checkpoint, **res.to_dict()}))
+
+
+if __name__ == "__main__":
+    main()

@@ -2,9 +2,9 @@
 
 It drives OSC_POSE deltas through a fixed phase sequence (approach above the grasp point,
 descend, close, lift, carry over the destination, lower, open, retreat), holding the gripper
-pointing down with the fingers closing along world y (LIBERO's start orientation). Bowls are
-grasped by their rim wall at the +y or -y side, whichever is farther from the other objects (a
-bowl is wider than the open gripper); other objects at their centre, a little below their top. Goals are worked placement by placement (see :mod:`savla.envs.libero.goals`).
+pointing down. Bowls (wider than the open gripper) are grasped by their rim wall on the side
+(+-x or +-y, turning the wrist for x) with the most room between the fingers and the other
+objects; other objects at their centre, a little below their top. Goals are worked placement by placement (see :mod:`savla.envs.libero.goals`).
 
 Actions keep LIBERO's scale: position delta 1.0 = 5 cm of controller goal, rotation 1.0 = 0.5 rad.
 """
@@ -28,6 +28,12 @@ POS_SCALE: Final = 0.05  # metres of OSC goal per unit of action
 ROT_SCALE: Final = 0.5  # radians of OSC goal per unit of action
 # Gripper down, finger pads on either side along world y: columns are the gripper's x, y, z axes in world.
 DOWN: Final = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+PAD_HALF_SPAN: Final = 0.045  # finger pad centre to hand centre with the gripper open (m)
+
+
+def _yaw_matrix(yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -37,6 +43,7 @@ class ExpertConfig:
     clearance: float = 0.12  # approach / carry height above the higher of object and destination top
     rim_inset: float = 0.047  # bowls: grasp point distance from the bowl centre (on the rim wall)
     rim_height: float = 0.035  # bowls: grasp height above the bowl body origin (pads stay above the bottom)
+    min_room: float = 0.02  # bowls: horizontal room (m) a rim side needs around the fingers
     top_depth: float = 0.025  # other objects: grasp this far below the object's top
     release_gap: float = 0.02  # lower the object until its origin is this far above the destination top
     gain: float = 10.0  # position action per metre of error (clipped to [-1, 1])
@@ -86,14 +93,16 @@ class LiberoExpert:
         self._t = 0
         self._place: Placement | None = None
         self._hold_offset = np.zeros(3)  # eef - object origin, measured when the grasp closes
-        self._side: float | None = None  # bowls: which rim side (world y) is grasped
+        self._rim: np.ndarray | None = None  # bowls: grasp offset from the bowl centre (xy)
+        self._yaw = 0.0  # gripper yaw of the current grasp (0: pads along world y)
         self._safe_z = 0.0  # travel height of the current placement (world z)
 
     def reset(self) -> None:
         self.phase = "approach"
         self._t = 0
         self._place = None
-        self._side = None
+        self._rim = None
+        self._yaw = 0.0
 
     # --- privileged state ------------------------------------------------------------------------
     def _top(self, name: str) -> float:
@@ -108,31 +117,57 @@ class LiberoExpert:
             return float(d.xpos[b][2])
         return max(float(d.geom_xpos[g][2] + m.geom_rbound[g] * 0.5) for g in geoms)
 
-    def _rim_side(self, obj: str) -> float:
-        """+1 or -1: the side (world y) of the bowl whose rim is farther from every other body."""
-        inner, d = self.env.inner, self.env.sim.data
+    def _obstacle_geoms(self, obj: str) -> list[int]:
+        """Collision geoms of every object and fixture (with their moving parts) except ``obj``."""
+        inner, m = self.env.inner, self.env.sim.model
+        roots = {int(m.body_rootid[b]) for name, b in inner.obj_body_id.items() if name != obj}
+        own = int(m.body_rootid[inner.obj_body_id[obj]])
+        return [
+            g for g in range(m.ngeom)
+            if m.geom_contype[g] and int(m.body_rootid[m.geom_bodyid[g]]) in roots - {own}
+        ]
+
+    def _choose_rim_grasp(self, obj: str) -> tuple[np.ndarray, float]:
+        """Rim grasp offset (xy) and gripper yaw, the first side with room for hand and finger pads.
+
+        Sides in order of preference: the near rim (-x, wrist turned 90 deg, easiest to reach),
+        +-y (no wrist turn), the far rim (+x, near the arm's reach). Room is the smallest
+        horizontal distance from the pads / hand centre to the bounding sphere of any obstacle
+        geom that reaches above the grasp height; without ``min_room`` anywhere, the roomiest side.
+        """
+        m, d = self.env.sim.model, self.env.sim.data
         pos = self.env._geometry.position(obj)
-        others = [d.xpos[b][:2] for name, b in inner.obj_body_id.items() if name != obj]
-        if not others:
-            return 1.0
-        clearance = []
-        for side in (1.0, -1.0):
-            point = pos[:2] + np.array([0.0, side * self.cfg.rim_inset])
-            clearance.append(min(float(np.linalg.norm(point - o)) for o in others))
-        return 1.0 if clearance[0] >= clearance[1] else -1.0
+        z = pos[2] + self.cfg.rim_height
+        geoms = [g for g in self._obstacle_geoms(obj) if d.geom_xpos[g][2] + m.geom_rbound[g] > z - 0.01]
+        best: tuple[float, np.ndarray, float] | None = None
+        for offset, yaw in (((-1.0, 0.0), np.pi / 2), ((0.0, 1.0), 0.0), ((0.0, -1.0), 0.0), ((1.0, 0.0), np.pi / 2)):
+            radial = np.asarray(offset)
+            centre = pos[:2] + radial * self.cfg.rim_inset
+            points = [centre, centre + radial * PAD_HALF_SPAN, centre - radial * PAD_HALF_SPAN]
+            room = min(
+                (float(np.linalg.norm(p - d.geom_xpos[g][:2])) - float(m.geom_rbound[g]) for g in geoms for p in points),
+                default=1.0,
+            )
+            if room >= self.cfg.min_room:
+                return radial * self.cfg.rim_inset, yaw
+            if best is None or room > best[0]:
+                best = (room, radial * self.cfg.rim_inset, yaw)
+        assert best is not None
+        return best[1], best[2]
 
     def _grasp_point(self, obj: str) -> np.ndarray:
         pos = self.env._geometry.position(obj)
         if "bowl" in obj:
-            if self._side is None:
-                self._side = self._rim_side(obj)
-            return pos + np.array([0.0, self._side * self.cfg.rim_inset, self.cfg.rim_height])
+            if self._rim is None:
+                self._rim, self._yaw = self._choose_rim_grasp(obj)
+            return pos + np.array([self._rim[0], self._rim[1], self.cfg.rim_height])
         return np.array([pos[0], pos[1], self._top(obj) - self.cfg.top_depth])
 
     def _move(self, eef: np.ndarray, goal: np.ndarray, rot: np.ndarray, grip: float, gain: float) -> np.ndarray:
         a = np.zeros(contract.ACTION_DIM, dtype=np.float32)
         a[0:3] = np.clip(gain * (goal - eef), -1.0, 1.0)
-        a[3:6] = np.clip(self.cfg.rot_gain * rotation_error(DOWN, rot), -1.0, 1.0)
+        target = _yaw_matrix(self._yaw) @ DOWN
+        a[3:6] = np.clip(self.cfg.rot_gain * rotation_error(target, rot), -1.0, 1.0)
         a[contract.GRIPPER_INDEX] = grip
         return a
 
@@ -200,7 +235,8 @@ class LiberoExpert:
         # retreat: go up, then start on the next placement (if the goal has several)
         goal = np.array([eef[0], eef[1], safe_z])
         if abs(goal[2] - eef[2]) < cfg.tol * 2 or over:
-            self._side = None
+            self._rim = None
+            self._yaw = 0.0
             self._enter("approach")
         return self._move(eef, goal, rot, -1.0, cfg.gain)
 

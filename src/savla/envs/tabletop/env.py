@@ -109,6 +109,8 @@ class TabletopEnv(gym.Env):
         self.sample: int = 0
         self.episode_perturb: tuple[str, int] | None = self.perturb
         self.camera_offset = pert.CameraOffset()
+        self.dest_yaw = 0.0
+        self._expert: Any = None  # built on first expert_action() call
 
     # --- setup -----------------------------------------------------------------------------------
     def _ids(self) -> None:
@@ -208,8 +210,11 @@ class TabletopEnv(gym.Env):
         m.cam_pos[self.cam_ids["agentview"]] = cpos
         m.cam_quat[self.cam_ids["agentview"]] = cquat
         mujoco.mj_forward(m, d)
+        log.debug("reset %s: sample %d, perturbation %s", self.task.name, self.sample, self.episode_perturb)
 
         self._steps = 0
+        if self._expert is not None:
+            self._expert.reset()
         obs = self._observe()
         return obs, self._info(self.geometry())
 
@@ -271,6 +276,18 @@ class TabletopEnv(gym.Env):
             a = self.free_qpos[name]
             return self.data.qpos[a + 3 : a + 7].copy()
         return self.model.body_quat[self.body_ids[name]].copy()
+
+    def expert_action(self) -> np.ndarray:
+        """The scripted expert's next action (7,) for the current state.
+
+        The env keeps its own expert and resets it with every episode, so demos can be collected
+        inside vector-env workers: ``venv.call("expert_action")`` gives one action per env.
+        """
+        if self._expert is None:
+            from savla.envs.tabletop.expert import TabletopExpert
+
+            self._expert = TabletopExpert(self)
+        return self._expert.act({}, {"geometry": self.geometry()})
 
     def set_object_pos(self, name: str, pos: np.ndarray) -> None:
         """Teleport a pickable object (at rest, upright orientation kept) and recompute the state."""

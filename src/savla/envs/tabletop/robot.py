@@ -30,7 +30,7 @@ class ControlConfig:
     max_drot: float = 0.5  # radians of target rotation per control step at |action| = 1
     substeps: int = 10  # physics steps per control step (10 x 5 ms = 50 ms = 20 Hz)
     max_lead: float = 0.04  # the target may run at most this far ahead of the hand (m)
-    workspace_low: tuple[float, float, float] = (-0.42, -0.34, 0.004)  # eef target box (m)
+    workspace_low: tuple[float, float, float] = (-0.42, -0.34, 0.013)  # eef target box (m); fingertips stay above the table
     workspace_high: tuple[float, float, float] = (0.42, 0.36, 0.45)
 
     def __post_init__(self) -> None:

@@ -213,7 +213,7 @@ def build_mjcf(objects: list[ObjectSpec], render: RenderSettings, timestep: floa
   </default>
   <worldbody>
     <light name="key" pos="0.3 -0.5 1.6" dir="-0.2 0.3 -1" diffuse="0.55 0.55 0.55" specular="0.1 0.1 0.1" castshadow="{shadow}"/>
-    <geom name="floor" type="box" pos="0 0 -0.8" size="3 3 0.02" rgba="0.42 0.42 0.45 1" contype="0" conaffinity="0"/>
+    <geom name="floor" type="box" pos="0 0 -0.8" size="10 10 0.02" rgba="0.42 0.42 0.45 1" condim="6" friction="1 0.01 0.01"/>
     <geom name="table" type="box" size="{tx} {ty} 0.02" pos="0 {TABLE_CENTER_Y} -0.02" rgba="0.72 0.66 0.56 1"/>
     {legs}
     <camera name="agentview" pos="0 -0.8 0.6" xyaxes="1 0 0 0 0.6 0.8" fovy="45"/>

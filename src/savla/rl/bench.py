@@ -1,0 +1,121 @@
+"""How much the policy in the loop costs: bare vector-env rate vs. RL rollout rate, in one run.
+
+``bare``: the env package's vector env (:func:`savla.envs.make_vector_env`) stepped with random
+actions, one step per call, gymnasium's autoreset. ``chunk``: the RL workers
+(:mod:`savla.rl.chunk_env`) with random chunks, no policy. ``rollout``: the real
+:class:`~savla.rl.rollout.RolloutCollector` (prefix encoding, chain sampling, value, dense reward,
+buffer). All three run the same tasks with the same number of workers, measured after a warm-up.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from savla.models.noise import ExplorationNoise, NoiseConfig
+from savla.models.value import ValueHead
+from savla.rewards import make_reward
+from savla.rl.chunk_env import make_chunk_vector_env
+from savla.rl.rollout import RolloutCollector, RolloutConfig
+
+log = logging.getLogger(__name__)
+
+
+def _tasks(num_envs: int) -> list[str]:
+    from savla.envs import list_tasks
+
+    names = list_tasks()
+    return [names[i % len(names)] for i in range(num_envs)]
+
+
+def bare_rate(tasks: list[str], steps: int, image_size: int, asynchronous: bool) -> float:
+    """Env steps per second of the plain vector env under random actions."""
+    from savla.envs import make_vector_env
+
+    vec = make_vector_env(tasks, image_size=image_size, asynchronous=asynchronous)
+    try:
+        vec.reset(seed=0)
+        rng = np.random.default_rng(0)
+        vec.step(rng.uniform(-1, 1, (len(tasks), 7)).astype(np.float32))  # warm-up
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            vec.step(rng.uniform(-1, 1, (len(tasks), 7)).astype(np.float32))
+        return steps * len(tasks) / (time.perf_counter() - t0)
+    finally:
+        vec.close()
+
+
+def chunk_rate(vec: Any, specs: list[Any], n_exec: int, chunks: int) -> float:
+    """Env steps per second of the chunk workers under random chunks (resets at boundaries)."""
+    n = vec.num_envs
+    rng = np.random.default_rng(0)
+    vec.set_attr("pending", [specs[i % len(specs)] for i in range(n)])
+    vec.reset(seed=list(range(n)))
+    steps, t0 = 0, time.perf_counter()
+    for c in range(chunks):
+        _, _, te, tr, info = vec.step(rng.uniform(-1, 1, (n, n_exec, 7)).astype(np.float32))
+        steps += int(np.sum(info["executed"]))
+        done = np.asarray(te) | np.asarray(tr)
+        if done.any():
+            vec.set_attr("pending", [specs[i % len(specs)] if done[i] else None for i in range(n)])
+            vec.reset(seed=[1000 + c * n + i if done[i] else None for i in range(n)], options={"reset_mask": done})
+    return steps / (time.perf_counter() - t0)
+
+
+def bench_rollout(
+    num_envs: int = 2,
+    iterations: int = 3,
+    *,
+    chunks_per_iter: int = 8,
+    policy_path: str | Path | None = None,
+    asynchronous: bool = True,
+    noise: str = "scan",
+) -> dict[str, float]:
+    """Measure bare, chunk-worker and policy-in-the-loop env rates; returns a flat dict."""
+    from savla.envs.eval_sets import make_eval_set
+    from savla.models.checkpoint import load_policy
+    from savla.models.policy import FlowMatchingPolicy, PolicyConfig
+
+    policy = load_policy(policy_path) if policy_path else FlowMatchingPolicy(PolicyConfig()).eval()
+    policy.freeze_for_rl()
+    n_exec, image_size = int(policy.cfg.n_exec), int(policy.cfg.image_size)
+    tasks = _tasks(num_envs)
+    specs = make_eval_set(sorted(set(tasks)), ["none"], [], 1, 0)
+    bare = bare_rate(tasks, iterations * chunks_per_iter * n_exec, image_size, asynchronous)
+
+    vec = make_chunk_vector_env([specs[i % len(specs)] for i in range(num_envs)], n_exec,
+                                asynchronous=asynchronous, image_size=image_size)
+    try:
+        chunk = chunk_rate(vec, specs, n_exec, iterations * chunks_per_iter)
+        cfg = RolloutConfig(num_envs=num_envs, chunks_per_iter=chunks_per_iter, asynchronous=asynchronous)
+        head = ExplorationNoise(NoiseConfig(mode=noise), int(policy.cfg.width), int(policy.cfg.action_dim))
+        value = ValueHead(int(policy.cfg.width))
+        collector = RolloutCollector(vec, policy, head, value, make_reward("dense", num_envs), specs, cfg,
+                                     seed=0, episode_steps=chunks_per_iter * n_exec)
+        collector.collect(0)  # warm-up: caches instruction embeddings, allocator, workers
+        steps = wall = env_s = policy_s = 0.0
+        for it in range(iterations):
+            _, stats = collector.collect(it)
+            steps += stats["rollout/env_steps"]
+            wall += stats["time/rollout_s"]
+            env_s += stats["time/env_s"]
+            policy_s += stats["time/policy_s"]
+    finally:
+        vec.close()
+    rollout = steps / wall
+    return {
+        "num_envs": float(num_envs),
+        "torch_threads": float(torch.get_num_threads()),
+        "bare_env_steps_per_s": bare,
+        "chunk_env_steps_per_s": chunk,
+        "rollout_env_steps_per_s": rollout,
+        "ratio": rollout / bare,
+        "ratio_vs_chunk_workers": rollout / chunk,
+        "policy_ms_per_chunk": 1e3 * policy_s / (iterations * chunks_per_iter),
+        "env_ms_per_chunk": 1e3 * env_s / (iterations * chunks_per_iter),
+    }

@@ -1,0 +1,86 @@
+"""`savla train rl` end to end on the real env and policy; kill -9 then --resume replays exactly."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from savla.utils.run_dir import read_metrics
+
+ROOT = Path(__file__).resolve().parents[2]
+SMOKE = ROOT / "configs" / "rl" / "smoke.yaml"
+
+
+@pytest.fixture(scope="module")
+def tiny_policy(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from savla.models.checkpoint import save_policy
+    from savla.models.policy import FlowMatchingPolicy, PolicyConfig
+
+    cfg = PolicyConfig(vision="vit", vit_width=32, vit_depth=1, width=32, heads=2, prefix_depth=1,
+                       expert_depth=1, max_lang_tokens=8, fusion_heads=2)
+    return save_policy(FlowMatchingPolicy(cfg), tmp_path_factory.mktemp("sft") / "policy")
+
+
+def _cmd(*args: str) -> list[str]:
+    return [sys.executable, "-m", "savla.cli.main", "train", "rl", *args]
+
+
+def _env() -> dict[str, str]:
+    return {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+
+
+def _comparable(run: Path) -> list[dict]:
+    """Metrics without wall-clock timings (those legitimately differ between runs); NaN -> None."""
+    clean = lambda v: None if isinstance(v, float) and math.isnan(v) else v  # noqa: E731
+    return [{k: clean(v) for k, v in m.items() if not k.startswith("time/")} for m in read_metrics(run)]
+
+
+def test_train_rl_smoke_then_kill_and_resume_is_exact(tiny_policy: Path, tmp_path: Path) -> None:
+    common = ["--config", str(SMOKE), "--init", str(tiny_policy)]
+    overrides = ["iterations=3", "rollout.asynchronous=false"]
+    full, killed = tmp_path / "full", tmp_path / "killed"
+    # the interrupted run starts first; the uninterrupted one runs beside it
+    victim = subprocess.Popen(_cmd(*common, "--out", str(killed), *overrides), cwd=ROOT, env=_env(),
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    ref = subprocess.Popen(_cmd(*common, "--out", str(full), *overrides), cwd=ROOT, env=_env(),
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    pointer = killed / "checkpoints" / "latest"
+    deadline = time.time() + 120
+    while time.time() < deadline and victim.poll() is None:
+        if pointer.is_file() and pointer.read_text().strip() == "iter_000001":
+            break
+        time.sleep(0.01)
+    assert victim.poll() is None, f"run ended before it could be killed: {victim.communicate()[1][-2000:]}"
+    os.kill(victim.pid, signal.SIGKILL)
+    victim.wait()
+    assert victim.returncode == -signal.SIGKILL
+
+    out, err = ref.communicate(timeout=180)
+    assert ref.returncode == 0, err[-3000:]
+    result = json.loads(out.strip().splitlines()[-1])  # the smoke run: last line is the JSON summary
+    assert result["iterations"] == 3 and Path(result["checkpoint"]).name == "iter_000003"
+    assert (Path(result["checkpoint"]) / "policy" / "model.safetensors").is_file()
+
+    resumed = subprocess.run(_cmd("--out", str(killed), "--resume"), cwd=ROOT, env=_env(),
+                             capture_output=True, text=True, timeout=180)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert "resuming from" in resumed.stderr and "(iteration 3)" not in resumed.stderr
+    a, b = _comparable(full), _comparable(killed)
+    assert [m["step"] for m in b] == [0, 1, 2]
+    assert a == b
+    assert all("noise/scan_floor_mean" in m and "train/approx_kl" in m for m in a)
+
+
+def test_resume_without_checkpoint_is_a_one_line_error(tmp_path: Path) -> None:
+    (tmp_path / "config.yaml").write_text("iterations: 1\n")
+    r = subprocess.run(_cmd("--out", str(tmp_path), "--resume"), cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2
+    assert r.stderr.strip().startswith("savla: error:") and len(r.stderr.strip().splitlines()) == 1
