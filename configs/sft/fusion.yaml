@@ -4,11 +4,12 @@ policy:
   vision: efficientnet
   fusion: on
   spatial_checkpoint: runs/spatial/default/checkpoint   # written by `savla train spatial --config configs/spatial/default.yaml`
-steps: 8000
+steps: 1800           # ~6 epochs of 600 demos (20k frames); ~45 min on a shared 2-core CPU
 batch_size: 64
-lr: 3.0e-4
+lr: 5.0e-4
+ema_decay: 0.995      # short run: average over the last ~200 steps, not 1000
 warmup_steps: 300
-val_every: 1000
-ckpt_every: 1000
+val_every: 600
+ckpt_every: 600
 eval_every: 0
 final_eval_episodes: 10   # per task

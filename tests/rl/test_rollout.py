@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 import gymnasium as gym
 import numpy as np
+import pytest
 import torch
 
 from double import DoubleConfig, DoubleVLA
@@ -52,24 +53,30 @@ class ScriptedEnv(gym.Env):
         return self._obs(), 0.0, success, self.kind == 1 and self.steps == 12, self._info(success)
 
 
-def _collector(chunks: int = 4, mode: str = "sde"):
+def _vec(n: int) -> gym.vector.VectorEnv:
+    return gym.vector.SyncVectorEnv([lambda: ChunkEnv(EpisodeEnv(Spec("t"), ScriptedEnv), 5) for _ in range(n)],
+                                    autoreset_mode=gym.vector.AutoresetMode.DISABLED)
+
+
+def _collector(chunks: int = 4, mode: str = "sde", pipeline: bool = False):
     torch.manual_seed(0)
-    vec = gym.vector.SyncVectorEnv([lambda: ChunkEnv(EpisodeEnv(Spec("t"), ScriptedEnv), 5) for _ in range(2)],
-                                   autoreset_mode=gym.vector.AutoresetMode.DISABLED)
+    vec = [_vec(1), _vec(1)] if pipeline else _vec(2)
+    reward = [make_reward("sparse", 1), make_reward("sparse", 1)] if pipeline else make_reward("sparse", 2)
     policy = DoubleVLA(DoubleConfig())
     noise = ExplorationNoise(NoiseConfig(mode=mode), policy.cfg.dim, 7)
     value = ValueHead(policy.cfg.dim)
     torch.nn.init.normal_(value.net[-1].weight)
     cfg = RolloutConfig(num_envs=2, chunks_per_iter=chunks, asynchronous=False)
-    return RolloutCollector(vec, policy, noise, value, make_reward("sparse", 2), [Spec("t")], cfg, seed=0, episode_steps=12)
+    return RolloutCollector(vec, policy, noise, value, reward, [Spec("t")], cfg, seed=0, episode_steps=12)
 
 
-def test_chunk_boundaries_termination_and_truncation() -> None:
-    col = _collector()
+@pytest.mark.parametrize("pipeline", [False, True])
+def test_chunk_boundaries_termination_and_truncation(pipeline: bool) -> None:
+    col = _collector(pipeline=pipeline)
     try:
         buf, stats = col.collect(0)
     finally:
-        col.vec.close()
+        col.close()
     raw = buf.raw()
     # env 0: terminates mid-chunk 1 (step 7), restarts at chunk 2, terminates again in chunk 3
     assert raw["terminated"][:, 0].tolist() == [False, True, False, True]
@@ -95,7 +102,7 @@ def test_first_minibatch_ratio_is_one_and_update_moves_policy() -> None:
     try:
         stats = train_iteration(col, ppo, 0, torch.Generator().manual_seed(0))
     finally:
-        col.vec.close()
+        col.close()
     assert stats["train/first_ratio_max_dev"] < 1e-4
     assert stats["train/minibatches"] == 4
     assert any((a != b).any() for a, b in zip(before, col.policy.parameters()))

@@ -50,8 +50,16 @@ def _list(args: argparse.Namespace) -> int:
     from savla.envs.perturbations import describe_levels
 
     levels = describe_levels()
+    suites: dict[str, dict[str, str]] = {}
+    unavailable: dict[str, str] = {}
+    for s in SUITES:
+        try:
+            suites[s] = {t: task_instruction(t, s) for t in list_tasks(s)}
+        except SavlaError as exc:  # an optional backend (LIBERO) that is not installed
+            unavailable[s] = str(exc)
     data = {
-        "suites": {s: {t: task_instruction(t, s) for t in list_tasks(s)} for s in SUITES},
+        "suites": suites,
+        "unavailable": unavailable,
         "perturbations": {f: levels[f] for f in PERTURBATION_FAMILIES},
     }
     if args.json:
@@ -61,6 +69,8 @@ def _list(args: argparse.Namespace) -> int:
         print(f"suite {suite} ({len(tasks)} tasks)")
         for task, instruction in tasks.items():
             print(f"  {task:22s} {instruction}")
+    for suite, why in data["unavailable"].items():
+        print(f"suite {suite}: not available ({why})")
     print("perturbation families (use --perturb family:level)")
     for family, lines in data["perturbations"].items():
         print(f"  {family}")

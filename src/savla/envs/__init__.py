@@ -30,8 +30,10 @@ TABLETOP = "tabletop"
 
 
 def _libero_suites() -> tuple[str, ...]:
-    from savla.envs.libero.tasks import SUITES as LIBERO_SUITES  # no LIBERO package needed
-
+    try:
+        from savla.envs.libero.tasks import SUITES as LIBERO_SUITES  # no LIBERO package needed
+    except ImportError:  # the backend is optional; tabletop works without it
+        return ()
     return tuple(LIBERO_SUITES)
 
 

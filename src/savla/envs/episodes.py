@@ -2,20 +2,22 @@
 
 Evaluation sets and few-shot training subsets are lists of ``EpisodeSpec(task, family, level,
 sample)``: each episode may need a different task and perturbation. :class:`EpisodeEnv` keeps one
-underlying env per (task, perturbation) and, at every reset (including a vector env's autoreset),
+underlying env per task (the perturbation is a reset option) and, at every reset (including a vector env's autoreset),
 starts the episode named by its ``pending`` attribute, set per worker with ``VectorEnv.set_attr``.
 After an episode ends, further steps hold the final observation until the worker is reset, so a
-caller executing action chunks can reset finished workers at chunk boundaries (autoreset off).
+caller executing action chunks resets finished workers at chunk boundaries (``reset_mask``).
 """
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Sequence
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
+from savla.envs.vector import configure_worker_threads
 from savla.errors import SavlaError
 
 
@@ -28,27 +30,30 @@ def spec_perturb(spec: Any) -> str | None:
 
 
 class EpisodeEnv(gym.Env):
-    """Delegates to a cached env per (task, perturbation); which episode comes next is ``pending``."""
+    """Delegates to a cached env per task; which episode comes next is ``pending``."""
 
     metadata = {"render_modes": []}
 
     def __init__(self, first: Any, make: Callable[..., gym.Env], env_kwargs: dict[str, Any] | None = None) -> None:
         self._make = make
         self._env_kwargs = dict(env_kwargs or {})
-        self._envs: dict[tuple[str, str | None], gym.Env] = {}
+        self._envs: dict[str, gym.Env] = {}
         self.pending: Any = first
         self.current: Any = None
         self._final: tuple[Any, dict[str, Any]] | None = None
-        self._final_flags: tuple[bool, bool] = (False, False)
         env = self._env_for(first)
         self.observation_space = env.observation_space
         self.action_space = env.action_space
 
     def _env_for(self, spec: Any) -> gym.Env:
-        key = (spec.task, spec_perturb(spec))
-        if key not in self._envs:
-            self._envs[key] = self._make(spec.task, perturb=key[1], **self._env_kwargs)
-        return self._envs[key]
+        if spec.task not in self._envs:
+            self._envs[spec.task] = self._make(spec.task, **self._env_kwargs)
+        return self._envs[spec.task]
+
+    @property
+    def active_env(self) -> gym.Env:
+        """The env playing the current episode (for in-process inspection, e.g. an expert)."""
+        return self._env_for(self.current)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
@@ -57,23 +62,25 @@ class EpisodeEnv(gym.Env):
         self.current, self.pending = self.pending, None
         self._final = None
         opts = dict(options or {})
-        opts["sample"] = int(self.current.sample)
+        opts.update(sample=int(self.current.sample), perturb=spec_perturb(self.current))
         obs, info = self._env_for(self.current).reset(seed=seed, options=opts)
-        info = dict(info)
-        info["episode_spec"] = self.current
-        return obs, info
+        return obs, dict(info, episode_done=False, terminated=False, held=False)
 
     def step(self, action: np.ndarray):
+        """Step the current episode; its end is reported in ``info``, never to the vector env.
+
+        ``info["episode_done"]`` is True from the step the episode ends on, and ``info["held"]``
+        on the steps after it, which hold the final observation without simulating. The vector
+        env never sees a done flag, so it never autoresets; the caller resets at chunk boundaries.
+        """
         if self._final is not None:
-            # The episode ended mid-chunk: hold still until the caller resets this worker at the
-            # next chunk boundary, so every episode starts on a fresh chunk.
             obs, info = self._final
-            return obs, 0.0, self._final_flags[0], self._final_flags[1], info
+            return obs, 0.0, False, False, info
         obs, reward, terminated, truncated, info = self._env_for(self.current).step(action)
+        info = dict(info, episode_done=bool(terminated or truncated), terminated=bool(terminated), held=False)
         if terminated or truncated:
             self._final = (obs, dict(info, held=True))
-            self._final_flags = (bool(terminated), bool(truncated))
-        return obs, reward, terminated, truncated, info
+        return obs, reward, False, False, info
 
     def close(self) -> None:
         for env in self._envs.values():
@@ -85,13 +92,23 @@ def make_episode_vector_env(
     first_specs: Sequence[Any],
     *,
     asynchronous: bool = True,
+    render_threads: int = 1,
     **env_kwargs: Any,
 ) -> gym.vector.VectorEnv:
     """One :class:`EpisodeEnv` worker per entry of ``first_specs`` (their first episodes)."""
     from savla.envs import make_env
 
-    fns = [lambda s=s: EpisodeEnv(s, make_env, env_kwargs) for s in first_specs]
     mode = gym.vector.AutoresetMode.DISABLED  # the caller resets finished workers at chunk boundaries
-    if asynchronous and len(fns) > 1:
-        return gym.vector.AsyncVectorEnv(fns, autoreset_mode=mode)
-    return gym.vector.SyncVectorEnv(fns, autoreset_mode=mode)
+    if asynchronous and len(first_specs) > 1:
+        fns = [functools.partial(_worker, s, render_threads, env_kwargs) for s in first_specs]
+        # Text spaces cannot live in shared memory; forkserver so no GL state is inherited.
+        return gym.vector.AsyncVectorEnv(fns, shared_memory=False, context="forkserver", autoreset_mode=mode)
+    return gym.vector.SyncVectorEnv([functools.partial(EpisodeEnv, s, make_env, env_kwargs) for s in first_specs], autoreset_mode=mode)
+
+
+def _worker(first: Any, render_threads: int, env_kwargs: dict[str, Any]) -> EpisodeEnv:
+    """Runs in the worker process: one rendering thread per worker, before any GL context exists."""
+    configure_worker_threads(render_threads)
+    from savla.envs import make_env
+
+    return EpisodeEnv(first, make_env, env_kwargs)

@@ -22,11 +22,16 @@ from savla.errors import SavlaError
 WORKER_THREAD_VARS = ("LP_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
 
 
-def _worker_env(task: str, index: int, render_threads: int, kwargs: dict[str, Any]) -> gym.Env:
-    """Runs inside the worker before any GL context exists, so the thread settings take effect."""
+def configure_worker_threads(render_threads: int = 1) -> None:
+    """Call in a worker before any GL context exists: llvmpipe/OpenMP/BLAS threads per worker."""
     for var in WORKER_THREAD_VARS:
         os.environ.setdefault(var, str(render_threads) if var == "LP_NUM_THREADS" else "1")
     os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+def _worker_env(task: str, index: int, render_threads: int, kwargs: dict[str, Any]) -> gym.Env:
+    """Runs inside the worker before any GL context exists, so the thread settings take effect."""
+    configure_worker_threads(render_threads)
     from savla.envs import make_env
 
     return make_env(task, vector_index=index, **kwargs)

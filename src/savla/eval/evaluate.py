@@ -82,8 +82,8 @@ def evaluate(
                 for w, e in enumerate(slot_episode):
                     if e in frames and not done[w]:
                         frames[e].append(np.array(obs["agentview"][w]))
-                obs, _, term, trunc, info = vec.step(chunk[:, j])
-                newly = (term | trunc) & ~done
+                obs, _, _, _, info = vec.step(chunk[:, j])
+                newly = np.asarray(info["episode_done"], dtype=bool) & ~done
                 geo_success = np.asarray(info["success"], dtype=bool)
                 success |= geo_success & ~done  # the predicate held at some step of the episode
                 steps += ~done

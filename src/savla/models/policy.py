@@ -16,7 +16,6 @@ can be cached in the rollout buffer as a :class:`Prefix`.
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -363,7 +362,3 @@ def _load_spatial(path: str | None) -> nn.Module:
     from savla.models.spatial import load_spatial_encoder
 
     return load_spatial_encoder(path)
-
-
-def policy_config_dict(cfg: PolicyConfig) -> dict[str, Any]:
-    return dataclasses.asdict(cfg)

@@ -67,6 +67,35 @@ def chunk_rate(vec: Any, specs: list[Any], n_exec: int, chunks: int) -> float:
     return steps / (time.perf_counter() - t0)
 
 
+def rollout_rate(policy: Any, specs: list[Any], num_envs: int, iterations: int, chunks_per_iter: int,
+                 asynchronous: bool, pipeline: bool, noise: str) -> dict[str, float]:
+    """Env steps per second of the RL collector (policy in the loop), after one warm-up iteration."""
+    from savla.rl.trainer import group_sizes
+
+    n_exec, image_size = int(policy.cfg.n_exec), int(policy.cfg.image_size)
+    sizes = group_sizes(num_envs, pipeline)
+    vecs = [make_chunk_vector_env([specs[i % len(specs)] for i in range(k)], n_exec, asynchronous=asynchronous,
+                                  image_size=image_size) for k in sizes]
+    cfg = RolloutConfig(num_envs=num_envs, chunks_per_iter=chunks_per_iter, asynchronous=asynchronous, pipeline=pipeline)
+    head = ExplorationNoise(NoiseConfig(mode=noise), int(policy.cfg.width), int(policy.cfg.action_dim))
+    value = ValueHead(int(policy.cfg.width))
+    collector = RolloutCollector(vecs, policy, head, value, [make_reward("dense", k) for k in sizes], specs, cfg,
+                                 seed=0, episode_steps=chunks_per_iter * n_exec)
+    try:
+        collector.collect(0)  # warm-up: instruction embeddings, allocator, worker start-up
+        steps = wall = wait = pol = 0.0
+        for it in range(iterations):
+            _, stats = collector.collect(it)
+            steps += stats["rollout/env_steps"]
+            wall += stats["time/rollout_s"]
+            wait += stats["time/env_wait_s"]
+            pol += stats["time/policy_s"]
+    finally:
+        collector.close()
+    chunks = iterations * chunks_per_iter
+    return {"env_steps_per_s": steps / wall, "policy_ms_per_chunk": 1e3 * pol / chunks, "env_wait_ms_per_chunk": 1e3 * wait / chunks}
+
+
 def bench_rollout(
     num_envs: int = 2,
     iterations: int = 3,
@@ -76,7 +105,7 @@ def bench_rollout(
     asynchronous: bool = True,
     noise: str = "scan",
 ) -> dict[str, float]:
-    """Measure bare, chunk-worker and policy-in-the-loop env rates; returns a flat dict."""
+    """Bare, chunk-worker and policy-in-the-loop env rates (serial and pipelined); a flat dict."""
     from savla.envs.eval_sets import make_eval_set
     from savla.models.checkpoint import load_policy
     from savla.models.policy import FlowMatchingPolicy, PolicyConfig
@@ -87,35 +116,23 @@ def bench_rollout(
     tasks = _tasks(num_envs)
     specs = make_eval_set(sorted(set(tasks)), ["none"], [], 1, 0)
     bare = bare_rate(tasks, iterations * chunks_per_iter * n_exec, image_size, asynchronous)
-
-    vec = make_chunk_vector_env([specs[i % len(specs)] for i in range(num_envs)], n_exec,
-                                asynchronous=asynchronous, image_size=image_size)
+    vec = make_chunk_vector_env([specs[i % len(specs)] for i in range(num_envs)], n_exec, asynchronous=asynchronous,
+                                image_size=image_size)
     try:
         chunk = chunk_rate(vec, specs, n_exec, iterations * chunks_per_iter)
-        cfg = RolloutConfig(num_envs=num_envs, chunks_per_iter=chunks_per_iter, asynchronous=asynchronous)
-        head = ExplorationNoise(NoiseConfig(mode=noise), int(policy.cfg.width), int(policy.cfg.action_dim))
-        value = ValueHead(int(policy.cfg.width))
-        collector = RolloutCollector(vec, policy, head, value, make_reward("dense", num_envs), specs, cfg,
-                                     seed=0, episode_steps=chunks_per_iter * n_exec)
-        collector.collect(0)  # warm-up: caches instruction embeddings, allocator, workers
-        steps = wall = env_s = policy_s = 0.0
-        for it in range(iterations):
-            _, stats = collector.collect(it)
-            steps += stats["rollout/env_steps"]
-            wall += stats["time/rollout_s"]
-            env_s += stats["time/env_s"]
-            policy_s += stats["time/policy_s"]
     finally:
         vec.close()
-    rollout = steps / wall
+    serial = rollout_rate(policy, specs, num_envs, iterations, chunks_per_iter, asynchronous, False, noise)
+    piped = rollout_rate(policy, specs, num_envs, iterations, chunks_per_iter, asynchronous, True, noise) if num_envs >= 2 else serial
+    best = max(serial["env_steps_per_s"], piped["env_steps_per_s"])
     return {
         "num_envs": float(num_envs),
         "torch_threads": float(torch.get_num_threads()),
-        "bare_env_steps_per_s": bare,
+        "policy_ms_per_chunk": serial["policy_ms_per_chunk"],
         "chunk_env_steps_per_s": chunk,
-        "rollout_env_steps_per_s": rollout,
-        "ratio": rollout / bare,
-        "ratio_vs_chunk_workers": rollout / chunk,
-        "policy_ms_per_chunk": 1e3 * policy_s / (iterations * chunks_per_iter),
-        "env_ms_per_chunk": 1e3 * env_s / (iterations * chunks_per_iter),
+        "rollout_serial_env_steps_per_s": serial["env_steps_per_s"],
+        "rollout_pipelined_env_steps_per_s": piped["env_steps_per_s"],
+        "bare_env_steps_per_s": bare,
+        "rollout_env_steps_per_s": best,
+        "ratio": best / bare,
     }

@@ -90,7 +90,7 @@ def make_chunk_vector_env(
     """One chunk-stepping worker per spec (their first episodes); autoreset off."""
     fns = [functools.partial(_chunk_worker, s, n_exec, dict(env_kwargs)) for s in first_specs]
     mode = gym.vector.AutoresetMode.DISABLED
-    if asynchronous and len(fns) > 1:
+    if asynchronous:
         # Text spaces (the instruction) cannot live in shared memory; forkserver inherits no GL state.
         return gym.vector.AsyncVectorEnv(fns, shared_memory=False, context="forkserver", autoreset_mode=mode)
     return gym.vector.SyncVectorEnv(fns, autoreset_mode=mode)

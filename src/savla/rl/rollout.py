@@ -14,6 +14,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -37,7 +38,7 @@ class RolloutConfig:
 
     tasks: list[str] = field(default_factory=list)
     """Training tasks; empty = every task of the suite."""
-    perturb: list[str] = field(default_factory=lambda: ["none"])
+    perturb: list[str] = field(default_factory=lambda: ["none", "camera:3", "robot_init:3", "layout:3"])
     """Perturbation cells ``family:level`` (``none`` = unperturbed) the training episodes come from."""
     train_subset: int = 3
     """Few-shot training set: this many samples per (task, perturbation) cell."""
@@ -53,6 +54,8 @@ class RolloutConfig:
     """Camera resolution; must match the policy's."""
     asynchronous: bool = True
     """Run workers in subprocesses (False: in-process, for tiny tests)."""
+    pipeline: bool = True
+    """Split the workers into two groups and overlap one group's env steps with the other's inference."""
     stochastic_steps: StochasticSteps = "all"
     """all: every denoising step draws noise (joint log-prob); one: a random step per chunk."""
 
@@ -95,8 +98,50 @@ class EpisodeStats:
         self.ret[mask], self.length[mask], self.success[mask] = 0.0, 0, False
 
 
+@dataclass
+class _Group:
+    """Workers stepped together (one vector env) and their own reward state."""
+
+    vec: Any
+    reward: Any
+    offset: int  # index of the group's first worker in the buffer's env axis
+    obs: dict[str, Any] = field(default_factory=dict)
+    ep: EpisodeStats = field(default_factory=lambda: EpisodeStats.zeros(0))
+    pending: Any = None  # actions sent, not yet waited for (sync vector envs)
+
+    @property
+    def n(self) -> int:
+        return int(self.vec.num_envs)
+
+    def send(self, actions: np.ndarray) -> None:
+        if hasattr(self.vec, "step_async"):
+            self.vec.step_async(actions)
+        else:
+            self.pending = actions
+
+    def wait(self) -> tuple[Any, ...]:
+        if hasattr(self.vec, "step_wait"):
+            return self.vec.step_wait()
+        actions, self.pending = self.pending, None
+        return self.vec.step(actions)
+
+
+@dataclass
+class _Decision:
+    """What the policy chose for one group at one chunk step."""
+
+    prefix: Any
+    values: torch.Tensor  # (n,)
+    chain: Any  # ChainSample
+
+
 class RolloutCollector:
-    """Plays the training episodes in ``vec`` and fills a :class:`RolloutBuffer` per iteration."""
+    """Plays the training episodes and fills a :class:`RolloutBuffer` per iteration.
+
+    ``vec`` / ``reward`` may be lists (groups of workers). With two groups the loop is pipelined:
+    while one group's workers execute their chunk, the policy computes the other group's next
+    chunk, so env stepping and inference overlap instead of alternating.
+    """
 
     def __init__(
         self,
@@ -113,10 +158,19 @@ class RolloutCollector:
     ) -> None:
         if not specs:
             raise ValueError("no training episodes")
-        self.vec, self.policy, self.noise, self.value, self.reward = vec, policy, noise, value, reward
+        vecs = list(vec) if isinstance(vec, (list, tuple)) else [vec]
+        rewards = list(reward) if isinstance(reward, (list, tuple)) else [reward]
+        if len(vecs) != len(rewards):
+            raise ValueError("one reward object per group of workers")
+        self.groups: list[_Group] = []
+        offset = 0
+        for v, r in zip(vecs, rewards):
+            self.groups.append(_Group(v, r, offset))
+            offset += int(v.num_envs)
+        self.policy, self.noise, self.value = policy, noise, value
         self.specs = list(specs)
         self.cfg = cfg
-        self.num_envs = int(vec.num_envs)
+        self.num_envs = offset
         self.n_exec = int(policy.cfg.n_exec)
         self.seed = seed
         self.chunks = cfg.chunks_per_iter or math.ceil(episode_steps / self.n_exec)
@@ -134,131 +188,155 @@ class RolloutCollector:
         self.rng.bit_generator.state = state["np_rng"]
         self.episodes_started = int(state["episodes_started"])
 
+    def close(self) -> None:
+        for g in self.groups:
+            g.vec.close()
+
     # ------------------------------------------------------------------ env plumbing
-    def _reset(self, mask: np.ndarray | None) -> tuple[dict[str, Any], dict[str, Any]]:
-        """Start the next training episodes on the workers in ``mask`` (all when None)."""
-        n = self.num_envs
-        which = np.arange(n) if mask is None else np.flatnonzero(mask)
-        pending: list[Any] = [None] * n
-        seeds: list[int | None] = [None] * n
+    def _reset(self, g: _Group, mask: np.ndarray | None) -> None:
+        """Start the next training episodes on the group's workers in ``mask`` (all when None)."""
+        which = np.arange(g.n) if mask is None else np.flatnonzero(mask)
+        pending: list[Any] = [None] * g.n
+        seeds: list[int | None] = [None] * g.n
         for w in which:
             pending[w] = self.specs[int(self.rng.integers(len(self.specs)))]
             seeds[w] = self.seed * 1_000_003 + self.episodes_started
             self.episodes_started += 1
-        self.vec.set_attr("pending", pending)
+        g.vec.set_attr("pending", pending)
         if mask is None:
-            obs, info = self.vec.reset(seed=seeds)
+            g.obs, info = g.vec.reset(seed=seeds)
         else:
-            obs, info = self.vec.reset(seed=seeds, options={"reset_mask": np.asarray(mask, dtype=bool)})
-        self.reward.reset(info["geometry"], None if mask is None else mask)
-        return obs, info
+            g.obs, info = g.vec.reset(seed=seeds, options={"reset_mask": np.asarray(mask, dtype=bool)})
+        g.reward.reset(info["geometry"], mask)
 
-    @torch.no_grad()
     def _encode(self, obs: dict[str, Any]) -> Any:
         return self.policy.encode_prefix(self.policy.preprocess(obs)).detach()
 
-    @torch.no_grad()
-    def _values_of(self, obs: dict[str, Any], idx: np.ndarray) -> torch.Tensor:
-        """(N,) V of the observations of workers ``idx`` (0 elsewhere)."""
-        out = torch.zeros(self.num_envs)
+    def _values_of(self, obs: dict[str, Any], idx: np.ndarray, n: int) -> torch.Tensor:
+        """(n,) V of the observations of workers ``idx`` (0 elsewhere)."""
+        out = torch.zeros(n)
         if len(idx):
             out[torch.as_tensor(idx)] = self.value(self._encode(take_obs(obs, idx)).pooled).float().cpu()
         return out
+
+    # ------------------------------------------------------------------ one group, one chunk
+    def _decide(self, g: _Group, iteration: int) -> tuple[_Decision, np.ndarray]:
+        """Prefix once, value, and one chain per worker: the chunk to send."""
+        prefix = self._encode(g.obs)
+        values = self.value(prefix.pooled).float().cpu()  # (n,)
+        sample = sample_chain(
+            self.policy, self.noise, prefix, batch=g.n, n_exec=self.n_exec, train_step=iteration,
+            stochastic_steps=self.cfg.stochastic_steps, generator=self.generator,
+        )
+        actions = self.policy.unnormalize_actions(sample.actions).clamp(-1.0, 1.0).cpu().numpy()  # (n, H, A)
+        return _Decision(prefix, values, sample), np.ascontiguousarray(actions[:, : self.n_exec])
+
+    def _finish(self, g: _Group, d: _Decision, last: bool, acc: dict[str, Any]) -> dict[str, Any]:
+        """Wait for the group's chunk, score it step by step, bootstrap, reset finished workers."""
+        n_exec = self.n_exec
+        t0 = time.perf_counter()
+        g.obs, _, te, tr, info = g.wait()
+        acc["t_wait"] += time.perf_counter() - t0
+        term = np.asarray(te, bool)
+        trunc = np.asarray(tr, bool) & ~term
+        done = term | trunc
+        executed = np.asarray(info["executed"], dtype=np.int64)  # (n,)
+        geometry = {k: np.asarray(v) for k, v in info["geometry"].items() if not k.startswith("_")}  # (n, n_exec, ...)
+        step_success = np.asarray(info["success"], dtype=bool)  # (n, n_exec)
+        chunk_reward = np.zeros(g.n)
+        for j in range(n_exec):
+            live = j < executed  # (n,) this step happened
+            phase_before = getattr(g.reward, "phase", None)
+            r, rinfo = g.reward.step({k: v[:, j] for k, v in geometry.items()})
+            chunk_reward += np.where(live, r, 0.0)
+            g.ep.success |= live & step_success[:, j]
+            if phase_before is not None and "dense" in rinfo:
+                for p, name in enumerate(PHASES):
+                    acc["phase"][name] += float(np.sum(rinfo["dense"] * (live & (phase_before == p))))
+            acc["success_reward"] += float(np.sum(np.asarray(rinfo.get("success", 0.0)) * live))
+        g.ep.length += executed
+        g.ep.ret += chunk_reward
+        if d.chain.stochastic.any():
+            acc["stds"].append(d.chain.std[:, :, :n_exec][d.chain.stochastic].flatten())
+
+        # truncation (time limit) and the rollout end bootstrap with V(final obs); termination does not
+        cut = trunc | (last & ~term)
+        bootstrap = self._values_of(g.obs, np.flatnonzero(cut), g.n)
+        for w in np.flatnonzero(done):
+            acc["finished"].append((float(g.ep.ret[w]), int(g.ep.length[w]), bool(g.ep.success[w])))
+        g.ep.clear(done)
+        if done.any() and not last:
+            self._reset(g, done)
+        return {
+            "prefix": d.prefix, "chain": d.chain.chain, "stochastic": d.chain.stochastic,
+            "log_prob": d.chain.log_prob, "values": d.values,
+            "rewards": torch.as_tensor(chunk_reward, dtype=torch.float32), "terminated": torch.as_tensor(term),
+            "episode_end": torch.as_tensor(done | last), "bootstrap": bootstrap,
+        }
 
     # ------------------------------------------------------------------ one iteration
     @torch.no_grad()
     def collect(self, iteration: int) -> tuple[RolloutBuffer, dict[str, float]]:
         """Play ``chunks`` chunk steps from fresh episodes; returns the buffer and rollout metrics."""
         self.policy.eval()
-        n, n_exec = self.num_envs, self.n_exec
-        buffer = RolloutBuffer(n)
-        ep = EpisodeStats.zeros(n)
-        finished: list[tuple[float, int, bool]] = []
-        phase_totals = dict.fromkeys(PHASES, 0.0)
-        success_reward, stds = 0.0, []
-        t_env = t_policy = 0.0
+        acc: dict[str, Any] = {"phase": dict.fromkeys(PHASES, 0.0), "success_reward": 0.0, "stds": [],
+                               "finished": [], "t_wait": 0.0, "t_policy": 0.0}
         start = time.perf_counter()
-        obs, _ = self._reset(None)
+        for g in self.groups:
+            g.ep = EpisodeStats.zeros(g.n)
+            self._reset(g, None)
+        rows: dict[tuple[int, int], dict[str, Any]] = {}
+        inflight: deque[tuple[int, int, _Decision]] = deque()
+        G = len(self.groups)
         for t in range(self.chunks):
-            # ---- policy: one batched prefix + chain per chunk
-            t0 = time.perf_counter()
-            prefix = self._encode(obs)
-            values = self.value(prefix.pooled).float().cpu()  # (N,)
-            sample = sample_chain(
-                self.policy, self.noise, prefix, batch=n, n_exec=n_exec, train_step=iteration,
-                stochastic_steps=self.cfg.stochastic_steps, generator=self.generator,
-            )
-            actions = self.policy.unnormalize_actions(sample.actions).clamp(-1.0, 1.0).cpu().numpy()  # (N, H, A)
-            if sample.stochastic.any():
-                stds.append(sample.std[:, :, :n_exec][sample.stochastic].flatten())
-            t1 = time.perf_counter()
-            t_policy += t1 - t0
+            for gi, g in enumerate(self.groups):
+                t0 = time.perf_counter()
+                decision, actions = self._decide(g, iteration)
+                acc["t_policy"] += time.perf_counter() - t0
+                g.send(actions)
+                inflight.append((gi, t, decision))
+                if len(inflight) == G:  # the other group's chunk ran while this one was decided
+                    gj, tj, dj = inflight.popleft()
+                    rows[(tj, gj)] = self._finish(self.groups[gj], dj, tj == self.chunks - 1, acc)
+        while inflight:
+            gj, tj, dj = inflight.popleft()
+            rows[(tj, gj)] = self._finish(self.groups[gj], dj, tj == self.chunks - 1, acc)
 
-            # ---- env: each worker executes its chunk and stops early if the episode ends
-            obs, _, te, tr, info = self.vec.step(np.ascontiguousarray(actions[:, :n_exec]))
-            term, trunc = np.asarray(te, bool), np.asarray(tr, bool) & ~np.asarray(te, bool)
-            done = term | trunc
-            executed = np.asarray(info["executed"], dtype=np.int64)  # (N,)
-            geometry = info["geometry"]  # {key: (N, n_exec, ...)}
-            step_success = np.asarray(info["success"], dtype=bool)  # (N, n_exec)
-            chunk_reward = np.zeros(n)
-            for j in range(n_exec):
-                live = j < executed  # (N,) this step happened
-                phase_before = getattr(self.reward, "phase", None)
-                r, rinfo = self.reward.step({k: np.asarray(v)[:, j] for k, v in geometry.items() if not k.startswith("_")})
-                chunk_reward += np.where(live, r, 0.0)
-                ep.success |= live & step_success[:, j]
-                if phase_before is not None and "dense" in rinfo:
-                    for p, name in enumerate(PHASES):
-                        phase_totals[name] += float(np.sum(rinfo["dense"] * (live & (phase_before == p))))
-                success_reward += float(np.sum(np.asarray(rinfo.get("success", 0.0)) * live))
-            ep.length += executed
-            ep.ret += chunk_reward
-            t_env += time.perf_counter() - t1
+        buffer = RolloutBuffer(self.num_envs)
+        for t in range(self.chunks):
+            parts = [rows[(t, gi)] for gi in range(G)]
+            cat = lambda key: torch.cat([p[key] for p in parts])  # noqa: E731
+            prefix = parts[0]["prefix"] if G == 1 else type(parts[0]["prefix"]).cat([p["prefix"] for p in parts])
+            buffer.add(prefix, cat("chain"), cat("stochastic"), cat("log_prob"), cat("values"), cat("rewards"),
+                       cat("terminated"), cat("episode_end"), cat("bootstrap"))
+        return buffer, self._stats(acc, iteration, time.perf_counter() - start)
 
-            # ---- bookkeeping: truncation and the rollout end bootstrap with V(final obs)
-            last = t == self.chunks - 1
-            cut = trunc | (last & ~term)
-            bootstrap = self._values_of(obs, np.flatnonzero(cut))
-            episode_end = done | last
-            buffer.add(
-                prefix, sample.chain, sample.stochastic, sample.log_prob, values,
-                torch.as_tensor(chunk_reward, dtype=torch.float32), torch.as_tensor(term),
-                torch.as_tensor(episode_end), bootstrap,
-            )
-            for w in np.flatnonzero(done):
-                finished.append((float(ep.ret[w]), int(ep.length[w]), bool(ep.success[w])))
-            ep.clear(done)
-            if done.any() and not last:
-                obs, _ = self._reset(done)
-        wall = time.perf_counter() - start
-        return buffer, self._stats(finished, ep, phase_totals, success_reward, stds, iteration, t_env, t_policy, wall)
-
-    def _stats(self, finished, ep, phase_totals, success_reward, stds, iteration, t_env, t_policy, wall) -> dict[str, float]:
-        rets = [f[0] for f in finished]
+    def _stats(self, acc: dict[str, Any], iteration: int, wall: float) -> dict[str, float]:
+        finished = acc["finished"]
+        running = np.concatenate([g.ep.success[g.ep.length > 0] for g in self.groups])
         out: dict[str, float] = {
             "rollout/episodes": float(len(finished)),
             "rollout/success_rate": float(np.mean([f[2] for f in finished])) if finished else float("nan"),
-            "rollout/return_mean": float(np.mean(rets)) if finished else float("nan"),
+            "rollout/return_mean": float(np.mean([f[0] for f in finished])) if finished else float("nan"),
             "rollout/length_mean": float(np.mean([f[1] for f in finished])) if finished else float("nan"),
             # episodes still running at the rollout end count towards "any success seen"
-            "rollout/success_any": float(np.mean([f[2] for f in finished] + list(ep.success[ep.length > 0]))),
-            "reward/success_total": success_reward,
+            "rollout/success_any": float(np.mean([f[2] for f in finished] + list(running))) if finished or len(running) else 0.0,
+            "reward/success_total": acc["success_reward"],
         }
-        for name, v in phase_totals.items():
+        for name, v in acc["phase"].items():
             out[f"reward/phase_{name}_total"] = v
-        if stds:
-            s = torch.cat(stds)
+        if acc["stds"]:
+            s = torch.cat(acc["stds"])
             out.update({"noise/std_mean": float(s.mean()), "noise/std_min": float(s.min()), "noise/std_max": float(s.max())})
         if self.noise.cfg.mode == "scan":
             K = int(self.policy.cfg.num_steps)
             floor = self.noise.floor_value(time_grid(K), 1.0 / K, iteration)
             out["noise/scan_alpha"] = self.noise.schedule.alpha(iteration)
             out["noise/scan_floor_mean"] = float(floor.mean())
-        steps = float(ep.length.sum() + sum(f[1] for f in finished))
+        steps = float(sum(int(g.ep.length.sum()) for g in self.groups) + sum(f[1] for f in finished))
         out["rollout/env_steps"] = steps
         out["time/rollout_s"] = wall
-        out["time/env_s"] = t_env
-        out["time/policy_s"] = t_policy
+        out["time/env_wait_s"] = acc["t_wait"]
+        out["time/policy_s"] = acc["t_policy"]
         out["time/env_steps_per_s"] = steps / max(wall, 1e-9)
         return out

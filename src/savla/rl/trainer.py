@@ -79,7 +79,6 @@ class RLParts:
     ppo: PPO
     collector: RolloutCollector
     update_gen: torch.Generator
-    vec: Any
 
 
 def build(cfg: RLConfig, policy: Any, specs: list[Any], steps_per_episode: int) -> RLParts:
@@ -97,16 +96,24 @@ def build(cfg: RLConfig, policy: Any, specs: list[Any], steps_per_episode: int) 
     noise = ExplorationNoise(cfg.noise, width, int(policy.cfg.action_dim)).to(cfg.device)
     value = ValueHead(width, cfg.value).to(cfg.device)
     ppo = PPO(policy, noise, value, cfg.ppo, n_exec=int(policy.cfg.n_exec))
-    n = cfg.rollout.num_envs
     env_kwargs: dict[str, Any] = {"image_size": cfg.rollout.image_size}
     if cfg.rollout.max_steps is not None:
         env_kwargs["max_steps"] = cfg.rollout.max_steps
-    first = [specs[i % len(specs)] for i in range(n)]
-    vec = make_chunk_vector_env(first, int(policy.cfg.n_exec), asynchronous=cfg.rollout.asynchronous, **env_kwargs)
-    reward = make_reward(cfg.reward.kind, n, cfg.reward.dense)
-    collector = RolloutCollector(vec, policy, noise, value, reward, specs, cfg.rollout, seed=cfg.seed, episode_steps=steps_per_episode)
+    vecs, rewards = [], []
+    for size in group_sizes(cfg.rollout.num_envs, cfg.rollout.pipeline):
+        first = [specs[i % len(specs)] for i in range(size)]
+        vecs.append(make_chunk_vector_env(first, int(policy.cfg.n_exec), asynchronous=cfg.rollout.asynchronous, **env_kwargs))
+        rewards.append(make_reward(cfg.reward.kind, size, cfg.reward.dense))
+    collector = RolloutCollector(vecs, policy, noise, value, rewards, specs, cfg.rollout, seed=cfg.seed, episode_steps=steps_per_episode)
     update_gen = torch.Generator().manual_seed(cfg.seed + 1)
-    return RLParts(policy, noise, value, ppo, collector, update_gen, vec)
+    return RLParts(policy, noise, value, ppo, collector, update_gen)
+
+
+def group_sizes(num_envs: int, pipeline: bool) -> list[int]:
+    """Workers per group: two (near-)halves when pipelining, else one group of all."""
+    if pipeline and num_envs >= 2:
+        return [num_envs - num_envs // 2, num_envs // 2]
+    return [num_envs]
 
 
 def _trainer_state(parts: RLParts) -> dict[str, Any]:
@@ -169,7 +176,7 @@ def train_rl(cfg: RLConfig, init: str | Path | None, out: str | Path, resume: bo
                 )
     finally:
         logger.close()
-        parts.vec.close()
+        parts.collector.close()
     return {"iterations": cfg.iterations, "checkpoint": str(ckpt_path) if ckpt_path else None, **_public(metrics)}
 
 

@@ -30,6 +30,8 @@ def run_bench(
         raise SavlaError("--num-envs and --steps must be positive")
     if image_size <= 0:
         raise SavlaError(f"--image-size must be positive, got {image_size}")
+    if suite != "tabletop":
+        raise SavlaError(f"the env benchmark times the tabletop suite; got --suite {suite}")
     from savla.envs import list_tasks, make_vector_env
 
     names = list_tasks(suite)

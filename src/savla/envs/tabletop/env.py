@@ -167,7 +167,7 @@ class TabletopEnv(gym.Env):
         if unknown:
             raise SavlaError(f"unknown reset option '{unknown[0]}'; known: sample, perturb, camera")
         for key, value in list(options.items()):
-            if isinstance(value, (list, tuple)):
+            if isinstance(value, (list, tuple, np.ndarray)):
                 if self.vector_index is None or not 0 <= self.vector_index < len(value):
                     raise SavlaError(f"reset option '{key}' is a list: give one entry per env of the vector env")
                 options[key] = value[self.vector_index]

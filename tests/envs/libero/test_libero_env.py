@@ -1,0 +1,122 @@
+"""LIBERO / LIBERO-PLUS envs keep savla's contract (slow: each env build takes seconds; shared per module)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from libero_required import require_libero
+
+require_libero(plus=True)
+
+from savla.envs import contract  # noqa: E402
+from savla.envs.libero import list_libero_tasks, make_libero_env, parse_task_name  # noqa: E402
+from savla.envs.libero.goals import Placement, parse_goal  # noqa: E402
+from savla.errors import SavlaError  # noqa: E402
+
+SUITE = "libero_spatial"
+BASE = list_libero_tasks(SUITE)[0]  # the bowl between the plate and the ramekin
+SIZE = 64
+
+
+@pytest.fixture(scope="module")
+def spatial():
+    env = make_libero_env(BASE, suite=SUITE, image_size=SIZE, depth=True, camera_params=True, render_mode="rgb_array")
+    obs, info = env.reset(seed=0, options={"sample": 0})
+    yield env, obs, info
+    env.close()
+
+
+def test_spatial_task_resets_steps_and_renders(spatial) -> None:
+    env, obs, info = spatial
+    for v in contract.VIEWS:
+        assert obs[v].shape == (SIZE, SIZE, 3) and obs[v].dtype == np.uint8
+        assert obs[v].std() > 10  # a real picture, not a blank buffer
+    assert obs["proprio"].shape == (contract.PROPRIO_DIM,) and obs["proprio"].dtype == np.float32
+    assert obs["instruction"] == "pick up the black bowl between the plate and the ramekin and place it on the plate"
+    assert set(info["geometry"]) == set(contract.GEOMETRY_KEYS)
+    assert env.observation_space.contains({k: obs[k] for k in env.observation_space.spaces})
+    before = obs["proprio"].copy()
+    action = np.zeros(contract.ACTION_DIM, dtype=np.float32)
+    action[2] = 1.0  # up
+    for _ in range(3):
+        obs, reward, terminated, truncated, info = env.step(action)
+    assert obs["proprio"][2] > before[2] + 0.01  # the hand went up
+    assert reward == 0.0 and not terminated and not truncated
+    frame = env.render()
+    assert frame.shape == (SIZE, 2 * SIZE, 3) and np.array_equal(frame[:, :SIZE], obs["agentview"])
+
+
+def test_goal_geometry_of_spatial_task(spatial) -> None:
+    env, obs, info = spatial
+    assert env.goal.placements == (Placement("on", "akita_black_bowl_1", "plate_1"),)
+    env.goal.require_dense()
+    g = info["geometry"]
+    data, ids = env.sim.data, env.inner.obj_body_id
+    np.testing.assert_allclose(g["obj_pos"], data.xpos[ids["akita_black_bowl_1"]], atol=1e-5)
+    np.testing.assert_allclose(g["dest_pos"], data.xpos[ids["plate_1"]], atol=1e-5)
+    np.testing.assert_allclose(g["eef_pos"], obs["proprio"][:3], atol=1e-5)
+    assert 0.9 <= g["gripper_opening"] <= 1.0 and obs["proprio"][6] == pytest.approx(g["gripper_opening"])
+    assert not g["grasped"] and not g["obj_contact"] and not g["success"]
+
+
+def test_images_are_upright_and_match_camera_matrices(spatial) -> None:
+    """Project the bowl through K, T: the flipped depth image must see it at that pixel and depth."""
+    env, obs, info = spatial
+    bowl = np.append(info["geometry"]["obj_pos"], 1.0)
+    cam = np.linalg.inv(obs["agentview_T"]) @ bowl  # (4,) OpenCV camera frame
+    u, v, _ = obs["agentview_K"] @ (cam[:3] / cam[2])
+    assert 0 <= u < SIZE and 0 <= v < SIZE
+    depth = obs["agentview_depth"][int(v), int(u)]
+    assert abs(depth - cam[2]) < 0.05  # the bowl is where the matrices say, in an upright image
+    rows = obs["agentview_depth"]
+    assert rows[: SIZE // 4].mean() > rows[-SIZE // 4 :].mean()  # far things at the top
+
+
+def test_unsupported_goal_raises_for_dense_reward() -> None:
+    goal = parse_goal("open_the_middle_drawer_of_the_cabinet", [["Open", "wooden_cabinet_1_middle_region"]])
+    with pytest.raises(SavlaError, match="not supported for dense reward"):
+        goal.require_dense()
+
+
+def test_camera_task_changes_only_the_agentview(spatial) -> None:
+    base_env, base_obs, _ = spatial
+    name = next(n for n in list_libero_tasks(SUITE, "camera", 5) if parse_task_name(n).base == BASE)
+    env = make_libero_env(name, suite=SUITE, image_size=SIZE)
+    try:
+        obs, info = env.reset(options={"sample": 0})
+    finally:
+        env.close()
+    agent_diff = np.abs(obs["agentview"].astype(float) - base_obs["agentview"]).mean()
+    wrist_diff = np.abs(obs["wrist"].astype(float) - base_obs["wrist"]).mean()
+    assert agent_diff > 20.0, agent_diff
+    assert wrist_diff < 5.0, wrist_diff  # same scene, same robot: only the third-person camera moved
+    assert obs["instruction"] == base_obs["instruction"]
+
+
+def test_robot_init_task_keeps_perturbed_joints_after_reset() -> None:
+    name = f"{BASE}_view_0_0_100_0_0_initstate_401"  # level 5: joint offset of norm 0.5 rad
+    assert name in list_libero_tasks(SUITE, "robot_init", 5)
+    env = make_libero_env(name, suite=SUITE, render=False)
+    try:
+        robot = env.inner.robots[0]
+        default = np.array([0.0, -0.161037389, 0.0, -2.44459747, 0.0, 2.2267522, np.pi / 4])  # LIBERO's start
+        perturbed = np.asarray(robot.init_qpos)
+        assert np.linalg.norm(perturbed - default) == pytest.approx(0.5, abs=1e-3)
+        for sample in (0, 7, 0):  # set_init_state would restore the unperturbed joints each time
+            env.reset(options={"sample": sample})
+            q = env.sim.data.qpos[robot._ref_joint_pos_indexes]
+            assert np.linalg.norm(q - perturbed) < 0.05, (sample, q)
+    finally:
+        env.close()
+
+
+def test_bad_env_input_is_one_line_savla_error() -> None:
+    for call in (
+        lambda: make_libero_env(BASE, suite="libero_99"),
+        lambda: make_libero_env("fly_to_the_moon", suite=SUITE),
+        lambda: make_libero_env(f"{BASE}_view_1_0_100_0_0_initstate_0", suite=SUITE),  # not a LIBERO-PLUS task
+        lambda: make_libero_env(BASE, suite=SUITE, image_size=0),
+    ):
+        with pytest.raises(SavlaError) as info:
+            call()
+        assert "\n" not in str(info.value)
