@@ -106,3 +106,15 @@ def test_first_minibatch_ratio_is_one_and_update_moves_policy() -> None:
     assert stats["train/first_ratio_max_dev"] < 1e-4
     assert stats["train/minibatches"] == 4
     assert any((a != b).any() for a, b in zip(before, col.policy.parameters()))
+
+
+def test_partition_deals_whole_cells() -> None:
+    from savla.rl.rollout import partition_specs
+
+    specs = [Spec(t, f, 1, s) for t in ("a", "b") for f in ("camera", "layout", "none") for s in range(3)]
+    pools = partition_specs(specs, 4)
+    assert sorted(map(repr, (x for p in pools for x in p))) == sorted(map(repr, specs))
+    for pool in pools:
+        assert len({(x.task, x.family) for x in pool}) <= 2  # 6 cells over 4 workers
+    few = partition_specs(specs[:3], 2)  # one cell, two workers: both play it
+    assert few[0] == few[1] == specs[:3]

@@ -84,3 +84,14 @@ def test_resume_without_checkpoint_is_a_one_line_error(tmp_path: Path) -> None:
     r = subprocess.run(_cmd("--out", str(tmp_path), "--resume"), cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=120)
     assert r.returncode == 2
     assert r.stderr.strip().startswith("savla: error:") and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_bench_rollout_prints_rates(tiny_policy: Path) -> None:
+    r = subprocess.run([sys.executable, "-m", "savla.cli.main", "bench", "rollout", "--num-envs", "2", "--iterations", "1",
+                        "--chunks", "2", "--sync", "--policy", str(tiny_policy)],
+                       cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=180)
+    assert r.returncode == 0, r.stderr[-3000:]
+    row = json.loads(r.stdout.strip().splitlines()[-1])
+    for key in ("bare_env_steps_per_s", "rollout_env_steps_per_s", "ratio"):
+        assert row[key] > 0
+    assert row["ratio"] == pytest.approx(row["rollout_env_steps_per_s"] / row["bare_env_steps_per_s"], rel=1e-2)

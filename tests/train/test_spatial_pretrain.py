@@ -21,6 +21,8 @@ from savla.train.spatial import (
     SpatialPretrainConfig,
     cache_path,
     draw_camera,
+    evaluate_run,
+    fit_baselines,
     is_heldout_azimuth,
     load_or_generate,
     mean_depth_map,
@@ -66,8 +68,9 @@ def _synthetic(n: int, seed: int) -> SpatialDataset:
 
 
 def _write_cache(cfg: SpatialPretrainConfig) -> None:
-    atomic_write_bytes(cache_path(cfg.data, "train"), _synthetic(cfg.data.train_samples, 0).to_bytes())
-    atomic_write_bytes(cache_path(cfg.data, "test"), _synthetic(cfg.data.test_samples, 1).to_bytes())
+    for i, split in enumerate(("train", "val", "test")):
+        n = getattr(cfg.data, f"{split}_samples")
+        atomic_write_bytes(cache_path(cfg.data, split), _synthetic(n, i).to_bytes())
 
 
 def test_heldout_azimuth_bands_are_disjoint():
@@ -86,8 +89,10 @@ def test_heldout_azimuth_bands_are_disjoint():
 def test_cache_path_depends_on_split_and_renders_only():
     a, b = SpatialDataConfig(), SpatialDataConfig(cache_dir="elsewhere", test_samples=7)
     assert cache_path(a, "train").name == cache_path(b, "train").name
+    assert cache_path(a, "val").name == cache_path(b, "val").name
     assert cache_path(a, "test").name != cache_path(b, "test").name
-    assert cache_path(a, "train") != cache_path(a, "test")
+    assert len({cache_path(a, s) for s in ("train", "val", "test")}) == 3
+    assert cache_path(a, "train").name != cache_path(SpatialDataConfig(azimuth_deg=60), "train").name
 
 
 def test_mean_depth_baseline_ignores_invalid_pixels():
@@ -100,6 +105,13 @@ def test_mean_depth_baseline_ignores_invalid_pixels():
     assert np.isclose(base[1, 5, 5], data.depth[:, 1, 5, 5].mean())
 
 
+def test_pose_baseline_is_the_mean_pose():
+    data = _synthetic(6, 0)  # view 2 = view 1 shifted, same orientation
+    base = fit_baselines(data, max_depth=10.0)
+    assert torch.allclose(base.rel_rot, torch.eye(3), atol=1e-6)
+    assert torch.allclose(base.rel_trans, torch.from_numpy(data.T[:, 1, :3, 3].mean(0)), atol=1e-6)
+
+
 def test_config_validation():
     with pytest.raises(SavlaError, match="image_size"):
         config_lib.resolve(SpatialPretrainConfig, None, ["data.image_size=32"])
@@ -110,7 +122,7 @@ def test_config_validation():
 
 
 def test_resume_is_exact(tmp_path):
-    cfg = _cfg(tmp_path, "steps=8", "data.train_samples=8", "data.test_samples=4")
+    cfg = _cfg(tmp_path, "steps=8", "data.train_samples=8", "data.val_samples=4", "data.test_samples=4")
     _write_cache(cfg)
     torch.manual_seed(123)
     full = pretrain(cfg, tmp_path / "full", progress=False)
@@ -128,15 +140,20 @@ def test_resume_is_exact(tmp_path):
 
 def test_tiny_real_run_lowers_loss(tmp_path):
     """Render a handful of real scenes, train a tiny model on them: the loss must go down."""
-    cfg = _cfg(tmp_path, "steps=40", "lr=0.003", "data.train_samples=8", "data.test_samples=4", "data.max_random_steps=3",
+    cfg = _cfg(tmp_path, "steps=40", "lr=0.003", "data.train_samples=8", "data.val_samples=4", "data.test_samples=4",
+               "data.max_random_steps=3",
                "data.tasks=[left-cube-plate, tray-cube-plate]")
-    train, test = load_or_generate(cfg.data, progress=False)
+    data = load_or_generate(cfg.data, progress=False)
+    train = data["train"]
     assert train.images.shape == (8, 2, 64, 64, 3) and train.images.dtype == np.uint8
     assert np.isfinite(train.depth).all() and (train.depth > 0).all()
     assert len(set(np.round(train.camera[:, 0], 3))) == 8  # a new camera pose per sample
     # agentview poses differ across samples, the wrist camera is not the agentview camera
     assert not np.allclose(train.T[0, 0], train.T[1, 0])
     assert not np.allclose(train.T[:, 0], train.T[:, 1])
+    assert not any(is_heldout_azimuth(a, cfg.data) for a in data["val"].camera[:, 0])
+    assert all(is_heldout_azimuth(a, cfg.data) for a in data["test"].camera[:, 0])
+    assert not np.array_equal(data["val"].images, train.images[:4])  # new scenes, not a copy of train
     result = pretrain(cfg, tmp_path / "run", progress=False)
     rows = [r for r in read_metrics(tmp_path / "run") if "loss" in r]
     first = np.mean([r["loss"] for r in rows[:3]])
@@ -154,13 +171,16 @@ def _cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
 
 
 def test_cli_prints_result_json_last(tmp_path):
-    cfg = _cfg(tmp_path, "steps=4", "data.train_samples=8", "data.test_samples=4")
+    cfg = _cfg(tmp_path, "steps=4", "data.train_samples=8", "data.val_samples=4", "data.test_samples=4")
     _write_cache(cfg)
-    overrides = [*TINY, f"data.cache_dir={tmp_path / 'cache'}", "steps=4", "data.train_samples=8", "data.test_samples=4"]
+    overrides = [*TINY, f"data.cache_dir={tmp_path / 'cache'}", "steps=4", "data.train_samples=8", "data.val_samples=4", "data.test_samples=4"]
     proc = _cli("--config", str(ROOT / "configs/spatial/quick.yaml"), "--out", str(tmp_path / "run"), "--no-progress", *overrides, cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     last = json.loads(proc.stdout.strip().splitlines()[-1])
     assert set(last) == {"abs_rel", "abs_rel_baseline", "ratio", "checkpoint"}
     assert Path(last["checkpoint"], "model.safetensors").is_file()
+    quick = config_lib.resolve(SpatialPretrainConfig, ROOT / "configs/spatial/quick.yaml", overrides)
+    again = evaluate_run(quick, tmp_path / "run", progress=False)  # what --eval-only runs
+    assert {k: again[k] for k in last} == last  # deterministic re-evaluation
     bad = _cli("--config", str(tmp_path / "nope.yaml"), cwd=tmp_path)
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1

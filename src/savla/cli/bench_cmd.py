@@ -14,9 +14,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = bench_sub.add_parser("rollout", help="bare vector-env rate vs. RL rollout rate with the policy in the loop")
     p.add_argument("--num-envs", type=int, default=2, help="parallel env workers")
     p.add_argument("--iterations", type=int, default=3, help="measured rollout iterations (after one warm-up)")
-    p.add_argument("--chunks", type=int, default=8, help="chunk steps per iteration")
+    p.add_argument("--chunks", type=int, default=16, help="chunk steps per iteration (each starts on fresh episodes)")
     p.add_argument("--policy", default=None, help="policy checkpoint folder (default: an untrained default-size policy)")
     p.add_argument("--sync", action="store_true", help="run env workers in this process")
+    p.add_argument("--torch-threads", type=int, default=1, help="intra-op threads of the policy process (0 = torch default)")
     p.set_defaults(func=run)
 
 
@@ -25,6 +26,12 @@ def run(args: argparse.Namespace) -> int:
 
     if args.num_envs < 1 or args.iterations < 1 or args.chunks < 1:
         raise SavlaError("--num-envs, --iterations and --chunks must be >= 1")
+    if args.torch_threads < 0:
+        raise SavlaError("--torch-threads must be >= 0")
+    if args.torch_threads:
+        import torch
+
+        torch.set_num_threads(args.torch_threads)
     result = bench_rollout(args.num_envs, args.iterations, chunks_per_iter=args.chunks, policy_path=args.policy,
                            asynchronous=not args.sync)
     print(json.dumps({k: round(v, 4) for k, v in result.items()}))

@@ -14,17 +14,21 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--config", required=True, help="YAML preset, e.g. configs/spatial/quick.yaml")
     parser.add_argument("--out", default=None, help="run folder (default: runs/spatial/<preset name>)")
     parser.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    parser.add_argument("--eval-only", action="store_true", help="re-evaluate the finished run in --out (writes eval.json)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides, e.g. steps=100")
     parser.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from savla.train.spatial import SpatialPretrainConfig, pretrain
+    from savla.train.spatial import SpatialPretrainConfig, evaluate_run, pretrain
 
     cfg = config_lib.resolve(SpatialPretrainConfig, args.config, args.overrides)
     out = Path(args.out) if args.out else Path("runs/spatial") / Path(args.config).stem
-    result = pretrain(cfg, out, resume=args.resume, progress=not args.no_progress)
+    if args.eval_only:
+        result = evaluate_run(cfg, out, progress=not args.no_progress)
+    else:
+        result = pretrain(cfg, out, resume=args.resume, progress=not args.no_progress)
     keys = ("abs_rel", "abs_rel_baseline", "ratio", "checkpoint")
     print(json.dumps({k: result[k] for k in keys}))
     return 0

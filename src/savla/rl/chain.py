@@ -132,18 +132,19 @@ def sample_chain(
         mask = torch.zeros_like(mask)
     kv = policy.prefix_kv(prefix)  # prefix keys/values once for all K steps
     x = torch.randn(batch, H, A, generator=generator)  # (B, H, A) x_1
-    chain, stds, log_prob = [x], [], torch.zeros(batch)
+    chain, mus, stds = [x], [], []
     for k in range(K):
         t = grid[k].expand(batch, 1)  # (B, 1)
         v, feats = policy.expert_velocity(prefix, x[:, None], t, kv=kv)  # (B, 1, H, A), (B, 1, H, D)
         mu, std = step_gaussians(noise, x[:, None], v, feats, t, dt, train_step, mask[:, k : k + 1])
         eps = torch.randn(batch, 1, H, A, generator=generator)
-        x_next = mu + std * eps  # (B, 1, H, A); equals mu exactly where deterministic
-        log_prob += gaussian_log_prob(x_next, mu, std, mask[:, k : k + 1], n_exec)
-        x = x_next[:, 0]
+        x = (mu + std * eps)[:, 0]  # (B, H, A); equals mu exactly where deterministic
         chain.append(x)
+        mus.append(mu[:, 0])
         stds.append(std[:, 0])
-    return ChainSample(chain=torch.stack(chain, 1), stochastic=mask, log_prob=log_prob, std=torch.stack(stds, 1))
+    x_all, mu_all, std_all = torch.stack(chain, 1), torch.stack(mus, 1), torch.stack(stds, 1)  # (B, K+1|K, H, A)
+    log_prob = gaussian_log_prob(x_all[:, 1:], mu_all, std_all, mask, n_exec)  # all steps in one pass
+    return ChainSample(chain=x_all, stochastic=mask, log_prob=log_prob, std=std_all)
 
 
 def chain_log_prob(

@@ -10,7 +10,6 @@ back stacked (padded with the final step), so dense rewards still see every step
 from __future__ import annotations
 
 import functools
-import os
 from collections.abc import Sequence
 from typing import Any
 
@@ -18,6 +17,7 @@ import gymnasium as gym
 import numpy as np
 
 from savla.envs.episodes import EpisodeEnv
+from savla.envs.vector import configure_worker_threads
 
 
 class ChunkEnv(gym.Env):
@@ -58,10 +58,13 @@ class ChunkEnv(gym.Env):
         terminated = truncated = False
         obs: Any = None
         for action in np.asarray(chunk)[: self.n_exec]:
-            obs, reward, terminated, truncated, info = self.inner.step(action)
+            obs, reward, term, trunc, info = self.inner.step(action)
             total += float(reward)
             geos.append(info["geometry"])
             success.append(bool(info.get("success", info["geometry"]["success"])))
+            # EpisodeEnv reports the episode's end in info (never as flags, so no autoreset fires)
+            terminated = bool(term or info.get("terminated", False))
+            truncated = bool(trunc or info.get("episode_done", False)) and not terminated
             if terminated or truncated:
                 break
         executed = len(geos)
@@ -75,12 +78,10 @@ class ChunkEnv(gym.Env):
 
 
 def _chunk_worker(spec: Any, n_exec: int, env_kwargs: dict[str, Any]) -> ChunkEnv:
-    """Runs in the worker: one thread for the renderer and BLAS (one worker per core)."""
+    """Runs in the worker before any GL context exists: one renderer/BLAS thread (a worker per core)."""
+    configure_worker_threads(1)
     from savla.envs import make_env
-    from savla.envs.vector import WORKER_THREAD_VARS
 
-    for var in WORKER_THREAD_VARS:
-        os.environ.setdefault(var, "1")
     return ChunkEnv(EpisodeEnv(spec, make_env, env_kwargs), n_exec)
 
 

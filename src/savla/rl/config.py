@@ -44,6 +44,8 @@ class RLConfig:
     """How many of the newest checkpoints to keep on disk."""
     device: str = "cpu"
     """Torch device of the policy and heads."""
+    torch_threads: int = 1
+    """Intra-op threads of the learner process; env workers run on the other cores (0 = torch default)."""
     tensorboard: bool = True
     """Also write TensorBoard events beside metrics.jsonl."""
     reward: RewardSection = field(default_factory=RewardSection)
@@ -55,6 +57,8 @@ class RLConfig:
     def __post_init__(self) -> None:
         if self.iterations < 1:
             raise ValueError("iterations must be >= 1")
+        if self.torch_threads < 0:
+            raise ValueError("torch_threads must be >= 0 (0 = torch default)")
         if self.checkpoint_every < 1 or self.keep_checkpoints < 1:
             raise ValueError("checkpoint_every and keep_checkpoints must be >= 1")
         if self.noise.mode == "ode":

@@ -54,8 +54,9 @@ class RolloutConfig:
     """Camera resolution; must match the policy's."""
     asynchronous: bool = True
     """Run workers in subprocesses (False: in-process, for tiny tests)."""
-    pipeline: bool = True
-    """Split the workers into two groups and overlap one group's env steps with the other's inference."""
+    pipeline: bool = False
+    """Split the workers into two groups and overlap one group's env steps with the other's inference
+    (pays off when a chunk's env time exceeds the policy time; inference on half batches costs more)."""
     stochastic_steps: StochasticSteps = "all"
     """all: every denoising step draws noise (joint log-prob); one: a random step per chunk."""
 
@@ -80,6 +81,26 @@ def take_obs(obs: dict[str, Any], idx: Sequence[int]) -> dict[str, Any]:
     for k, v in obs.items():
         out[k] = [v[i] for i in idx] if isinstance(v, (list, tuple)) else np.asarray(v)[list(idx)]
     return out
+
+
+def partition_specs(specs: Sequence[Any], num_workers: int) -> list[list[Any]]:
+    """Episodes each worker draws from: whole (task, perturbation) cells dealt out round-robin.
+
+    A worker keeps one simulator per cell it has played, so dealing cells (not episodes) bounds
+    every worker's memory to about ``cells / num_workers`` simulators while all cells stay in play.
+    """
+    cells: dict[tuple[str, Any, Any], list[Any]] = {}
+    for s in specs:
+        cells.setdefault((s.task, getattr(s, "family", None), getattr(s, "level", None)), []).append(s)
+    groups = list(cells.values())
+    pools: list[list[Any]] = [[] for _ in range(num_workers)]
+    if len(groups) >= num_workers:
+        for i, cell in enumerate(groups):
+            pools[i % num_workers].extend(cell)
+    else:
+        for w in range(num_workers):
+            pools[w] = list(groups[w % len(groups)])
+    return pools
 
 
 @dataclass
@@ -169,6 +190,7 @@ class RolloutCollector:
             offset += int(v.num_envs)
         self.policy, self.noise, self.value = policy, noise, value
         self.specs = list(specs)
+        self.worker_specs = partition_specs(self.specs, offset)
         self.cfg = cfg
         self.num_envs = offset
         self.n_exec = int(policy.cfg.n_exec)
@@ -199,7 +221,8 @@ class RolloutCollector:
         pending: list[Any] = [None] * g.n
         seeds: list[int | None] = [None] * g.n
         for w in which:
-            pending[w] = self.specs[int(self.rng.integers(len(self.specs)))]
+            pool = self.worker_specs[g.offset + w]
+            pending[w] = pool[int(self.rng.integers(len(pool)))]
             seeds[w] = self.seed * 1_000_003 + self.episodes_started
             self.episodes_started += 1
         g.vec.set_attr("pending", pending)

@@ -8,6 +8,7 @@ episodes, see :mod:`savla.rl.rollout`).
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 from dataclasses import dataclass
@@ -85,10 +86,10 @@ def build(cfg: RLConfig, policy: Any, specs: list[Any], steps_per_episode: int) 
     """Heads, optimisers, vector env, reward and collector around a loaded policy."""
     from savla.rl.chunk_env import make_chunk_vector_env
 
+    if cfg.torch_threads:
+        torch.set_num_threads(cfg.torch_threads)
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed % 2**32)
-    if policy.cfg.image_size != cfg.rollout.image_size:
-        raise SavlaError(f"rollout.image_size={cfg.rollout.image_size} but the policy was trained at {policy.cfg.image_size}")
     policy.to(cfg.device)
     policy.freeze_for_rl()
     policy.eval()
@@ -123,13 +124,17 @@ def _trainer_state(parts: RLParts) -> dict[str, Any]:
 def _public(metrics: dict[str, float]) -> dict[str, float]:
     keep = ("rollout/success_rate", "rollout/success_any", "rollout/return_mean", "rollout/episodes",
             "train/approx_kl", "train/clipfrac", "noise/std_mean")
-    return {k: (None if math.isnan(metrics[k]) else metrics[k]) for k in keep if k in metrics}  # NaN is not JSON
+    def clean(v: Any) -> Any:
+        return None if v is None or (isinstance(v, float) and math.isnan(v)) else v  # NaN is not JSON
+
+    return {k: clean(metrics[k]) for k in keep if k in metrics}
 
 
 def train_rl(cfg: RLConfig, init: str | Path | None, out: str | Path, resume: bool = False) -> dict[str, Any]:
     """Run (or resume) RL fine-tuning into ``out``; returns final metrics and the checkpoint path."""
     out = Path(out)
     ckpt_root = out / "checkpoints"
+    specs = training_specs(cfg.rollout)  # bad tasks / cells fail before anything is written
     start = 0
     restored: tuple[dict[str, torch.Tensor], dict[str, Any]] | None = None
     if resume:
@@ -145,8 +150,9 @@ def train_rl(cfg: RLConfig, init: str | Path | None, out: str | Path, resume: bo
         if latest_checkpoint(ckpt_root) is not None:
             raise SavlaError(f"'{out}' already holds an RL run; pass --resume to continue it or pick another --out")
         policy = load_policy(init, device=cfg.device)
+        if policy.cfg.image_size != cfg.rollout.image_size:
+            raise SavlaError(f"rollout.image_size={cfg.rollout.image_size} but the policy was trained at {policy.cfg.image_size}")
         prepare_run_dir(out, cfg)
-    specs = training_specs(cfg.rollout)
     steps = episode_steps(cfg.rollout, specs[0].task) if not cfg.rollout.chunks_per_iter else cfg.rollout.chunks_per_iter * int(policy.cfg.n_exec)
     parts = build(cfg, policy, specs, steps)
     if restored is not None:
@@ -158,10 +164,11 @@ def train_rl(cfg: RLConfig, init: str | Path | None, out: str | Path, resume: bo
         parts.update_gen.set_state(state["update_gen"])
         set_global_rng_state(state["global_rng"])
     logger = MetricsLogger(out, tensorboard=cfg.tensorboard)
-    if resume:
-        logger.truncate_after(start - 1)
+    logger.truncate_after(start - 1)  # drop lines of iterations after the checkpoint (or of a run killed before its first)
     metrics: dict[str, float] = {}
     ckpt_path: Path | None = latest_checkpoint(ckpt_root) if resume else None
+    if ckpt_path is not None:
+        metrics = json.loads((ckpt_path / "state.json").read_text()).get("metrics", {})
     try:
         for it in range(start, cfg.iterations):
             metrics = train_iteration(parts.collector, parts.ppo, it, parts.update_gen)

@@ -4,8 +4,9 @@ VGGT learns 3D from the diversity of the world; we get that diversity by renderi
 of every task from many random agentview poses (over the whole camera-perturbation range and
 beyond) after a few random robot actions (so the wrist view moves too), and supervise depth, a
 point map in the first view's frame and the relative camera pose with the simulator's exact
-geometry. The held-out split uses other scenes (seeds, layout samples) *and* camera azimuths in
-bands the training set never sees, so the final depth AbsRel measures generalisation to new views.
+geometry. The test split uses other scenes (seeds, layout samples) *and* camera azimuths in bands
+the training set never sees, so the final depth AbsRel measures generalisation to new views; the
+val split uses other scenes with training-band poses, to tell scene from viewpoint generalisation.
 
 Sections: config -> data (generate once, cache) -> targets -> train loop -> evaluation.
 """
@@ -45,6 +46,7 @@ from savla.utils.run_dir import MetricsLogger, prepare_run_dir
 log = logging.getLogger(__name__)
 
 VIEW_KEYS = ("agentview", "wrist")
+SPLITS = ("train", "test", "val")  # val: new scenes, seen poses; test: new scenes, held-out poses
 CAMERA_FIELDS = ("azimuth", "elevation", "distance_scale", "roll", "pitch", "yaw")  # env reset option keys
 
 
@@ -64,7 +66,9 @@ class SpatialDataConfig:
     train_samples: int = 2000
     """Number of training renders (each a fresh scene and camera pose)."""
     test_samples: int = 200
-    """Number of held-out renders (other scenes, held-out azimuth bands)."""
+    """Number of test renders (other scenes, held-out azimuth bands)."""
+    val_samples: int = 200
+    """Number of val renders (other scenes, azimuths from the training bands)."""
     azimuth_deg: float = 90.0
     """Azimuth offsets are drawn in [-azimuth_deg, azimuth_deg] (perturbation level 5 reaches 75)."""
     elevation_deg: float = 25.0
@@ -98,8 +102,8 @@ class SpatialDataConfig:
     def __post_init__(self) -> None:
         if self.image_size <= 0:
             raise ValueError("data.image_size must be > 0")
-        if self.train_samples < 1 or self.test_samples < 1:
-            raise ValueError("data.train_samples and data.test_samples must be >= 1")
+        if min(self.train_samples, self.test_samples, self.val_samples) < 1:
+            raise ValueError("data.train_samples, data.val_samples and data.test_samples must be >= 1")
         if not 0 < self.azimuth_deg <= 180 or not 0 <= self.elevation_deg < 80 or not 0 <= self.roll_deg <= 180:
             raise ValueError("data.azimuth_deg must be in (0, 180], elevation_deg in [0, 80), roll_deg in [0, 180]")
         lo, hi = self.distance_scale
@@ -305,14 +309,15 @@ def _reset(env: Any, seed: int, options: dict[str, Any]) -> tuple[dict[str, Any]
 
 
 def generate_dataset(cfg: SpatialDataConfig, split: str, n: int, progress: bool = True) -> SpatialDataset:
-    """Render ``n`` samples of ``split`` ("train" or "test"); deterministic in (cfg, split)."""
-    if split not in ("train", "test"):
-        raise ValueError(f"split must be train or test, got {split}")
+    """Render ``n`` samples of ``split`` (one of ``SPLITS``); deterministic in (cfg, split)."""
+    if split not in SPLITS:
+        raise ValueError(f"split must be one of {SPLITS}, got {split}")
     tasks = resolve_tasks(cfg)
     heldout = split == "test"
-    rng = np.random.default_rng([cfg.seed, 1 if heldout else 0])
-    # disjoint scene seeds (and perturbation samples) per split, so test scenes are new
-    seed_base = (2 * cfg.seed + (1 if heldout else 0)) * 100_000_007
+    index = SPLITS.index(split)
+    rng = np.random.default_rng([cfg.seed, index])
+    # disjoint scene seeds (and perturbation samples) per split, so val and test scenes are new
+    seed_base = (len(SPLITS) * cfg.seed + index) * 100_000_007
     s, v = cfg.image_size, len(VIEW_KEYS)
     out = SpatialDataset(
         images=np.zeros((n, v, s, s, 3), np.uint8),
@@ -355,16 +360,21 @@ def generate_dataset(cfg: SpatialDataConfig, split: str, n: int, progress: bool 
 
 def cache_path(cfg: SpatialDataConfig, split: str) -> Path:
     """Cache file of one split; its name hashes every field that changes the renders."""
-    key = {k: v for k, v in to_dict(cfg).items() if k != "cache_dir"}
-    key["train_samples" if split == "test" else "test_samples"] = None  # split size of the other split is irrelevant
+    key = {k: v for k, v in to_dict(cfg).items() if k != "cache_dir" and not k.endswith("_samples")}
+    key["samples"] = _split_size(cfg, split)  # the sizes of the other splits do not change this one
     digest = hashlib.sha1(json.dumps(key, sort_keys=True).encode()).hexdigest()[:12]
     return Path(cfg.cache_dir) / f"spatial_{split}_{digest}.npz"
 
 
-def load_or_generate(cfg: SpatialDataConfig, progress: bool = True) -> tuple[SpatialDataset, SpatialDataset]:
-    """Train and test sets, rendered once and cached as .npz (written atomically)."""
-    out = []
-    for split, n in (("train", cfg.train_samples), ("test", cfg.test_samples)):
+def _split_size(cfg: SpatialDataConfig, split: str) -> int:
+    return int(getattr(cfg, f"{split}_samples"))
+
+
+def load_or_generate(cfg: SpatialDataConfig, progress: bool = True) -> dict[str, SpatialDataset]:
+    """The train, val and test sets, rendered once and cached as .npz (written atomically)."""
+    out: dict[str, SpatialDataset] = {}
+    for split in SPLITS:
+        n = _split_size(cfg, split)
         path = cache_path(cfg, split)
         if path.is_file():
             log.info("using cached %s data %s", split, path)
@@ -374,8 +384,8 @@ def load_or_generate(cfg: SpatialDataConfig, progress: bool = True) -> tuple[Spa
             data = generate_dataset(cfg, split, n, progress=progress)
             atomic_write_bytes(path, data.to_bytes())
             log.info("rendered %d %s samples in %.1fs -> %s", n, split, time.time() - t0, path)
-        out.append(data)
-    return out[0], out[1]
+        out[split] = data
+    return out
 
 
 # ==================================================================================== targets
@@ -408,46 +418,84 @@ def mean_depth_map(data: SpatialDataset, max_depth: float) -> np.ndarray:
 # ==================================================================================== evaluation
 
 
+@dataclass
+class Baselines:
+    """Trivial predictors fitted on the training set, so that every error has a yardstick."""
+
+    depth: np.ndarray  # (V, H, W) per-view, per-pixel mean depth
+    rel_rot: torch.Tensor  # (3, 3) chordal mean of view 2's rotation in view 1's frame
+    rel_trans: torch.Tensor  # (3,) mean position of view 2's camera in view 1's frame
+
+
+def fit_baselines(train: SpatialDataset, max_depth: float) -> Baselines:
+    t = torch.from_numpy(train.T).double()  # (S, V, 4, 4)
+    rel = relative_pose(t[:, :1], t)[:, 1]  # (S, 4, 4) view 2 in view 1's frame
+    u, _, vt = torch.linalg.svd(rel[:, :3, :3].mean(0))  # project the mean matrix onto SO(3)
+    d = torch.diag(torch.tensor([1.0, 1.0, float(torch.det(u @ vt).sign())], dtype=torch.float64))
+    return Baselines(
+        depth=mean_depth_map(train, max_depth),
+        rel_rot=(u @ d @ vt).float(),
+        rel_trans=rel[:, :3, 3].mean(0).float(),
+    )
+
+
 @torch.no_grad()
-def evaluate(model: SpatialPretrainModel, data: SpatialDataset, baseline: np.ndarray, cfg: SpatialPretrainConfig) -> dict[str, float]:
-    """Depth AbsRel of the model and of the mean-depth baseline on ``data``, per view and overall,
-    plus point-map and pose errors. AbsRel is averaged over all valid pixels."""
+def evaluate(model: SpatialPretrainModel, data: SpatialDataset, base: Baselines, cfg: SpatialPretrainConfig) -> dict[str, float]:
+    """Depth AbsRel of the model and of the mean-depth baseline, per view and overall (averaged over
+    all valid pixels), point-map error, and view 2's relative pose error beside the mean-pose baseline."""
     was_training = model.training
     model.eval()
     v = len(VIEW_KEYS)
-    err = np.zeros(v)
-    err_base = np.zeros(v)
-    count = np.zeros(v)
-    pts_err, rot_err, trans_err, n = 0.0, 0.0, 0.0, 0
-    base = torch.from_numpy(baseline)  # (V, H, W)
+    err, err_base, count = np.zeros(v), np.zeros(v), np.zeros(v)
+    sums = dict.fromkeys(("point_err_m", "rot_err_deg", "trans_err_m", "rot_err_deg_baseline", "trans_err_m_baseline"), 0.0)
+    depth_base = torch.from_numpy(base.depth)  # (V, H, W)
     for start in range(0, len(data), cfg.eval_batch_size):
         idx = np.arange(start, min(start + cfg.eval_batch_size, len(data)))
         images, tgt = make_batch(data, idx, cfg.data.max_depth)
         pred = model(images)
-        depth = torch.exp(pred.log_depth)  # (B, V, H, W)
-        m = tgt.valid.double()
-        rel = (depth - tgt.depth).abs() / tgt.depth  # (B, V, H, W)
-        rel_base = (base - tgt.depth).abs() / tgt.depth
+        m = tgt.valid.double()  # (B, V, H, W)
+        rel = (torch.exp(pred.log_depth) - tgt.depth).abs() / tgt.depth  # (B, V, H, W)
+        rel_base = (depth_base - tgt.depth).abs() / tgt.depth
         err += (rel * m).sum((0, 2, 3)).numpy()
         err_base += (rel_base * m).sum((0, 2, 3)).numpy()
         count += m.sum((0, 2, 3)).numpy()
-        pts_err += float(((pred.points - tgt.points).norm(dim=-1) * m).sum() / m.sum().clamp_min(1.0)) * len(idx)
-        rot_err += float(torch.rad2deg(rotation_angle(pred.rel_rot[:, 1:], tgt.rel_rot[:, 1:])).sum())
-        trans_err += float((pred.rel_trans[:, 1:] - tgt.rel_trans[:, 1:]).norm(dim=-1).sum())
-        n += len(idx)
+        pts = ((pred.points - tgt.points).norm(dim=-1) * m).sum((1, 2, 3)) / m.sum((1, 2, 3)).clamp_min(1.0)  # (B,)
+        rot_true, trans_true = tgt.rel_rot[:, 1:], tgt.rel_trans[:, 1:]  # views 2.. in view 1's frame
+        sums["point_err_m"] += float(pts.sum())
+        sums["rot_err_deg"] += float(torch.rad2deg(rotation_angle(pred.rel_rot[:, 1:], rot_true)).sum())
+        sums["trans_err_m"] += float((pred.rel_trans[:, 1:] - trans_true).norm(dim=-1).sum())
+        sums["rot_err_deg_baseline"] += float(torch.rad2deg(rotation_angle(base.rel_rot.expand_as(rot_true), rot_true)).sum())
+        sums["trans_err_m_baseline"] += float((base.rel_trans - trans_true).norm(dim=-1).sum())
     model.train(was_training)
-    out = {
-        "abs_rel": float(err.sum() / count.sum()),
-        "abs_rel_baseline": float(err_base.sum() / count.sum()),
-    }
+    out = {"abs_rel": float(err.sum() / count.sum()), "abs_rel_baseline": float(err_base.sum() / count.sum())}
     out["ratio"] = out["abs_rel"] / max(out["abs_rel_baseline"], 1e-12)
     for j, key in enumerate(VIEW_KEYS):
         out[f"abs_rel_{key}"] = float(err[j] / max(count[j], 1))
         out[f"abs_rel_baseline_{key}"] = float(err_base[j] / max(count[j], 1))
-    out["point_err_m"] = pts_err / n
-    out["rot_err_deg"] = rot_err / (n * (v - 1))
-    out["trans_err_m"] = trans_err / (n * (v - 1))
+    n = len(data)
+    for k, total in sums.items():
+        out[k] = total / (n if k == "point_err_m" else n * (v - 1))
     return out
+
+
+def evaluate_splits(model: SpatialPretrainModel, data: dict[str, SpatialDataset], base: Baselines, cfg: SpatialPretrainConfig) -> dict[str, Any]:
+    """Test metrics (new scenes, held-out poses) at top level, val metrics (new scenes, seen poses) as ``val_*``."""
+    result: dict[str, Any] = evaluate(model, data["test"], base, cfg)
+    result.update({f"val_{k}": v for k, v in evaluate(model, data["val"], base, cfg).items()})
+    return result
+
+
+def evaluate_run(cfg: SpatialPretrainConfig, out: str | Path, progress: bool = True) -> dict[str, Any]:
+    """Re-evaluate the final checkpoint of a finished run (``--eval-only``); rewrites ``eval.json``."""
+    if cfg.num_threads:
+        torch.set_num_threads(cfg.num_threads)
+    ckpt = Path(out) / "checkpoint"
+    model = load_spatial_pretrain_model(ckpt)
+    data = load_or_generate(cfg.data, progress=progress)
+    result = evaluate_splits(model, data, fit_baselines(data["train"], cfg.data.max_depth), cfg)
+    result["checkpoint"] = str(ckpt)
+    atomic_write_text(Path(out) / "eval.json", json.dumps(result, indent=2) + "\n")
+    return result
 
 
 # ==================================================================================== train loop
@@ -518,8 +566,9 @@ def pretrain(
     if not resume and resume_dir.exists():
         raise SavlaError(f"run folder '{out}' already holds a run; pass --resume to continue it or pick another --out")
     prepare_run_dir(out, cfg)
-    train, test = load_or_generate(cfg.data, progress=progress)
-    baseline = mean_depth_map(train, cfg.data.max_depth)
+    data = load_or_generate(cfg.data, progress=progress)
+    train, test = data["train"], data["test"]
+    baselines = fit_baselines(train, cfg.data.max_depth)
 
     torch.manual_seed(cfg.seed)
     start = 0
@@ -537,7 +586,7 @@ def pretrain(
     if resume:
         logger.truncate_after(start)
     n_params = sum(p.numel() for p in model.encoder.parameters())
-    log.info("encoder %.2fM params, %d train / %d test samples, steps %d..%d", n_params / 1e6, len(train), len(test), start, cfg.steps)
+    log.info("encoder %.2fM params, %d train / %d val / %d test samples, steps %d..%d", n_params / 1e6, len(train), len(data["val"]), len(test), start, cfg.steps)
 
     bar = tqdm(range(start, cfg.steps), desc="spatial", disable=not progress, initial=start, total=cfg.steps)
     t0 = time.time()
@@ -557,12 +606,12 @@ def pretrain(
                 logger.log(done, {**parts, "lr": lr, "grad_norm": float(grad_norm), "sec_per_step": (time.time() - t0) / (done - start)})
                 bar.set_postfix(loss=f"{parts['loss']:.3f}", abs_rel=f"{parts['abs_rel']:.3f}")
             if cfg.eval_every and done % cfg.eval_every == 0 and done < cfg.steps:
-                logger.log(done, {f"eval/{k}": v for k, v in evaluate(model, test, baseline, cfg).items()})
+                logger.log(done, {f"eval/{k}": v for k, v in evaluate(model, test, baselines, cfg).items()})
             if done % cfg.ckpt_every == 0 or done == cfg.steps or done == stop_after:
                 _save_resume(resume_dir, model, opt, done)
             if done == stop_after and done < cfg.steps:
                 return {"step": done}
-        result = evaluate(model, test, baseline, cfg)
+        result = evaluate_splits(model, data, baselines, cfg)
         logger.log(cfg.steps, {f"eval/{k}": v for k, v in result.items()})
     finally:
         bar.close()

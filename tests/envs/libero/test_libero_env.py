@@ -60,16 +60,17 @@ def test_goal_geometry_of_spatial_task(spatial) -> None:
 
 
 def test_images_are_upright_and_match_camera_matrices(spatial) -> None:
-    """Project the bowl through K, T: the flipped depth image must see it at that pixel and depth."""
+    """Project the plate (flat, so its origin is its visible surface) through K and T."""
     env, obs, info = spatial
-    bowl = np.append(info["geometry"]["obj_pos"], 1.0)
-    cam = np.linalg.inv(obs["agentview_T"]) @ bowl  # (4,) OpenCV camera frame
+    plate = np.append(info["geometry"]["dest_pos"], 1.0)
+    cam = np.linalg.inv(obs["agentview_T"]) @ plate  # (4,) OpenCV camera frame
     u, v, _ = obs["agentview_K"] @ (cam[:3] / cam[2])
     assert 0 <= u < SIZE and 0 <= v < SIZE
-    depth = obs["agentview_depth"][int(v), int(u)]
-    assert abs(depth - cam[2]) < 0.05  # the bowl is where the matrices say, in an upright image
-    rows = obs["agentview_depth"]
-    assert rows[: SIZE // 4].mean() > rows[-SIZE // 4 :].mean()  # far things at the top
+    depth = obs["agentview_depth"]
+    err = abs(depth[int(v), int(u)] - cam[2])
+    mirrored = abs(depth[SIZE - 1 - int(v), int(u)] - cam[2])
+    assert err < 0.03 and err < mirrored, (err, mirrored)  # upright image, metric depth, right matrices
+    assert depth[: SIZE // 4].mean() > depth[-SIZE // 4 :].mean()  # far things at the top
 
 
 def test_unsupported_goal_raises_for_dense_reward() -> None:
@@ -80,7 +81,8 @@ def test_unsupported_goal_raises_for_dense_reward() -> None:
 
 def test_camera_task_changes_only_the_agentview(spatial) -> None:
     base_env, base_obs, _ = spatial
-    name = next(n for n in list_libero_tasks(SUITE, "camera", 5) if parse_task_name(n).base == BASE)
+    mine = [parse_task_name(n) for n in list_libero_tasks(SUITE, "camera") if parse_task_name(n).base == BASE]
+    name = max(mine, key=lambda t: t.severity).name
     env = make_libero_env(name, suite=SUITE, image_size=SIZE)
     try:
         obs, info = env.reset(options={"sample": 0})
@@ -120,3 +122,25 @@ def test_bad_env_input_is_one_line_savla_error() -> None:
         with pytest.raises(SavlaError) as info:
             call()
         assert "\n" not in str(info.value)
+
+
+def test_expert_steps_are_recorded_through_the_demo_writer(spatial, tmp_path) -> None:
+    from savla.data import DemoWriter, EpisodeRecorder, read_demos
+    from savla.envs.libero import make_libero_expert
+
+    env, _, _ = spatial
+    expert = make_libero_expert(env)
+    obs, info = env.reset(options={"sample": 1})
+    expert.reset()
+    recorder = EpisodeRecorder()
+    for _ in range(4):
+        action = expert.act(obs, info)
+        assert action.shape == (contract.ACTION_DIM,) and np.all(np.abs(action) <= 1.0)
+        next_obs, reward, terminated, truncated, info = env.step(action)
+        recorder.add(obs, action, reward, terminated or truncated)
+        obs = next_obs
+    assert expert.phase == "approach" and action[contract.GRIPPER_INDEX] == -1.0  # moving, gripper open
+    with DemoWriter(tmp_path / "demo.hdf5", env_args={"suite": SUITE}) as writer:
+        writer.add(recorder.finish(task=BASE, instruction=env.instruction))
+    (ep,) = read_demos(tmp_path / "demo.hdf5")
+    assert len(ep) == 4 and ep.agentview.shape == (4, SIZE, SIZE, 3) and ep.instruction == env.instruction

@@ -1,10 +1,12 @@
 """A scripted pick-and-place expert for LIBERO's On/In tasks, using privileged object poses.
 
 It drives OSC_POSE deltas through a fixed phase sequence (approach above the grasp point,
-descend, close, lift, carry over the destination, lower, open, retreat), holding the gripper
-pointing down. Bowls (wider than the open gripper) are grasped by their rim wall on the side
-(+-x or +-y, turning the wrist for x) with the most room between the fingers and the other
-objects; other objects at their centre, a little below their top. Goals are worked placement by placement (see :mod:`savla.envs.libero.goals`).
+descend, close, lift, carry over the destination, lower, open, retreat; a descent that stalls
+above the grasp point rises and tries the next rim side), holding the gripper pointing down.
+Bowls (wider than the open gripper) are grasped by their rim wall on the first side (+-y, then
++-x with the wrist turned) with room between the fingers and the other objects; other objects
+at their centre, a little below their top. Goals are worked placement by placement (see
+:mod:`savla.envs.libero.goals`).
 
 Actions keep LIBERO's scale: position delta 1.0 = 5 cm of controller goal, rotation 1.0 = 0.5 rad.
 """
@@ -24,11 +26,27 @@ from savla.envs.libero.goals import Placement
 
 log = logging.getLogger(__name__)
 
-POS_SCALE: Final = 0.05  # metres of OSC goal per unit of action
-ROT_SCALE: Final = 0.5  # radians of OSC goal per unit of action
 # Gripper down, finger pads on either side along world y: columns are the gripper's x, y, z axes in world.
 DOWN: Final = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 PAD_HALF_SPAN: Final = 0.045  # finger pad centre to hand centre with the gripper open (m)
+
+
+def _geom_top(m: Any, d: Any, g: int) -> float:
+    """World z of a geom's highest point (exact for boxes, bounding sphere otherwise)."""
+    if int(m.geom_type[g]) == 6:  # mjGEOM_BOX
+        r = np.asarray(d.geom_xmat[g]).reshape(3, 3)
+        return float(d.geom_xpos[g][2] + np.abs(r[2]) @ m.geom_size[g])
+    return float(d.geom_xpos[g][2] + m.geom_rbound[g])
+
+
+def _xy_distance(m: Any, d: Any, g: int, point: np.ndarray) -> float:
+    """Horizontal distance from ``point`` (x, y) to a geom (box footprint, bounding circle otherwise)."""
+    rel = np.asarray(point) - d.geom_xpos[g][:2]
+    if int(m.geom_type[g]) == 6:
+        r = np.asarray(d.geom_xmat[g]).reshape(3, 3)
+        half = np.abs(r[:2]) @ m.geom_size[g]  # (2,) axis-aligned footprint half-extents
+        return float(np.linalg.norm(np.maximum(np.abs(rel) - half, 0.0)))
+    return float(np.linalg.norm(rel)) - float(m.geom_rbound[g])
 
 
 def _yaw_matrix(yaw: float) -> np.ndarray:
@@ -40,19 +58,22 @@ def _yaw_matrix(yaw: float) -> np.ndarray:
 class ExpertConfig:
     """Distances (m), gains and phase time limits (steps) of the scripted expert."""
 
-    clearance: float = 0.12  # approach / carry height above the higher of object and destination top
+    clearance: float = 0.10  # approach / carry height above the higher of object and destination top
     rim_inset: float = 0.047  # bowls: grasp point distance from the bowl centre (on the rim wall)
     rim_height: float = 0.035  # bowls: grasp height above the bowl body origin (pads stay above the bottom)
     min_room: float = 0.02  # bowls: horizontal room (m) a rim side needs around the fingers
     top_depth: float = 0.025  # other objects: grasp this far below the object's top
     release_gap: float = 0.02  # lower the object until its origin is this far above the destination top
     gain: float = 10.0  # position action per metre of error (clipped to [-1, 1])
-    slow_gain: float = 6.0  # gain for the last centimetres of descend / lower
+    slow_gain: float = 8.0  # gain for descend / lower (the OSC goal must not overshoot into the table)
     rot_gain: float = 2.0  # rotation action per radian of error
     tol: float = 0.008  # position tolerance that ends a move phase
-    close_steps: int = 12  # steps with the gripper closing before lifting
-    open_steps: int = 10  # steps with the gripper opening after lowering
-    phase_limit: int = 90  # a move phase gives up (moves on) after this many steps
+    approach_tol: float = 0.02  # looser tolerance for the pre-grasp point above the object
+    approach_limit: int = 45  # the approach moves on after this many steps (reach limits high up)
+    close_steps: int = 10  # steps with the gripper closing before lifting
+    open_steps: int = 8  # steps with the gripper opening after lowering
+    stall_steps: int = 6  # descend: steps without 2 mm of progress that mean the hand is blocked
+    phase_limit: int = 40  # a move phase gives up (moves on) after this many steps
 
     def __post_init__(self) -> None:
         for name in ("clearance", "rim_inset", "top_depth", "gain", "slow_gain", "rot_gain", "tol"):
@@ -80,7 +101,7 @@ def rotation_error(target: np.ndarray, current: np.ndarray) -> np.ndarray:
 class LiberoExpert:
     """Scripted expert; call :meth:`reset` after ``env.reset`` and :meth:`act` every step."""
 
-    PHASES: Final = ("approach", "descend", "close", "lift", "carry", "lower", "open", "retreat")
+    PHASES: Final = ("approach", "descend", "rise", "close", "lift", "carry", "lower", "open", "retreat")
 
     def __init__(self, env: Any, config: ExpertConfig | None = None) -> None:
         base = env.unwrapped
@@ -96,6 +117,9 @@ class LiberoExpert:
         self._rim: np.ndarray | None = None  # bowls: grasp offset from the bowl centre (xy)
         self._yaw = 0.0  # gripper yaw of the current grasp (0: pads along world y)
         self._safe_z = 0.0  # travel height of the current placement (world z)
+        self._side_index = 0  # bowls: index of the rim side in use
+        self._blocked: set[int] = set()  # bowls: rim sides where the hand could not get down
+        self._z_trace: list[float] = []  # eef heights during the current phase
 
     def reset(self) -> None:
         self.phase = "approach"
@@ -103,6 +127,8 @@ class LiberoExpert:
         self._place = None
         self._rim = None
         self._yaw = 0.0
+        self._blocked = set()
+        self._z_trace = []
 
     # --- privileged state ------------------------------------------------------------------------
     def _top(self, name: str) -> float:
@@ -130,29 +156,31 @@ class LiberoExpert:
     def _choose_rim_grasp(self, obj: str) -> tuple[np.ndarray, float]:
         """Rim grasp offset (xy) and gripper yaw, the first side with room for hand and finger pads.
 
-        Sides in order of preference: the near rim (-x, wrist turned 90 deg, easiest to reach),
-        +-y (no wrist turn), the far rim (+x, near the arm's reach). Room is the smallest
+        Sides in order of preference: +-y (no wrist turn, the most reliable grasp), the near rim
+        (-x, wrist turned 90 deg), the far rim (+x, near the arm's reach). Room is the smallest
         horizontal distance from the pads / hand centre to the bounding sphere of any obstacle
         geom that reaches above the grasp height; without ``min_room`` anywhere, the roomiest side.
         """
         m, d = self.env.sim.model, self.env.sim.data
         pos = self.env._geometry.position(obj)
         z = pos[2] + self.cfg.rim_height
-        geoms = [g for g in self._obstacle_geoms(obj) if d.geom_xpos[g][2] + m.geom_rbound[g] > z - 0.01]
-        best: tuple[float, np.ndarray, float] | None = None
-        for offset, yaw in (((-1.0, 0.0), np.pi / 2), ((0.0, 1.0), 0.0), ((0.0, -1.0), 0.0), ((1.0, 0.0), np.pi / 2)):
+        geoms = [g for g in self._obstacle_geoms(obj) if _geom_top(m, d, g) > z - 0.02]
+        sides = (((0.0, 1.0), 0.0), ((0.0, -1.0), 0.0), ((-1.0, 0.0), np.pi / 2), ((1.0, 0.0), np.pi / 2))
+        best: tuple[float, np.ndarray, float, int] | None = None
+        for index, (offset, yaw) in enumerate(sides):
+            if index in self._blocked:
+                continue
             radial = np.asarray(offset)
             centre = pos[:2] + radial * self.cfg.rim_inset
             points = [centre, centre + radial * PAD_HALF_SPAN, centre - radial * PAD_HALF_SPAN]
-            room = min(
-                (float(np.linalg.norm(p - d.geom_xpos[g][:2])) - float(m.geom_rbound[g]) for g in geoms for p in points),
-                default=1.0,
-            )
+            room = min((_xy_distance(m, d, g, p) for g in geoms for p in points), default=1.0)
             if room >= self.cfg.min_room:
+                self._side_index = index
                 return radial * self.cfg.rim_inset, yaw
             if best is None or room > best[0]:
-                best = (room, radial * self.cfg.rim_inset, yaw)
+                best = (room, radial * self.cfg.rim_inset, yaw, index)
         assert best is not None
+        self._side_index = best[3]
         return best[1], best[2]
 
     def _grasp_point(self, obj: str) -> np.ndarray:
@@ -171,10 +199,18 @@ class LiberoExpert:
         a[contract.GRIPPER_INDEX] = grip
         return a
 
+    def _descend_blocked(self, goal: np.ndarray) -> bool:
+        """No downward progress for ``stall_steps`` while still a centimetre above the grasp point."""
+        n = self.cfg.stall_steps
+        if len(self._z_trace) <= n or self._z_trace[-1] < goal[2] + 0.01:
+            return False
+        return self._z_trace[-n - 1] - self._z_trace[-1] < 0.002 and len(self._blocked) < 3
+
     def _enter(self, phase: str) -> None:
         log.debug("expert %s -> %s", self.phase, phase)
         self.phase = phase
         self._t = 0
+        self._z_trace = []
 
     # --- policy ----------------------------------------------------------------------------------
     def act(self, obs: dict[str, Any], info: dict[str, Any]) -> np.ndarray:
@@ -197,14 +233,25 @@ class LiberoExpert:
         if self.phase == "approach":
             grasp = self._grasp_point(place.obj)
             goal = np.array([grasp[0], grasp[1], max(safe_z, grasp[2] + 0.06)])
-            if np.linalg.norm(goal - eef) < cfg.tol * 2 or over:
+            if np.linalg.norm(goal - eef) < cfg.approach_tol or self._t > cfg.approach_limit:
                 self._enter("descend")
             return self._move(eef, goal, rot, -1.0, cfg.gain)
         if self.phase == "descend":
             goal = self._grasp_point(place.obj)
-            if np.linalg.norm(goal - eef) < cfg.tol or over:
+            self._z_trace.append(float(eef[2]))
+            if self._descend_blocked(goal):
+                # the hand rests on something above the grasp point: try the next rim side
+                self._blocked.add(self._side_index)
+                self._rim = None
+                self._enter("rise")
+            elif np.linalg.norm(goal - eef) < cfg.tol or over:
                 self._enter("close")
             return self._move(eef, goal, rot, -1.0, cfg.slow_gain)
+        if self.phase == "rise":
+            goal = np.array([eef[0], eef[1], safe_z])
+            if eef[2] > safe_z - 0.03 or over:
+                self._enter("approach")
+            return self._move(eef, goal, rot, -1.0, cfg.gain)
         if self.phase == "close":
             if self._t >= cfg.close_steps:
                 self._hold_offset = eef - obj
@@ -212,7 +259,7 @@ class LiberoExpert:
             return self._move(eef, eef, rot, 1.0, cfg.gain)
         if self.phase == "lift":
             goal = np.array([eef[0], eef[1], safe_z])
-            if abs(goal[2] - eef[2]) < cfg.tol * 2 or over:
+            if eef[2] > safe_z - 0.03 or over:  # carry while finishing the climb
                 self._enter("carry")
             return self._move(eef, goal, rot, 1.0, cfg.gain)
         if self.phase == "carry":

@@ -1,0 +1,42 @@
+"""PPO over the chain improves a one-step toy task: the whole gradient path has the right sign."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from double import DoublePolicy
+from savla.models.noise import ExplorationNoise, NoiseConfig
+from savla.models.value import ValueHead
+from savla.rl.buffer import RolloutBuffer
+from savla.rl.chain import sample_chain
+from savla.rl.ppo import PPO, PPOConfig
+
+
+@pytest.mark.parametrize("mode", ["sde", "flow_noise"])
+def test_ppo_moves_chunks_towards_the_reward(mode: str) -> None:
+    torch.manual_seed(0)
+    policy = DoublePolicy()
+    noise = ExplorationNoise(NoiseConfig(mode=mode, sde_a=0.5), policy.cfg.dim, 7)
+    value = ValueHead(policy.cfg.dim, None)
+    ppo = PPO(policy, noise, value, PPOConfig(lr_policy=3e-3, lr_value=1e-3, num_minibatches=2, update_epochs=2), n_exec=5)
+    gen = torch.Generator().manual_seed(0)
+    obs = torch.randn(64, policy.cfg.obs_dim, generator=gen)
+    target = torch.full((5, 7), 0.8)
+
+    def reward_of(actions: torch.Tensor) -> torch.Tensor:
+        return -((actions[:, :5] - target) ** 2).mean(dim=(1, 2))  # (B,)
+
+    history = []
+    for it in range(15):
+        with torch.no_grad():
+            prefix = policy.encode_prefix(obs)
+            s = sample_chain(policy, noise, prefix, batch=64, n_exec=5, train_step=it, generator=gen)
+            values = value(prefix.pooled)
+        r = reward_of(s.actions)
+        history.append(r.mean().item())
+        buf = RolloutBuffer(64)
+        ones = torch.ones(64, dtype=torch.bool)
+        buf.add(prefix, s.chain, s.stochastic, s.log_prob, values, r, ones, ones, torch.zeros(64))
+        ppo.update(buf.finish(0.99, 0.95), train_step=it, generator=gen)
+    assert sum(history[-3:]) / 3 > sum(history[:3]) / 3 + 0.1, history

@@ -1,0 +1,52 @@
+"""The PPO objective against closed-form values: clipping, dual clip, clipped value loss."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from savla.rl.ppo import PPOConfig, ppo_loss
+
+
+def _loss(ratio: list[float], adv: list[float], cfg: PPOConfig, new_v=None, old_v=None, ret=None):
+    new_lp = torch.log(torch.tensor(ratio))
+    n = len(ratio)
+    z = torch.zeros(n)
+    return ppo_loss(new_lp, z, torch.tensor(adv), z if new_v is None else torch.tensor(new_v),
+                    z if old_v is None else torch.tensor(old_v), z if ret is None else torch.tensor(ret), z, cfg)
+
+
+def test_clipped_surrogate_closed_form() -> None:
+    cfg = PPOConfig(norm_adv=False, vf_coef=0.0)
+    # A > 0, r = 1.5 -> clipped at 1.2 ; A < 0, r = 0.5 -> clipped at 0.8 ; A > 0, r = 0.9 -> unclipped
+    loss, stats = _loss([1.5, 0.5, 0.9], [1.0, -1.0, 2.0], cfg)
+    expected = (-1.0 * 1.2 + 1.0 * 0.8 - 2.0 * 0.9) / 3
+    assert loss.item() == pytest.approx(expected, rel=1e-5)
+    assert stats["clipfrac"].item() == pytest.approx(2 / 3)
+    r = torch.tensor([1.5, 0.5, 0.9])
+    assert stats["approx_kl"].item() == pytest.approx(((r - 1) - r.log()).mean().item(), rel=1e-5)
+
+
+def test_dual_clip_caps_negative_advantage_loss() -> None:
+    # A < 0 with a huge ratio: plain PPO loss is -A * r = 10; dual clip caps it at -c * A = 3
+    plain, _ = _loss([10.0], [-1.0], PPOConfig(norm_adv=False, vf_coef=0.0))
+    dual, _ = _loss([10.0], [-1.0], PPOConfig(norm_adv=False, vf_coef=0.0, dual_clip=3.0))
+    assert plain.item() == pytest.approx(10.0)
+    assert dual.item() == pytest.approx(3.0)
+
+
+def test_value_loss_clipping() -> None:
+    cfg = PPOConfig(norm_adv=False, vf_coef=1.0, vf_clip=0.2)
+    # new value moved 1.0 from old towards the return 2.0: clipped prediction 0.2 gives the larger error
+    loss, stats = _loss([1.0], [0.0], cfg, new_v=[1.0], old_v=[0.0], ret=[2.0])
+    assert stats["v_loss"].item() == pytest.approx(0.5 * max((1.0 - 2.0) ** 2, (0.2 - 2.0) ** 2))
+    unclipped, s2 = _loss([1.0], [0.0], PPOConfig(norm_adv=False, clip_vloss=False), new_v=[1.0], old_v=[0.0], ret=[2.0])
+    assert s2["v_loss"].item() == pytest.approx(0.5)
+
+
+def test_ratio_one_gives_zero_normalised_policy_loss() -> None:
+    loss, stats = _loss([1.0, 1.0, 1.0, 1.0], [1.0, -2.0, 3.0, 0.5], PPOConfig(vf_coef=0.0))
+    assert abs(loss.item()) < 1e-6 and stats["ratio_max_dev"].item() == 0.0
+    assert math.isclose(stats["clipfrac"].item(), 0.0)
