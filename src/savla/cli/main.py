@@ -20,12 +20,13 @@ COMMAND_MODULES = [
     "savla.cli.plot_cmd",
     "savla.cli.train_cmd",
     "savla.cli.eval_cmd",
+    "savla.cli.quickstart_cmd",
     "savla.cli.bench_cmd",
 ]
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="savla", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="savla", description="savla: spatially-aware RL fine-tuning of flow-matching VLA policies (SA-VLA)")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in COMMAND_MODULES:

@@ -1,0 +1,177 @@
+"""The main job: the whole SA-VLA method end to end on the built-in tabletop suite, in minutes.
+
+collect demos -> pretrain the spatial encoder -> SFT with fusion -> a short SA-VLA RL run
+(SCAN noise + dense reward) -> evaluate before and after under camera and robot_init
+perturbations -> a small report (table, RL curve, rollout video). Every stage is cached by its
+config (:mod:`savla.experiments.cache`), so a second run reuses what it can.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from savla import config as config_lib
+from savla.experiments.cache import run_stage
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class QuickstartConfig:
+    """Sizes of each stage; the defaults fit the main job in about 15 minutes on 2 CPU cores."""
+
+    out_dir: str = "runs/quickstart"  # report and stage folders go here
+    tasks: list[str] = field(default_factory=lambda: ["left-cube-plate", "right-cube-tray", "between-cube-plate", "can-left-plate"])
+    demo_episodes: int = 160  # scripted-expert episodes, spread evenly over the tasks
+    demo_seed: int = 0
+    image_size: int = 64
+    spatial_preset: str = "configs/spatial/quick.yaml"
+    spatial_overrides: list[str] = field(default_factory=list)
+    sft_preset: str = "configs/sft/quick.yaml"
+    sft_overrides: list[str] = field(default_factory=lambda: ["policy.fusion=on"])
+    rl_preset: str = "configs/rl/scan_dense.yaml"
+    rl_overrides: list[str] = field(default_factory=lambda: ["iterations=4"])
+    eval_perturb: str = "camera:1-5,robot_init:1-5"  # the method's spatial-perturbation families
+    eval_samples_per_cell: int = 1
+    eval_num_envs: int = 2
+    videos: int = 1
+
+    def __post_init__(self) -> None:
+        if self.demo_episodes < len(self.tasks):
+            raise ValueError("demo_episodes must give every task at least one episode")
+        if not self.tasks:
+            raise ValueError("tasks must name at least one task")
+
+
+def _overrides_with_tasks(cfg: QuickstartConfig, overrides: list[str], key: str) -> list[str]:
+    return [f"{key}=[{', '.join(cfg.tasks)}]", *overrides]
+
+
+def run_quickstart(cfg: QuickstartConfig) -> dict[str, Any]:
+    """Run (or reuse) every stage and write ``OUT/report.md``; returns the closing summary."""
+    from savla.data.collect import collect_demos
+    from savla.eval.runner import EvalConfig, run_evaluation
+    from savla.rl.trainer import resolve_config, train_rl
+    from savla.train.sft import SFTConfig, run_sft
+    from savla.train.spatial import SpatialPretrainConfig, pretrain
+
+    t0 = time.time()
+    root = Path(cfg.out_dir)
+    stages = root / "stages"
+    root.mkdir(parents=True, exist_ok=True)
+    config_lib.save(cfg, root / "config.yaml")
+    timings: dict[str, float] = {}
+
+    def timed(name: str, *args: Any) -> tuple[Path, dict[str, Any]]:
+        s = time.time()
+        folder, result, reused = run_stage(stages, name, *args)
+        timings[name] = round(time.time() - s, 1)
+        log.info("[%s] %s in %.1fs -> %s", name, "reused" if reused else "done", timings[name], folder)
+        return folder, result
+
+    # 1. demonstrations from the scripted expert ------------------------------------------------
+    demo_payload = {"tasks": cfg.tasks, "episodes": cfg.demo_episodes, "seed": cfg.demo_seed, "image_size": cfg.image_size}
+    demo_dir, demos = timed("demos", demo_payload, lambda d: collect_demos(
+        cfg.tasks, cfg.demo_episodes, d / "demos.hdf5", seed=cfg.demo_seed, image_size=cfg.image_size))
+    demo_file = str(demo_dir / "demos.hdf5")
+
+    # 2. the spatial encoder, pretrained on simulator geometry ----------------------------------
+    sp_cfg = config_lib.resolve(SpatialPretrainConfig, cfg.spatial_preset, cfg.spatial_overrides)
+    sp_dir, spatial = timed("spatial", config_lib.to_dict(sp_cfg), lambda d: pretrain(sp_cfg, d))
+    spatial_ckpt = spatial["checkpoint"]
+
+    # 3. SFT with spatial token fusion -----------------------------------------------------------
+    sft_over = [*cfg.sft_overrides, f"policy.spatial_checkpoint={spatial_ckpt}", f"policy.image_size={cfg.image_size}"]
+    sft_cfg = config_lib.resolve(SFTConfig, cfg.sft_preset, sft_over)
+    sft_dir, sft = timed("sft", {"cfg": config_lib.to_dict(sft_cfg), "demos": demo_payload},
+                         lambda d: run_sft(sft_cfg, [demo_file], d))
+    sft_ckpt = sft["checkpoint"]
+
+    # 4. a short SA-VLA RL run (SCAN + dense reward) ---------------------------------------------
+    rl_over = _overrides_with_tasks(cfg, cfg.rl_overrides, "rollout.tasks")
+    rl_cfg = resolve_config(cfg.rl_preset, rl_over, Path("unused"), resume=False)
+    rl_dir, rl = timed("rl", {"cfg": config_lib.to_dict(rl_cfg), "init": sft_ckpt},
+                       lambda d: train_rl(rl_cfg, sft_ckpt, d / "run"))
+    rl_ckpt = rl["checkpoint"]
+
+    # 5. evaluation before and after RL, on disjoint perturbed episodes --------------------------
+    results: dict[str, dict[str, Any]] = {}
+    for name, ckpt in (("before", sft_ckpt), ("after", rl_ckpt)):
+        ev_cfg = EvalConfig(
+            checkpoint=ckpt, tasks=list(cfg.tasks), perturb=cfg.eval_perturb, samples_per_cell=cfg.eval_samples_per_cell,
+            num_envs=cfg.eval_num_envs, image_size=cfg.image_size, videos=cfg.videos, out_dir="(stage)",
+        )
+        payload = config_lib.to_dict(ev_cfg)
+        _, results[name] = timed(f"eval_{name}", payload, lambda d, c=ev_cfg: _eval_into(c, d, run_evaluation))
+
+    report = write_report(root, cfg, results, rl_dir / "run", timings, demos, spatial)
+    return {
+        "wall_s": round(time.time() - t0, 1),
+        "report": str(report),
+        "success_before": results["before"]["success_rate"],
+        "success_after": results["after"]["success_rate"],
+        "episodes_per_eval": results["after"]["episodes"],
+    }
+
+
+def _eval_into(ev_cfg: Any, folder: Path, run_evaluation: Any) -> dict[str, Any]:
+    ev_cfg.out_dir = str(folder)
+    summary = run_evaluation(ev_cfg)
+    return {**summary, "out_dir": str(folder)}
+
+
+def write_report(
+    root: Path,
+    cfg: QuickstartConfig,
+    results: dict[str, dict[str, Any]],
+    rl_run: Path,
+    timings: dict[str, float],
+    demos: dict[str, Any],
+    spatial: dict[str, Any],
+) -> Path:
+    """``report.md`` with the before/after table, the RL curve and links to a rollout video."""
+    from savla.eval.plots import plot_rl_curve
+    from savla.eval.summary import family_table
+
+    families = list(dict.fromkeys(p.split(":")[0] for p in cfg.eval_perturb.split(",")))
+    table = family_table({"SFT (fusion)": results["before"], "SA-VLA RL (SCAN + dense)": results["after"]}, families)
+    curve = plot_rl_curve(rl_run, root / "rl_curve.png")
+    videos = sorted(Path(results["after"]["out_dir"]).glob("videos/*.mp4"))
+    strips = sorted(Path(results["after"]["out_dir"]).glob("videos/*.png"))
+    lines = [
+        "# savla quickstart report",
+        "",
+        f"Tasks: {', '.join(cfg.tasks)}. Demos: {demos.get('saved', demos.get('successes'))} expert episodes "
+        f"(expert success {100 * demos['success_rate']:.0f}%). Spatial encoder depth AbsRel "
+        f"{spatial.get('abs_rel', float('nan')):.3f} vs mean-depth baseline {spatial.get('abs_rel_baseline', float('nan')):.3f}.",
+        "",
+        "## Success rate (%) before and after RL, zero-shot under perturbations",
+        "",
+        table,
+        f"n = evaluation episodes behind each number (single seed; perturbation samples disjoint from RL training).",
+        "",
+        "## RL curve",
+        "",
+        f"![RL curve]({curve.name})" if curve else "(no RL metrics found)",
+        "",
+        "## Rollouts after RL",
+        "",
+        *[f"- [{v.name}]({v.relative_to(root)})" for v in videos],
+        *[f"![keyframes]({s.relative_to(root)})" for s in strips],
+        "",
+        "## Stage wall times (s; a reused stage shows its lookup time)",
+        "",
+        "| stage | s |",
+        "|---|---|",
+        *[f"| {k} | {v} |" for k, v in timings.items()],
+        "",
+    ]
+    path = root / "report.md"
+    path.write_text("\n".join(lines))
+    (root / "summary.json").write_text(json.dumps({"timings": timings, "before": results["before"], "after": results["after"]}, indent=1, default=str))
+    return path
