@@ -67,7 +67,9 @@ def test_train_rl_smoke_then_kill_and_resume_is_exact(tiny_policy: Path, tmp_pat
     assert ref.returncode == 0, err[-3000:]
     result = json.loads(out.strip().splitlines()[-1])  # the smoke run: last line is the JSON summary
     assert result["iterations"] == 3 and Path(result["checkpoint"]).name == "iter_000003"
-    assert (Path(result["checkpoint"]) / "policy" / "model.safetensors").is_file()
+    from savla.models.checkpoint import load_policy
+
+    assert load_policy(result["checkpoint"]).cfg.width == 32  # the RL checkpoint is a policy folder eval can read
 
     resumed = subprocess.run(_cmd("--out", str(killed), "--resume"), cwd=ROOT, env=_env(),
                              capture_output=True, text=True, timeout=180)

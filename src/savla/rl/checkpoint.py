@@ -2,7 +2,7 @@
 
 Layout::
 
-    RUN/checkpoints/iter_000010/policy/         a policy folder (load_policy reads it as is)
+    RUN/checkpoints/iter_000010/                a policy folder: load_policy / savla eval read it as is
     RUN/checkpoints/iter_000010/heads.safetensors  noise head (noise.*) and value head (value.*)
     RUN/checkpoints/iter_000010/trainer.pt      optimisers, RNG states (torch, numpy, python,
                                                  chain-noise and minibatch generators), env seed counter
@@ -24,12 +24,13 @@ from typing import Any
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file
+from safetensors.torch import save as save_tensors
 from torch import nn
 
 from savla.errors import SavlaError
 from savla.models.checkpoint import load_policy, save_policy
-from savla.utils.atomic import atomic_dir, atomic_write_text
+from savla.utils.atomic import atomic_write_text
 
 LATEST = "latest"
 
@@ -59,11 +60,12 @@ def save_rl_checkpoint(
     tensors = {f"{h}.{k}": v.detach().cpu().contiguous() for h, m in heads.items() for k, v in m.state_dict().items()}
     buf = io.BytesIO()
     torch.save({**trainer_state, "global_rng": global_rng_state()}, buf)
-    with atomic_dir(path) as tmp:
-        save_policy(policy, tmp / "policy")  # type: ignore[arg-type]
-        save_file(tensors or {"_empty": torch.zeros(0)}, str(tmp / "heads.safetensors"))
-        (tmp / "trainer.pt").write_bytes(buf.getvalue())
-        (tmp / "state.json").write_text(json.dumps({"iteration": iteration, "metrics": metrics}, indent=1, default=float))
+    extra = {
+        "heads.safetensors": save_tensors(tensors),
+        "trainer.pt": buf.getvalue(),
+        "state.json": json.dumps({"iteration": iteration, "metrics": metrics}, indent=1, default=float).encode(),
+    }
+    save_policy(policy, path, extra_files=extra)  # type: ignore[arg-type]  # one atomic folder, RL state beside the weights
     atomic_write_text(ckpt_root / LATEST, name)
     old = sorted(p for p in ckpt_root.glob("iter_*") if p.is_dir() and p.name != name)
     for p in old[: max(0, len(old) - (keep - 1))]:
@@ -83,7 +85,7 @@ def latest_checkpoint(ckpt_root: Path) -> Path | None:
 
 def load_rl_checkpoint(path: Path, device: str = "cpu") -> tuple[nn.Module, dict[str, torch.Tensor], dict[str, Any], int]:
     """(policy, head tensors by '<head>.<key>', trainer state, iterations done)."""
-    policy = load_policy(path / "policy", device=device)
+    policy = load_policy(path, device=device)
     heads = load_file(str(path / "heads.safetensors"))
     state = torch.load(path / "trainer.pt", weights_only=False)
     iteration = int(json.loads((path / "state.json").read_text())["iteration"])

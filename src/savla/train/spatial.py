@@ -8,7 +8,7 @@ geometry. The test split uses other scenes (seeds, layout samples) *and* camera 
 the training set never sees, so the final depth AbsRel measures generalisation to new views; the
 val split uses other scenes with training-band poses, to tell scene from viewpoint generalisation.
 
-Sections: config -> data (generate once, cache) -> targets -> train loop -> evaluation.
+Sections: config -> data (render once, cache) -> targets -> evaluation -> train loop.
 """
 
 from __future__ import annotations
@@ -46,7 +46,9 @@ from savla.utils.run_dir import MetricsLogger, prepare_run_dir
 log = logging.getLogger(__name__)
 
 VIEW_KEYS = ("agentview", "wrist")
-SPLITS = ("train", "test", "val")  # val: new scenes, seen poses; test: new scenes, held-out poses
+# val: new scenes, seen poses; test: new scenes, held-out poses. The position of a split names its
+# scene seeds and random stream, so new splits go at the end.
+SPLITS = ("train", "test", "val")
 CAMERA_FIELDS = ("azimuth", "elevation", "distance_scale", "roll", "pitch", "yaw")  # env reset option keys
 
 

@@ -2,7 +2,8 @@
 
 It drives OSC_POSE deltas through a fixed phase sequence (approach above the grasp point,
 descend, close, lift, carry over the destination, lower, open, retreat; a descent that stalls
-above the grasp point rises and tries the next rim side), holding the gripper pointing down.
+closes where it is, and a lift that leaves the object behind rises and tries the next rim side),
+holding the gripper pointing down.
 Bowls (wider than the open gripper) are grasped by their rim wall on the first side (+-y, then
 +-x with the wrist turned) with room between the fingers and the other objects; other objects
 at their centre, a little below their top. Goals are worked placement by placement (see
@@ -68,11 +69,12 @@ class ExpertConfig:
     slow_gain: float = 8.0  # gain for descend / lower (the OSC goal must not overshoot into the table)
     rot_gain: float = 2.0  # rotation action per radian of error
     tol: float = 0.008  # position tolerance that ends a move phase
+    align_tol: float = 0.006  # descend only while the hand is this close (xy) above the grasp point
     approach_tol: float = 0.02  # looser tolerance for the pre-grasp point above the object
     approach_limit: int = 45  # the approach moves on after this many steps (reach limits high up)
     close_steps: int = 10  # steps with the gripper closing before lifting
     open_steps: int = 8  # steps with the gripper opening after lowering
-    stall_steps: int = 6  # descend: steps without 2 mm of progress that mean the hand is blocked
+    stall_steps: int = 6  # descend: steps without 2 mm of progress that mean the hand rests on the rim
     phase_limit: int = 40  # a move phase gives up (moves on) after this many steps
 
     def __post_init__(self) -> None:
@@ -120,6 +122,7 @@ class LiberoExpert:
         self._side_index = 0  # bowls: index of the rim side in use
         self._blocked: set[int] = set()  # bowls: rim sides where the hand could not get down
         self._z_trace: list[float] = []  # eef heights during the current phase
+        self._grasp_z = (0.0, 0.0)  # eef and object heights when the gripper closed
 
     def reset(self) -> None:
         self.phase = "approach"
@@ -238,13 +241,13 @@ class LiberoExpert:
             return self._move(eef, goal, rot, -1.0, cfg.gain)
         if self.phase == "descend":
             goal = self._grasp_point(place.obj)
+            if np.linalg.norm(goal[:2] - eef[:2]) > cfg.align_tol:
+                # line up above the grasp point first: a pad coming down off to the side lands on the rim
+                self._z_trace = []
+                return self._move(eef, np.array([goal[0], goal[1], eef[2]]), rot, -1.0, cfg.gain)
             self._z_trace.append(float(eef[2]))
-            if self._descend_blocked(goal):
-                # the hand rests on something above the grasp point: try the next rim side
-                self._blocked.add(self._side_index)
-                self._rim = None
-                self._enter("rise")
-            elif np.linalg.norm(goal - eef) < cfg.tol or over:
+            if self._descend_blocked(goal) or np.linalg.norm(goal - eef) < cfg.tol or over:
+                # at the grasp point, or resting on the rim of a tilted bowl: close where we are
                 self._enter("close")
             return self._move(eef, goal, rot, -1.0, cfg.slow_gain)
         if self.phase == "rise":
@@ -255,9 +258,15 @@ class LiberoExpert:
         if self.phase == "close":
             if self._t >= cfg.close_steps:
                 self._hold_offset = eef - obj
+                self._grasp_z = (float(eef[2]), float(obj[2]))
                 self._enter("lift")
             return self._move(eef, eef, rot, 1.0, cfg.gain)
         if self.phase == "lift":
+            if eef[2] - self._grasp_z[0] > 0.04 and obj[2] - self._grasp_z[1] < 0.02 and len(self._blocked) < 3:
+                # the object stayed behind: open, go up and try the next rim side
+                self._blocked.add(self._side_index)
+                self._rim = None
+                self._enter("rise")
             goal = np.array([eef[0], eef[1], safe_z])
             if eef[2] > safe_z - 0.03 or over:  # carry while finishing the climb
                 self._enter("carry")
