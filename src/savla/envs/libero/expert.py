@@ -60,8 +60,6 @@ class ExpertConfig:
     """Distances (m), gains and phase time limits (steps) of the scripted expert."""
 
     clearance: float = 0.10  # approach / carry height above the higher of object and destination top
-    rim_inset: float = 0.047  # bowls: grasp point distance from the bowl centre (on the rim wall)
-    rim_height: float = 0.035  # bowls: grasp height above the bowl body origin (pads stay above the bottom)
     min_room: float = 0.02  # bowls: horizontal room (m) a rim side needs around the fingers
     top_depth: float = 0.025  # other objects: grasp this far below the object's top
     release_gap: float = 0.02  # lower the object until its origin is this far above the destination top
@@ -78,7 +76,7 @@ class ExpertConfig:
     phase_limit: int = 40  # a move phase gives up (moves on) after this many steps
 
     def __post_init__(self) -> None:
-        for name in ("clearance", "rim_inset", "top_depth", "gain", "slow_gain", "rot_gain", "tol"):
+        for name in ("clearance", "top_depth", "gain", "slow_gain", "rot_gain", "tol"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"ExpertConfig.{name} must be positive")
         if min(self.close_steps, self.open_steps, self.phase_limit) <= 0:
@@ -116,7 +114,7 @@ class LiberoExpert:
         self._t = 0
         self._place: Placement | None = None
         self._hold_offset = np.zeros(3)  # eef - object origin, measured when the grasp closes
-        self._rim: np.ndarray | None = None  # bowls: grasp offset from the bowl centre (xy)
+        self._rim: int | None = None  # bowls: the rim wall geom being grasped
         self._yaw = 0.0  # gripper yaw of the current grasp (0: pads along world y)
         self._safe_z = 0.0  # travel height of the current placement (world z)
         self._side_index = 0  # bowls: index of the rim side in use
@@ -156,32 +154,46 @@ class LiberoExpert:
             if m.geom_contype[g] and int(m.body_rootid[m.geom_bodyid[g]]) in roots - {own}
         ]
 
-    def _choose_rim_grasp(self, obj: str) -> tuple[np.ndarray, float]:
-        """Rim grasp offset (xy) and gripper yaw, the first side with room for hand and finger pads.
+    def _rim_geoms(self, obj: str) -> list[int]:
+        """Collision geoms of a bowl's upper rim wall: outermost ring, upper half (body frame)."""
+        inner, m = self.env.inner, self.env.sim.model
+        b = inner.obj_body_id[obj]
+        geoms = [g for g in range(m.ngeom) if m.geom_bodyid[g] == b and m.geom_contype[g]]
+        local = np.array([m.geom_pos[g] for g in geoms])  # (G, 3) in the bowl's frame
+        radius = np.linalg.norm(local[:, :2], axis=1)
+        mid_z = 0.5 * (local[:, 2].min() + local[:, 2].max())
+        return [g for g, r, z in zip(geoms, radius, local[:, 2]) if r > 0.8 * radius.max() and z > mid_z]
 
-        Sides in order of preference: +-y (no wrist turn, the most reliable grasp), the near rim
-        (-x, wrist turned 90 deg), the far rim (+x, near the arm's reach). Room is the smallest
-        horizontal distance from the pads / hand centre to the bounding sphere of any obstacle
-        geom that reaches above the grasp height; without ``min_room`` anywhere, the roomiest side.
+    def _choose_rim_grasp(self, obj: str) -> tuple[int, float]:
+        """Rim wall geom to pinch and gripper yaw: the first side with room for hand and finger pads.
+
+        Works on the rim geoms' world positions, so tilted or offset bowls (on a ramekin, in a
+        drawer) are grasped where their wall really is. Sides in order of preference: +-y (no
+        wrist turn, the most reliable grasp), the near rim (-x, wrist turned 90 deg), the far rim
+        (+x, near the arm's reach). Room is the smallest horizontal distance from the pads / hand
+        centre to any obstacle geom that reaches above the grasp height; without ``min_room``
+        anywhere, the roomiest side.
         """
         m, d = self.env.sim.model, self.env.sim.data
-        pos = self.env._geometry.position(obj)
-        z = pos[2] + self.cfg.rim_height
-        geoms = [g for g in self._obstacle_geoms(obj) if _geom_top(m, d, g) > z - 0.02]
+        rim = self._rim_geoms(obj)
+        ring = np.array([d.geom_xpos[g] for g in rim])  # (R, 3) world
+        centre_xy = ring[:, :2].mean(axis=0)
         sides = (((0.0, 1.0), 0.0), ((0.0, -1.0), 0.0), ((-1.0, 0.0), np.pi / 2), ((1.0, 0.0), np.pi / 2))
-        best: tuple[float, np.ndarray, float, int] | None = None
-        for index, (offset, yaw) in enumerate(sides):
+        best: tuple[float, int, float, int] | None = None
+        for index, (direction, yaw) in enumerate(sides):
             if index in self._blocked:
                 continue
-            radial = np.asarray(offset)
-            centre = pos[:2] + radial * self.cfg.rim_inset
-            points = [centre, centre + radial * PAD_HALF_SPAN, centre - radial * PAD_HALF_SPAN]
-            room = min((_xy_distance(m, d, g, p) for g in geoms for p in points), default=1.0)
+            radial = np.asarray(direction)
+            pick = int(np.argmax((ring[:, :2] - centre_xy) @ radial))
+            wall = ring[pick]
+            obstacles = [g for g in self._obstacle_geoms(obj) if _geom_top(m, d, g) > wall[2] - 0.02]
+            points = [wall[:2], wall[:2] + radial * PAD_HALF_SPAN, wall[:2] - radial * PAD_HALF_SPAN]
+            room = min((_xy_distance(m, d, g, p) for g in obstacles for p in points), default=1.0)
             if room >= self.cfg.min_room:
                 self._side_index = index
-                return radial * self.cfg.rim_inset, yaw
+                return rim[pick], yaw
             if best is None or room > best[0]:
-                best = (room, radial * self.cfg.rim_inset, yaw, index)
+                best = (room, rim[pick], yaw, index)
         assert best is not None
         self._side_index = best[3]
         return best[1], best[2]
@@ -191,7 +203,7 @@ class LiberoExpert:
         if "bowl" in obj:
             if self._rim is None:
                 self._rim, self._yaw = self._choose_rim_grasp(obj)
-            return pos + np.array([self._rim[0], self._rim[1], self.cfg.rim_height])
+            return np.asarray(self.env.sim.data.geom_xpos[self._rim], dtype=np.float64).copy()
         return np.array([pos[0], pos[1], self._top(obj) - self.cfg.top_depth])
 
     def _move(self, eef: np.ndarray, goal: np.ndarray, rot: np.ndarray, grip: float, gain: float) -> np.ndarray:
