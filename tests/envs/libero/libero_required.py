@@ -19,7 +19,9 @@ def require_libero(plus: bool = True) -> None:
 
     try:
         setup_libero(plus=plus)
+        return
     except SavlaError as exc:
-        if os.environ.get("SAVLA_REQUIRE_LIBERO") == "1":
-            pytest.fail(f"SAVLA_REQUIRE_LIBERO=1 but {exc}", pytrace=False)
-        pytest.skip(f"LIBERO not installed: {exc}", allow_module_level=True)
+        missing = str(exc)
+    if os.environ.get("SAVLA_REQUIRE_LIBERO") == "1":
+        pytest.fail(f"SAVLA_REQUIRE_LIBERO=1 but {missing}", pytrace=False)
+    pytest.skip(f"LIBERO not installed: {missing}", allow_module_level=True)

@@ -83,11 +83,18 @@ def test_camera_task_changes_only_the_agentview(spatial) -> None:
     base_env, base_obs, _ = spatial
     mine = [parse_task_name(n) for n in list_libero_tasks(SUITE, "camera") if parse_task_name(n).base == BASE]
     name = max(mine, key=lambda t: t.severity).name
+    still = np.zeros(contract.ACTION_DIM, dtype=np.float32)
+    ref, *_ = base_env.step(still)
     env = make_libero_env(name, suite=SUITE, image_size=SIZE)
     try:
         obs, info = env.reset(options={"sample": 0})
+        # two envs in one process: each must still render its own scene and camera
+        again, *_ = base_env.step(still)
+        assert np.abs(again["agentview"].astype(float) - ref["agentview"]).mean() < 5.0
     finally:
         env.close()
+    again, *_ = base_env.step(still)  # closing one env must not free the other's GL objects
+    assert np.abs(again["agentview"].astype(float) - ref["agentview"]).mean() < 5.0
     agent_diff = np.abs(obs["agentview"].astype(float) - base_obs["agentview"]).mean()
     wrist_diff = np.abs(obs["wrist"].astype(float) - base_obs["wrist"]).mean()
     assert agent_diff > 20.0, agent_diff

@@ -169,7 +169,9 @@ class LiberoEnv(gym.Env):
         if not 0 <= self.sample < n:
             raise SavlaError(f"LIBERO sample {self.sample} is out of range; this task has init states 0-{n - 1}")
 
+        self._make_current()
         self._env.reset()
+        self._make_current()  # a hard reset builds a new context
         if self.fast_render:
             self._apply_fast_render()
         self._env.set_init_state(self._init_states[self.sample])
@@ -215,6 +217,7 @@ class LiberoEnv(gym.Env):
         action = np.asarray(action, dtype=np.float64)
         if action.shape != (contract.ACTION_DIM,):
             raise SavlaError(f"action must have shape ({contract.ACTION_DIM},), got {action.shape}")
+        self._make_current()
         raw, _, _, _ = self._env.step(np.clip(action, -1.0, 1.0))
         self._steps += 1
         geometry = self._geometry.read()
@@ -265,6 +268,13 @@ class LiberoEnv(gym.Env):
         return {"geometry": geometry, "success": geometry["success"], "sample": self.sample}
 
     # --- rendering -------------------------------------------------------------------------------
+    def _make_current(self) -> None:
+        """Bind this env's GL context: robosuite renders into whichever context is current, so
+        with several LIBERO envs in one process each would otherwise draw into the newest one."""
+        ctx = self.sim._render_context_offscreen if self._env is not None else None
+        if ctx is not None:
+            ctx.gl_ctx.make_current()
+
     def _apply_fast_render(self) -> None:
         """MSAA and reflections off (about 3x faster on llvmpipe; changes image statistics)."""
         sim = self.sim
@@ -290,5 +300,6 @@ class LiberoEnv(gym.Env):
     def close(self) -> None:
         env = getattr(self, "_env", None)
         if env is not None:
+            self._make_current()  # robosuite frees GL objects in whatever context is current
             env.close()
             self._env = None

@@ -253,12 +253,14 @@ class LiberoExpert:
             return self._move(eef, goal, rot, -1.0, cfg.gain)
         if self.phase == "descend":
             goal = self._grasp_point(place.obj)
-            if np.linalg.norm(goal[:2] - eef[:2]) > cfg.align_tol:
-                # line up above the grasp point first: a pad coming down off to the side lands on the rim
+            if np.linalg.norm(goal[:2] - eef[:2]) > cfg.align_tol and eef[2] < goal[2] + 0.04:
+                # line up above the grasp point before the last centimetres: a pad coming down off
+                # to the side lands on the rim
                 self._z_trace = []
                 return self._move(eef, np.array([goal[0], goal[1], eef[2]]), rot, -1.0, cfg.gain)
             self._z_trace.append(float(eef[2]))
-            if self._descend_blocked(goal) or np.linalg.norm(goal - eef) < cfg.tol or over:
+            resting = self._descend_blocked(goal) and bool(info["geometry"]["obj_contact"])
+            if resting or np.linalg.norm(goal - eef) < cfg.tol or over:
                 # at the grasp point, or resting on the rim of a tilted bowl: close where we are
                 self._enter("close")
             return self._move(eef, goal, rot, -1.0, cfg.slow_gain)
@@ -274,11 +276,13 @@ class LiberoExpert:
                 self._enter("lift")
             return self._move(eef, eef, rot, 1.0, cfg.gain)
         if self.phase == "lift":
-            if eef[2] - self._grasp_z[0] > 0.04 and obj[2] - self._grasp_z[1] < 0.02 and len(self._blocked) < 3:
+            climbed = eef[2] - self._grasp_z[0] > 0.04 or eef[2] > safe_z - 0.03
+            if climbed and obj[2] - self._grasp_z[1] < 0.02 and len(self._blocked) < 3:
                 # the object stayed behind: open, go up and try the next rim side
                 self._blocked.add(self._side_index)
                 self._rim = None
                 self._enter("rise")
+                return self._move(eef, eef, rot, -1.0, cfg.gain)
             goal = np.array([eef[0], eef[1], safe_z])
             if eef[2] > safe_z - 0.03 or over:  # carry while finishing the climb
                 self._enter("carry")
