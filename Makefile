@@ -1,14 +1,18 @@
 # Two commands set everything up on a fresh machine:
 #   make quickstart   -- create .venv, install, run the main job on the built-in default
 #   make test         -- create/use .venv, run the test suite
+# On CI (CI=true) `make test` also installs the LIBERO backend into .venv-libero and runs its
+# tests there; elsewhere run `make test-libero` for that (it needs a ~3 GB venv).
 PY ?= python3.11
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+LIBERO_VENV := .venv-libero
+LIBERO_STAMP := $(LIBERO_VENV)/.installed
 
 export MUJOCO_GL ?= egl
 
-.PHONY: quickstart test install clean bench
+.PHONY: quickstart test test-main test-libero install libero clean bench
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PY) -m venv $(VENV) || python3 -m venv $(VENV)
@@ -18,16 +22,31 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install -q -e '.[dev]'
 	@touch $(STAMP)
 
+$(LIBERO_STAMP): pyproject.toml scripts/install_libero.sh
+	bash scripts/install_libero.sh $(LIBERO_VENV)
+	@touch $(LIBERO_STAMP)
+
 install: $(STAMP)
+
+libero: $(LIBERO_STAMP)
 
 quickstart: $(STAMP)
 	$(BIN)/savla quickstart
 
-test: $(STAMP)
+test-main: $(STAMP)
 	OMP_NUM_THREADS=1 $(BIN)/python -m pytest -q
+
+test-libero: $(LIBERO_STAMP)
+	SAVLA_REQUIRE_LIBERO=1 OMP_NUM_THREADS=1 LP_NUM_THREADS=1 $(LIBERO_VENV)/bin/python -m pytest -q tests/envs/libero
+
+ifeq ($(CI),true)
+test: test-main test-libero
+else
+test: test-main
+endif
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_envs.py
 
 clean:
-	rm -rf $(VENV) runs/quickstart
+	rm -rf $(VENV) $(LIBERO_VENV) runs/quickstart
