@@ -62,3 +62,23 @@ def test_summarize_two_seeds_and_tables():
     assert s["levels"]["camera:1"]["std"] == pytest.approx(math.sqrt(0.5))
     table = family_table({"SFT": s}, ["camera", "robot_init"])
     assert "| SFT | 50.0 ± 70.7 (n=2) | 0.0 ± 0.0 (n=2) | 25.0 ± 35.4 (n=4) |" in table
+
+
+def test_evaluation_episodes_never_include_the_rl_training_subset():
+    from savla.envs.eval_sets import EpisodeSpec
+    from savla.eval.runner import EvalConfig, build_eval_specs
+    from savla.rl.rollout import RolloutConfig
+    from savla.rl.trainer import training_specs
+
+    rollout = RolloutConfig(tasks=["left-cube-plate", "right-cube-tray"], perturb=["none", "camera:3", "robot_init:3"], train_subset=3)
+    train = training_specs(rollout)
+    assert len(train) == 2 * 3 * 3
+    cfg = EvalConfig(tasks=["left-cube-plate", "right-cube-tray"], perturb="none,camera:1-5,robot_init:1-5", samples_per_cell=3)
+    for seed in (0, 1):
+        ev = build_eval_specs(cfg, seed)
+        assert not {(s.task, s.family, s.level, s.sample) for s in ev} & {(s.task, s.family, s.level, s.sample) for s in train}
+        assert len(ev) == 2 * 11 * 3
+    # an episode present in both is dropped from evaluation, never evaluated
+    clash = build_eval_specs(cfg, 0)[:2]
+    kept = build_eval_specs(cfg, 0, exclude=clash + [EpisodeSpec("left-cube-plate", "camera", 9, 1)])
+    assert len(kept) == 2 * 11 * 3 - 2 and not set(clash) & set(kept)

@@ -10,6 +10,7 @@ import json
 import logging
 import re
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -75,27 +76,45 @@ def parse_perturb_cells(text: str) -> list[tuple[str, int]]:
     return cells
 
 
-def run_evaluation(cfg: EvalConfig, policy: Any | None = None) -> dict[str, Any]:
-    """Evaluate ``policy`` (or the checkpoint in ``cfg``) and write ``eval.json`` / ``eval.md``."""
+def build_eval_specs(cfg: EvalConfig, seed: int, exclude: Iterable[Any] = ()) -> list[Any]:
+    """The evaluation episodes of one seed, minus any episode of ``exclude`` (a training subset).
+
+    Evaluation sets are drawn from ``seed + eval_offset`` so they do not coincide with training
+    subsets drawn from other seeds; ``exclude`` makes that a guarantee, not a likelihood.
+    """
     from savla.envs import list_tasks
     from savla.envs.eval_sets import make_eval_set
 
+    tasks = cfg.tasks or list_tasks(cfg.suite)
+    banned = {(s.task, s.family, s.level, s.sample) for s in exclude}
+    specs = [
+        spec
+        for fam, lvl in parse_perturb_cells(cfg.perturb)
+        for spec in make_eval_set(tasks, [fam], [max(lvl, 1)], cfg.samples_per_cell, seed=seed + cfg.eval_offset)
+    ]
+    kept = [s for s in specs if (s.task, s.family, s.level, s.sample) not in banned]
+    if len(kept) < len(specs):
+        log.info("dropped %d evaluation episodes that are in the training subset", len(specs) - len(kept))
+    return kept
+
+
+def run_evaluation(cfg: EvalConfig, policy: Any | None = None, exclude: Iterable[Any] = ()) -> dict[str, Any]:
+    """Evaluate ``policy`` (or the checkpoint in ``cfg``) and write ``eval.json`` / ``eval.md``.
+
+    ``exclude``: episode specs that must not be evaluated (e.g. the RL few-shot training subset).
+    """
+    exclude = list(exclude)
     if policy is None:
         from savla.models.checkpoint import load_policy
 
         policy = load_policy(cfg.checkpoint)
-    tasks = cfg.tasks or list_tasks(cfg.suite)
     cells = parse_perturb_cells(cfg.perturb)
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     records_by_seed: dict[int, list[dict[str, Any]]] = {}
     t0 = time.time()
     for seed in cfg.seeds:
-        specs = [
-            spec
-            for fam, lvl in cells
-            for spec in make_eval_set(tasks, [fam], [max(lvl, 1)], cfg.samples_per_cell, seed=seed + cfg.eval_offset)
-        ]
+        specs = build_eval_specs(cfg, seed, exclude)
         records = evaluate(
             lambda obs: policy.act(obs),
             specs,

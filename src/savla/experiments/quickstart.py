@@ -56,7 +56,7 @@ def run_quickstart(cfg: QuickstartConfig) -> dict[str, Any]:
     """Run (or reuse) every stage and write ``OUT/report.md``; returns the closing summary."""
     from savla.data.collect import collect_demos
     from savla.eval.runner import EvalConfig, run_evaluation
-    from savla.rl.trainer import resolve_config, train_rl
+    from savla.rl.trainer import resolve_config, train_rl, training_specs
     from savla.train.sft import SFTConfig, run_sft
     from savla.train.spatial import SpatialPretrainConfig, pretrain
 
@@ -106,8 +106,9 @@ def run_quickstart(cfg: QuickstartConfig) -> dict[str, Any]:
             checkpoint=ckpt, tasks=list(cfg.tasks), perturb=cfg.eval_perturb, samples_per_cell=cfg.eval_samples_per_cell,
             num_envs=cfg.eval_num_envs, image_size=cfg.image_size, videos=cfg.videos, out_dir="(stage)",
         )
-        payload = config_lib.to_dict(ev_cfg)
-        _, results[name] = timed(f"eval_{name}", payload, lambda d, c=ev_cfg: _eval_into(c, d, run_evaluation))
+        payload = {"eval": config_lib.to_dict(ev_cfg), "exclude": config_lib.to_dict(rl_cfg.rollout)}
+        train_set = training_specs(rl_cfg.rollout)
+        _, results[name] = timed(f"eval_{name}", payload, lambda d, c=ev_cfg: _eval_into(c, d, run_evaluation, train_set))
 
     report = write_report(root, cfg, results, rl_dir / "run", timings, demos, spatial)
     return {
@@ -119,9 +120,9 @@ def run_quickstart(cfg: QuickstartConfig) -> dict[str, Any]:
     }
 
 
-def _eval_into(ev_cfg: Any, folder: Path, run_evaluation: Any) -> dict[str, Any]:
+def _eval_into(ev_cfg: Any, folder: Path, run_evaluation: Any, exclude: list[Any]) -> dict[str, Any]:
     ev_cfg.out_dir = str(folder)
-    summary = run_evaluation(ev_cfg)
+    summary = run_evaluation(ev_cfg, exclude=exclude)
     return {**summary, "out_dir": str(folder)}
 
 
@@ -153,7 +154,7 @@ def write_report(
         "## Success rate (%) before and after RL, zero-shot under perturbations",
         "",
         table,
-        f"n = evaluation episodes behind each number (single seed; perturbation samples disjoint from RL training).",
+        "n = evaluation episodes behind each number (single seed; perturbation samples disjoint from RL training).",
         "",
         "## RL curve",
         "",
