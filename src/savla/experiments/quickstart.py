@@ -27,13 +27,13 @@ class QuickstartConfig:
 
     out_dir: str = "runs/quickstart"  # report and stage folders go here
     tasks: list[str] = field(default_factory=lambda: ["left-cube-plate", "right-cube-tray", "between-cube-plate", "can-left-plate"])
-    demo_episodes: int = 160  # scripted-expert episodes, spread evenly over the tasks
+    demo_episodes: int = 120  # scripted-expert episodes, spread evenly over the tasks
     demo_seed: int = 0
     image_size: int = 64
     spatial_preset: str = "configs/spatial/quick.yaml"
     spatial_overrides: list[str] = field(default_factory=list)
     sft_preset: str = "configs/sft/quick.yaml"
-    sft_overrides: list[str] = field(default_factory=lambda: ["policy.fusion=on"])
+    sft_overrides: list[str] = field(default_factory=lambda: ["policy.fusion=on", "steps=800", "final_eval_episodes=0"])
     rl_preset: str = "configs/rl/scan_dense.yaml"
     rl_overrides: list[str] = field(default_factory=lambda: ["iterations=4"])
     eval_perturb: str = "camera:1-5,robot_init:1-5"  # the method's spatial-perturbation families
