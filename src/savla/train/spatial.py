@@ -556,7 +556,7 @@ def pretrain(
 
     Writes ``OUT/checkpoint`` (final model; ``load_spatial_encoder`` reads it), ``OUT/resume``
     (latest resumable state), ``OUT/eval.json`` and the run files; returns the final evaluation
-    with the checkpoint path. ``stop_after=k`` ends the session after step k with a resumable
+    with the checkpoint path. ``stop_after=k`` stops after step k with a resumable
     checkpoint and no final evaluation (an interruption on purpose; returns ``{"step": k}``).
     """
     if cfg.num_threads:
