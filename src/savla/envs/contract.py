@@ -26,7 +26,11 @@ Observation (a ``dict``; in vector envs every array gains a leading env axis):
 
 from __future__ import annotations
 
+import string
 from typing import Final
+
+import gymnasium as gym
+import numpy as np
 
 VIEWS: Final = ("agentview", "wrist")
 PROPRIO_DIM: Final = 7
@@ -34,3 +38,21 @@ ACTION_DIM: Final = 7  # OSC_POSE: delta position (3), delta axis-angle rotation
 GRIPPER_INDEX: Final = 6  # action[6] > 0 closes the gripper, < 0 opens it (LIBERO convention: -1 open, +1 close)
 GEOMETRY_KEYS: Final = ("eef_pos", "obj_pos", "dest_pos", "gripper_opening", "grasped", "obj_contact", "success")
 CONTROL_HZ: Final = 20
+INSTRUCTION_CHARSET: Final = string.ascii_letters + string.digits + " ,.'-"
+INSTRUCTION_MAX_LEN: Final = 256
+
+
+def observation_space(image_size: int, depth: bool = False, camera_params: bool = False) -> gym.spaces.Dict:
+    """The observation space every savla env declares (keys as documented above)."""
+    s = image_size
+    spaces: dict[str, gym.Space] = {v: gym.spaces.Box(0, 255, shape=(s, s, 3), dtype=np.uint8) for v in VIEWS}
+    spaces["proprio"] = gym.spaces.Box(-np.inf, np.inf, shape=(PROPRIO_DIM,), dtype=np.float32)
+    spaces["instruction"] = gym.spaces.Text(max_length=INSTRUCTION_MAX_LEN, min_length=1, charset=INSTRUCTION_CHARSET)
+    if depth:
+        for v in VIEWS:
+            spaces[f"{v}_depth"] = gym.spaces.Box(0.0, np.inf, shape=(s, s), dtype=np.float32)
+    if camera_params:
+        for v in VIEWS:
+            spaces[f"{v}_K"] = gym.spaces.Box(-np.inf, np.inf, shape=(3, 3), dtype=np.float32)
+            spaces[f"{v}_T"] = gym.spaces.Box(-np.inf, np.inf, shape=(4, 4), dtype=np.float32)
+    return gym.spaces.Dict(spaces)

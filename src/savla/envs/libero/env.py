@@ -17,7 +17,6 @@ LIBERO tasks and from LIBERO-PLUS for perturbed ones; this class only translates
 from __future__ import annotations
 
 import logging
-import string
 import time
 from typing import Any, Final
 
@@ -30,8 +29,6 @@ from savla.errors import SavlaError
 
 log = logging.getLogger(__name__)
 
-INSTRUCTION_CHARSET: Final = string.ascii_letters + string.digits + " ,.'-"
-INSTRUCTION_MAX_LEN: Final = 256
 SETTLE_STEPS: Final = 10  # LIBERO's evaluation waits this many no-op steps for objects to settle
 _CAMERAS: Final = {"agentview": "agentview", "wrist": "robot0_eye_in_hand"}
 # MuJoCo camera frame (x right, y up, looking along -z) -> OpenCV (x right, y down, z forward)
@@ -126,18 +123,7 @@ class LiberoEnv(gym.Env):
         return np.asarray(states)
 
     def _make_observation_space(self) -> gym.spaces.Dict:
-        s = self.image_size
-        spaces: dict[str, gym.Space] = {v: gym.spaces.Box(0, 255, shape=(s, s, 3), dtype=np.uint8) for v in contract.VIEWS}
-        spaces["proprio"] = gym.spaces.Box(-np.inf, np.inf, shape=(contract.PROPRIO_DIM,), dtype=np.float32)
-        spaces["instruction"] = gym.spaces.Text(max_length=INSTRUCTION_MAX_LEN, min_length=1, charset=INSTRUCTION_CHARSET)
-        if self.depth:
-            for v in contract.VIEWS:
-                spaces[f"{v}_depth"] = gym.spaces.Box(0.0, np.inf, shape=(s, s), dtype=np.float32)
-        if self.camera_params:
-            for v in contract.VIEWS:
-                spaces[f"{v}_K"] = gym.spaces.Box(-np.inf, np.inf, shape=(3, 3), dtype=np.float32)
-                spaces[f"{v}_T"] = gym.spaces.Box(-np.inf, np.inf, shape=(4, 4), dtype=np.float32)
-        return gym.spaces.Dict(spaces)
+        return contract.observation_space(self.image_size, self.depth, self.camera_params)
 
     @property
     def instruction(self) -> str:

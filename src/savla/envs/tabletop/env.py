@@ -17,7 +17,6 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("LP_NUM_THREADS", "1")
 logging.getLogger("OpenGL").setLevel(logging.WARNING)  # PyOpenGL announces optional speedups at INFO
 
-import string  # noqa: E402
 import time  # noqa: E402
 from typing import Any, Final  # noqa: E402
 
@@ -42,8 +41,6 @@ HOME_JITTER_POS: Final = 0.01  # per-seed jitter of the initial eef position (m)
 HOME_JITTER_YAW: Final = 0.05  # per-seed jitter of the initial eef yaw (rad)
 DEFAULT_MAX_STEPS: Final = 160  # 8 s at 20 Hz
 MAX_IMAGE_SIZE: Final = 512
-INSTRUCTION_CHARSET: Final = string.ascii_letters + string.digits + " ,.'-"
-INSTRUCTION_MAX_LEN: Final = 256
 CAMERA_OPTION_KEYS: Final = ("azimuth", "elevation", "distance_scale", "roll", "pitch", "yaw")
 
 
@@ -131,20 +128,7 @@ class TabletopEnv(gym.Env):
         self.dest_kind = self.task.kind(self.task.destination)
 
     def _make_observation_space(self) -> gym.spaces.Dict:
-        s = self.image_size
-        spaces: dict[str, gym.Space] = {
-            v: gym.spaces.Box(0, 255, shape=(s, s, 3), dtype=np.uint8) for v in contract.VIEWS
-        }
-        spaces["proprio"] = gym.spaces.Box(-np.inf, np.inf, shape=(contract.PROPRIO_DIM,), dtype=np.float32)
-        spaces["instruction"] = gym.spaces.Text(max_length=INSTRUCTION_MAX_LEN, min_length=1, charset=INSTRUCTION_CHARSET)
-        if self.depth:
-            for v in contract.VIEWS:
-                spaces[f"{v}_depth"] = gym.spaces.Box(0.0, np.inf, shape=(s, s), dtype=np.float32)
-        if self.camera_params:
-            for v in contract.VIEWS:
-                spaces[f"{v}_K"] = gym.spaces.Box(-np.inf, np.inf, shape=(3, 3), dtype=np.float32)
-                spaces[f"{v}_T"] = gym.spaces.Box(-np.inf, np.inf, shape=(4, 4), dtype=np.float32)
-        return gym.spaces.Dict(spaces)
+        return contract.observation_space(self.image_size, self.depth, self.camera_params)
 
     @property
     def instruction(self) -> str:
