@@ -27,6 +27,7 @@ from savla.data.stats import NormStats
 from savla.errors import SavlaError
 from savla.models.policy import FlowMatchingPolicy, PolicyConfig
 from savla.utils.atomic import atomic_dir
+from savla.utils.weights import check_state_dict
 
 log = logging.getLogger(__name__)
 
@@ -83,15 +84,7 @@ def load_policy(path: str | Path, device: str | torch.device = "cpu") -> FlowMat
 
 def load_weights_strict(policy: FlowMatchingPolicy, state: dict[str, torch.Tensor], where: str) -> None:
     """Load ``state`` into every saved (non-pretrained) weight; missing, extra or mis-shaped keys fail."""
-    expected = policy.saved_state_dict()
-    missing = sorted(set(expected) - set(state))
-    unexpected = sorted(set(state) - set(expected))
-    if missing or unexpected:
-        what = f"missing {missing[:3]}" if missing else f"unexpected {unexpected[:3]}"
-        raise SavlaError(f"policy checkpoint '{where}' does not match its config ({what}); it was saved by another model")
-    for k, v in state.items():
-        if v.shape != expected[k].shape:
-            raise SavlaError(f"policy checkpoint '{where}': weight {k} has shape {tuple(v.shape)}, config gives {tuple(expected[k].shape)}")
+    check_state_dict(policy.saved_state_dict(), state, f"policy checkpoint '{where}'", "it was saved by another model")
     result = policy.load_state_dict(state, strict=False)
     skip = policy.frozen_pretrained_prefixes()
     left = [k for k in result.missing_keys if not k.startswith(skip)]

@@ -18,6 +18,7 @@ from safetensors.torch import load_file, save_file
 
 from savla.config import from_dict
 from savla.errors import SavlaError
+from savla.utils.weights import check_state_dict
 from savla.models.spatial.config import SpatialEncoderConfig, SpatialHeadsConfig
 from savla.models.spatial.encoder import SpatialEncoder
 from savla.models.spatial.heads import SpatialPretrainModel
@@ -76,14 +77,7 @@ def _read(path: str | Path) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
 
 def _load_strict(module: torch.nn.Module, tensors: dict[str, torch.Tensor], prefix: str, path: Path) -> None:
     sub = {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
-    own = module.state_dict()
-    missing, unexpected = sorted(set(own) - set(sub)), sorted(set(sub) - set(own))
-    if missing or unexpected:
-        what = f"missing {missing[0]}" if missing else f"unexpected {unexpected[0]}"
-        raise SavlaError(f"spatial checkpoint '{path}' does not match its config ({what}); re-run 'savla train spatial'")
-    for k, v in sub.items():
-        if v.shape != own[k].shape:
-            raise SavlaError(f"spatial checkpoint '{path}': tensor {prefix}{k} has shape {tuple(v.shape)}, expected {tuple(own[k].shape)}")
+    check_state_dict(module.state_dict(), sub, f"spatial checkpoint '{path}'", "re-run 'savla train spatial'")
     module.load_state_dict(sub, strict=True)
 
 
