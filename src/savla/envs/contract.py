@@ -56,3 +56,8 @@ def observation_space(image_size: int, depth: bool = False, camera_params: bool 
             spaces[f"{v}_K"] = gym.spaces.Box(-np.inf, np.inf, shape=(3, 3), dtype=np.float32)
             spaces[f"{v}_T"] = gym.spaces.Box(-np.inf, np.inf, shape=(4, 4), dtype=np.float32)
     return gym.spaces.Dict(spaces)
+
+
+def side_by_side(obs: dict) -> np.ndarray:
+    """Both views of an observation next to each other (what ``env.render()`` shows)."""
+    return np.concatenate([obs[v] for v in VIEWS], axis=1)

@@ -1,8 +1,7 @@
-"""Matplotlib figures: RL learning curves, curves with a seed band, the dense-reward phase trace."""
+"""Matplotlib figures: RL learning curves and the dense-reward phase trace."""
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from pathlib import Path
 
 import matplotlib
@@ -18,6 +17,16 @@ SUCCESS_KEY = "rollout/success_rate"
 RETURN_KEY = "rollout/return_mean"
 
 
+def _save(fig: plt.Figure, out: str | Path, dpi: int = 100) -> Path:
+    """Lay out, write the PNG (creating its folder) and free the figure."""
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=dpi)
+    plt.close(fig)
+    return out
+
+
 def plot_rl_curve(run_dir: str | Path, out: str | Path) -> Path | None:
     """Success rate and mean return of the rollouts per iteration; None if the run logged nothing."""
     rows = read_metrics(run_dir)
@@ -30,32 +39,7 @@ def plot_rl_curve(run_dir: str | Path, out: str | Path) -> Path | None:
     ax[0].set(xlabel="RL iteration", ylabel="rollout success rate", ylim=(-0.02, 1.02))
     ax[1].plot(steps, [r.get(RETURN_KEY, np.nan) for r in rows], marker="o", color="tab:orange")
     ax[1].set(xlabel="RL iteration", ylabel="mean episode return")
-    fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=100)
-    plt.close(fig)
-    return out
-
-
-def plot_curves_with_band(
-    curves: dict[str, Sequence[Sequence[float]]], steps: Sequence[float], out: str | Path, ylabel: str = "success rate"
-) -> Path:
-    """One line per method: mean over seeds with a band of one std (the method's RQ figures)."""
-    fig, ax = plt.subplots(figsize=(5, 3.2))
-    for name, per_seed in curves.items():
-        arr = np.asarray(per_seed, dtype=float)  # (seeds, steps)
-        m, s = arr.mean(0), arr.std(0, ddof=1) if arr.shape[0] > 1 else np.zeros(arr.shape[1])
-        ax.plot(steps, m, label=name)
-        ax.fill_between(steps, m - s, m + s, alpha=0.2)
-    ax.set(xlabel="training step", ylabel=ylabel)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=100)
-    plt.close(fig)
-    return out
+    return _save(fig, out)
 
 
 def plot_phase_trace(trace: dict[str, np.ndarray], out: str | Path, title: str) -> Path:
@@ -94,9 +78,4 @@ def plot_phase_trace(trace: dict[str, np.ndarray], out: str | Path, title: str) 
     lines = axes[3].get_legend_handles_labels()[0] + twin.get_legend_handles_labels()[0]
     axes[3].legend(lines, [h.get_label() for h in lines], loc="upper left", fontsize=8)
     fig.suptitle(title)
-    fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return _save(fig, out, dpi=110)

@@ -281,7 +281,7 @@ class LiberoEnv(gym.Env):
             return None
         if self._last_obs is None:
             raise SavlaError("call reset() before render()")
-        return np.concatenate([self._last_obs[v] for v in contract.VIEWS], axis=1)
+        return contract.side_by_side(self._last_obs)
 
     def close(self) -> None:
         env = getattr(self, "_env", None)

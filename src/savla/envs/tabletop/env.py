@@ -315,7 +315,7 @@ class TabletopEnv(gym.Env):
             return None
         if self._last_obs is None:
             raise SavlaError("call reset() before render()")
-        return np.concatenate([self._last_obs[v] for v in contract.VIEWS], axis=1)
+        return contract.side_by_side(self._last_obs)
 
     def timing(self, reset: bool = True) -> dict[str, float]:
         """Mean wall milliseconds per step in physics and rendering since the last call, and the
