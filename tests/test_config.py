@@ -42,6 +42,7 @@ def test_overrides_and_yaml(tmp_path):
         (["inner.lrr=1"], "unknown config key 'inner.lrr'"),
         (["noise=bogus"], "must be one of"),
         (["inner.steps=abc"], "must be an integer"),
+        (["inner.lr=fast"], "must be a number"),
         (["inner.steps=-1"], "inner.steps must be >= 0"),
         (["novalue"], "key=value"),
     ],
@@ -58,3 +59,8 @@ def test_malformed_yaml(tmp_path):
         config.resolve(Outer, bad)
     with pytest.raises(SavlaError, match="does not exist"):
         config.resolve(Outer, tmp_path / "missing.yaml")
+
+
+def test_exponent_without_dot_is_a_float():
+    """YAML 1.1 reads 1e-4 as a string; a learning rate typed that way must still work."""
+    assert config.resolve(Outer, None, ["inner.lr=1e-4"]).inner.lr == pytest.approx(1e-4)

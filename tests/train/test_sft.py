@@ -121,3 +121,22 @@ def test_cli_missing_demo_file_is_one_line(tmp_path: Path, capsys: pytest.Captur
     rc = main(["train", "sft", "--config", "configs/sft/quick.yaml", "--data", str(tmp_path / "missing.hdf5")])
     err = capsys.readouterr().err
     assert rc == 2 and err.count("\n") == 1 and "does not exist" in err
+
+
+def test_init_checkpoint_adds_fusion_to_a_trained_policy(demo_file: Path, tmp_path: Path) -> None:
+    from savla.models.spatial import SpatialEncoder, SpatialEncoderConfig, save_spatial
+
+    base = run_sft(_cfg("steps=2", "val_every=0"), [str(demo_file)], tmp_path / "plain")
+    enc = SpatialEncoder(SpatialEncoderConfig(image_size=32, patch=8, dim=16, depth=1, heads=2, num_registers=1))
+    spatial = save_spatial(enc, tmp_path / "spatial")
+    fused_cfg = _cfg("steps=1", "val_every=0", "lr=1e-12", "ema_decay=0", "policy.fusion=on",
+                     f"policy.spatial_checkpoint={spatial}", f"init_checkpoint={base['checkpoint']}")
+    fused = run_sft(fused_cfg, [str(demo_file)], tmp_path / "fused")
+    wa = load_file(str(Path(base["checkpoint"]) / "model.safetensors"))
+    wb = load_file(str(Path(fused["checkpoint"]) / "model.safetensors"))
+    assert set(wa) < set(wb) and all(k.startswith("fusion.") for k in set(wb) - set(wa))
+    # lr ~ 0: every inherited weight is (numerically) the checkpoint's
+    assert all(torch.allclose(wa[k], wb[k], atol=1e-6) for k in wa)
+    narrow = _cfg("steps=1", "policy.width=16", "policy.vit_width=16", f"init_checkpoint={base['checkpoint']}")
+    with pytest.raises(SavlaError, match="does not fit"):
+        run_sft(narrow, [str(demo_file)], tmp_path / "narrow")

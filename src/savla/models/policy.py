@@ -152,7 +152,8 @@ class FlowMatchingPolicy(nn.Module):
         self.vis_proj = nn.Linear(self.backbone.out_dim, d)
         self.vis_pos = nn.Parameter(torch.randn(n_vis, d) * 0.02)
         self.view_embed = nn.Parameter(torch.randn(v, d) * 0.02)
-        self.language = _shared_minilm(cfg.max_lang_tokens)
+        with torch.random.fork_rng(devices=[]):  # building it (first policy only) must not shift the init of the rest
+            self.language = _shared_minilm(cfg.max_lang_tokens)
         self.lang_proj = nn.Linear(MINILM_DIM, d)
         self.proprio_proj = nn.Sequential(nn.Linear(cfg.proprio_dim, d), nn.SiLU(), nn.Linear(d, d))
         self.type_embed = nn.Parameter(torch.randn(4, d) * 0.02)  # visual, global spatial, language, proprio

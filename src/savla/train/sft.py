@@ -27,7 +27,8 @@ from tqdm import tqdm
 
 from savla.data.dataset import ChunkDataset, collate
 from savla.errors import SavlaError
-from savla.models.checkpoint import load_policy, load_weights_strict, save_policy
+from savla.data.stats import NormStats
+from savla.models.checkpoint import STATS_FILE, WEIGHTS_FILE, load_policy, load_weights_strict, read_policy_config, save_policy
 from savla.models.policy import FlowMatchingPolicy, PolicyConfig
 from savla.train.sft_eval import evaluate_success
 from savla.utils.atomic import atomic_write_bytes
@@ -63,6 +64,7 @@ class SFTConfig:
     eval_tasks: list[str] = field(default_factory=list)  # empty = the tasks of the demos
     eval_max_steps: int | None = None  # env step limit in evaluation; None = the env default
     ckpt_every: int = 2000  # steps between resumable checkpoints (RUN/checkpoints/last)
+    init_checkpoint: str | None = None  # start from this policy's weights and norm stats (e.g. add fusion to a trained policy)
     seed: int = 0
     device: str = "cpu"
 
@@ -170,6 +172,31 @@ class DemoBatches:
         return self.batch(self.train_idx[pick])
 
 
+def init_from_checkpoint(policy: FlowMatchingPolicy, path: str | Path) -> list[str]:
+    """Copy every weight of the policy checkpoint ``path`` into ``policy``; returns the keys it lacked.
+
+    The checkpoint may lack whole new modules (Spatial Token Fusion added to a trained policy: its
+    attention gate starts at 0, so training starts near the checkpoint's behaviour; the fusion MLP
+    and the appended global tokens are new), but every tensor it has must exist in ``policy`` with
+    the same shape.
+    """
+    from safetensors.torch import load_file
+
+    read_policy_config(path)  # a clear error when it is not a policy folder
+    try:
+        state = load_file(str(Path(path) / WEIGHTS_FILE))
+    except (OSError, ValueError) as exc:
+        raise SavlaError(f"init_checkpoint '{path}' has unreadable weights ({exc})") from None
+    own = policy.saved_state_dict()
+    extra = sorted(set(state) - set(own))
+    wrong = [k for k in state if k in own and state[k].shape != own[k].shape]
+    if extra or wrong:
+        raise SavlaError(f"init_checkpoint '{path}' does not fit this policy (unknown {extra[:3]}, mis-shaped {wrong[:3]}); "
+                         "only new modules may differ")
+    policy.load_state_dict(state, strict=False)
+    return sorted(set(own) - set(state))
+
+
 def _mtime(path: Path) -> int:
     return int(path.stat().st_mtime_ns) if path.exists() else 0
 
@@ -255,7 +282,11 @@ def run_sft(
     prepare_run_dir(out, cfg)
 
     dataset = ChunkDataset(data_paths, horizon=cfg.policy.horizon, image_size=cfg.policy.image_size, tasks=cfg.tasks or None)
-    policy = FlowMatchingPolicy(cfg.policy, dataset.compute_stats()).to(cfg.device)
+    stats = NormStats.load(Path(cfg.init_checkpoint) / STATS_FILE) if cfg.init_checkpoint else dataset.compute_stats()
+    policy = FlowMatchingPolicy(cfg.policy, stats).to(cfg.device)
+    if cfg.init_checkpoint and not resume:
+        new = init_from_checkpoint(policy, cfg.init_checkpoint)
+        log.info("initialised from %s; %d new tensors keep their fresh init", cfg.init_checkpoint, len(new))
     data = DemoBatches(dataset, policy, cfg, data_paths)
     log.info("%d train / %d val steps from %d demos", len(data.train_idx), len(data.val_idx), dataset.num_episodes)
     params = {n: p for n, p in policy.named_parameters() if p.requires_grad and not n.startswith(policy.frozen_pretrained_prefixes())}
