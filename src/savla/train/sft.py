@@ -112,7 +112,12 @@ class DemoBatches:
             groups["vision"] = {"backbone": "efficientnet-lite0", "stride": policy.cfg.vision_stride}
         if policy.fusion is not None:
             ckpt = Path(str(policy.cfg.spatial_checkpoint)).resolve()
-            groups["spatial"] = {"spatial": str(ckpt), "mtime": _mtime(ckpt / "model.safetensors")}
+            if (ckpt / "model.safetensors").is_file():  # a savla spatial checkpoint
+                stamp: Any = _mtime(ckpt / "model.safetensors")
+            else:  # real VGGT weights: a model.pt (+ vggt.json) folder or the file itself
+                files = sorted(ckpt.iterdir()) if ckpt.is_dir() else [ckpt]
+                stamp = [(f.name, _mtime(f)) for f in files if f.is_file()]
+            groups["spatial"] = {"spatial": str(ckpt), "mtime": stamp}
         files = [{"path": str(Path(p).resolve()), "size": Path(p).stat().st_size, "mtime": _mtime(Path(p))} for p in data_paths]
         for group, ident in groups.items():
             key = {**ident, "files": files, "tasks": sorted(cfg.tasks), "views": policy.cfg.views, "image_size": policy.cfg.image_size}

@@ -6,6 +6,8 @@ Public API::
     tok = enc(images)          # images (B, V, 3, H, W) in [0, 1]
     tok.grid                   # (B, V, N, D) one token per patch
     tok.glob                   # (B, V, G, D) camera + register tokens
+
+    vggt = load_spatial_encoder("weights/vggt")    # a real VGGT model.pt (+ vggt.json), see vggt.py
 """
 
 from savla.models.spatial.checkpoint import (
@@ -20,6 +22,13 @@ from savla.models.spatial.config import SpatialEncoderConfig, SpatialHeadsConfig
 from savla.models.spatial.encoder import SpatialEncoder, SpatialTokens
 from savla.models.spatial.heads import SpatialPredictions, SpatialPretrainModel
 from savla.models.spatial.losses import SpatialTargets, spatial_losses
+from savla.models.spatial.vggt import (
+    VGGTAggregator,
+    VGGTConfig,
+    VGGTSpatialEncoder,
+    load_vggt_aggregator,
+    load_vggt_encoder,
+)
 
 __all__ = [
     "SpatialEncoder",
@@ -29,9 +38,14 @@ __all__ = [
     "SpatialPretrainModel",
     "SpatialTargets",
     "SpatialTokens",
+    "VGGTAggregator",
+    "VGGTConfig",
+    "VGGTSpatialEncoder",
     "freeze",
     "load_spatial_encoder",
     "load_spatial_pretrain_model",
+    "load_vggt_aggregator",
+    "load_vggt_encoder",
     "read_extra",
     "save_spatial",
     "spatial_losses",

@@ -22,6 +22,7 @@ from savla.utils.weights import check_state_dict
 from savla.models.spatial.config import SpatialEncoderConfig, SpatialHeadsConfig
 from savla.models.spatial.encoder import SpatialEncoder
 from savla.models.spatial.heads import SpatialPretrainModel
+from savla.models.spatial.vggt import VGGTSpatialEncoder, is_vggt_path, load_vggt_encoder
 from savla.utils.atomic import atomic_dir
 
 FORMAT = "savla.spatial_encoder"
@@ -95,9 +96,15 @@ def freeze(module: torch.nn.Module) -> torch.nn.Module:
     return module
 
 
-def load_spatial_encoder(path: str | Path) -> SpatialEncoder:
-    """The encoder of a checkpoint folder, frozen (eval mode, ``requires_grad`` False)."""
+def load_spatial_encoder(path: str | Path) -> SpatialEncoder | VGGTSpatialEncoder:
+    """The encoder of a checkpoint folder, frozen (eval mode, ``requires_grad`` False).
+
+    A VGGT weights file (``model.pt``) or a folder holding one (+ optional ``vggt.json`` of sizes)
+    gives the real VGGT aggregator instead (:mod:`savla.models.spatial.vggt`).
+    """
     path = Path(path)
+    if is_vggt_path(path):
+        return load_vggt_encoder(path)
     meta, tensors = _read(path)
     encoder = SpatialEncoder(_encoder_cfg(meta, path))
     _load_strict(encoder, tensors, "encoder.", path)
