@@ -8,7 +8,8 @@ Trains in slices of ``--slice`` optimiser steps (``run_sft(stop_at=...)`` + exac
 sliced run is the same run as an uninterrupted one), and after each slice evaluates the EMA weights
 for ``--episodes`` episodes per task. Training wall time (feature caching included, evaluation
 excluded) is accumulated; the first slice whose success rate reaches ``--target`` gives
-``time_to_target_s``. Prints one row per slice, then one JSON line.
+``time_to_target_s``. The run goes on to ``steps`` (and writes its final checkpoint) unless
+``--stop-at-target``. Prints one row per slice, then one JSON line.
 """
 
 from __future__ import annotations
@@ -48,6 +49,7 @@ def main() -> None:
     ap.add_argument("--slice", type=int, default=500, help="optimiser steps between evaluations")
     ap.add_argument("--target", type=float, default=0.8)
     ap.add_argument("--episodes", type=int, default=3, help="evaluation episodes per task")
+    ap.add_argument("--stop-at-target", action="store_true", help="stop at the first slice that reaches --target")
     ap.add_argument("overrides", nargs="*", metavar="key=value")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
@@ -71,7 +73,8 @@ def main() -> None:
         print(json.dumps(row), flush=True)
         if reached is None and res.success_rate >= args.target:
             reached = row
-            break
+            if args.stop_at_target:
+                break
     print(json.dumps({
         "target": args.target,
         "time_to_target_s": None if reached is None else reached["train_s"],

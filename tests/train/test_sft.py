@@ -140,3 +140,21 @@ def test_init_checkpoint_adds_fusion_to_a_trained_policy(demo_file: Path, tmp_pa
     narrow = _cfg("steps=1", "policy.width=16", "policy.vit_width=16", f"init_checkpoint={base['checkpoint']}")
     with pytest.raises(SavlaError, match="does not fit"):
         run_sft(narrow, [str(demo_file)], tmp_path / "narrow")
+
+
+def test_demos_from_another_env_version_are_flagged(tmp_path: Path) -> None:
+    import h5py
+
+    from savla.data.collect import collect_demos
+    from savla.data.layout import ATTR_ENV_ARGS
+    from savla.train.sft import stale_demo_tasks
+
+    out = tmp_path / "d.hdf5"
+    collect_demos(["left-cube-plate"], 1, out, progress=False, max_steps=5, keep_failures=True)
+    assert stale_demo_tasks(out) == []
+    with h5py.File(out, "r+") as f:
+        args = json.loads(f["data"].attrs[ATTR_ENV_ARGS])
+        assert set(args["env_fingerprints"]) == {"left-cube-plate"}
+        args["env_fingerprints"]["left-cube-plate"] = "0" * 16  # as if the scene had changed since
+        f["data"].attrs[ATTR_ENV_ARGS] = json.dumps(args)
+    assert stale_demo_tasks(out) == ["left-cube-plate"]

@@ -122,6 +122,9 @@ def collect_demos(
                 if task not in cache:
                     env = envs.make_env(task, suite=suite, perturb=perturb, image_size=image_size, max_steps=max_steps)
                     cache[task] = (env, envs.make_expert(env))
+                    fingerprint = getattr(env.unwrapped, "fingerprint", None)
+                    if fingerprint:  # lets training notice demos from another version of the env
+                        writer.env_args.setdefault("env_fingerprints", {})[task] = fingerprint
                 env, expert = cache[task]
                 rollout = run_expert_episode(
                     env, expert, task=task, seed=seed + i, sample=i // len(task_list), perturb=perturb

@@ -177,6 +177,38 @@ class DemoBatches:
         return self.batch(self.train_idx[pick])
 
 
+def stale_demo_tasks(path: str | Path) -> list[str]:
+    """Tasks whose demos in ``path`` were recorded with another version of their env.
+
+    Demo files written by ``savla demos collect`` keep each task env's fingerprint (scene +
+    controller); a changed env makes old demos a silent train/eval distribution shift.
+    """
+    from savla.data.hdf5 import inspect_demos
+    from savla.envs import make_env
+
+    env_args = inspect_demos(path).env_args
+    if env_args.get("suite", "tabletop") != "tabletop":
+        return []  # only the tabletop suite's envs carry fingerprints
+    recorded = env_args.get("env_fingerprints") or {}
+    stale = []
+    for task, fingerprint in sorted(recorded.items()):
+        env = make_env(task, suite="tabletop")
+        try:
+            if getattr(env.unwrapped, "fingerprint", fingerprint) != fingerprint:
+                stale.append(task)
+        finally:
+            env.close()
+    return stale
+
+
+def warn_stale_demos(paths: list[str]) -> None:
+    for path in paths:
+        stale = stale_demo_tasks(path)
+        if stale:
+            log.warning("demos in %s were recorded with another version of the env for %d task(s) (%s); "
+                        "re-collect them with `savla demos collect`", path, len(stale), ", ".join(stale[:3]))
+
+
 def init_from_checkpoint(policy: FlowMatchingPolicy, path: str | Path) -> list[str]:
     """Copy every weight of the policy checkpoint ``path`` into ``policy``; returns the keys it lacked.
 
@@ -286,6 +318,7 @@ def run_sft(
     random.seed(cfg.seed)
     prepare_run_dir(out, cfg)
 
+    warn_stale_demos(data_paths)
     dataset = ChunkDataset(data_paths, horizon=cfg.policy.horizon, image_size=cfg.policy.image_size, tasks=cfg.tasks or None)
     stats = NormStats.load(Path(cfg.init_checkpoint) / STATS_FILE) if cfg.init_checkpoint else dataset.compute_stats()
     policy = FlowMatchingPolicy(cfg.policy, stats).to(cfg.device)

@@ -8,6 +8,8 @@ dense rewards live in ``savla.rewards`` and read ``info["geometry"]``.
 
 from __future__ import annotations
 
+import hashlib
+
 import logging
 import os
 
@@ -88,7 +90,11 @@ class TabletopEnv(gym.Env):
 
         control = control or ControlConfig()
         timestep = 1.0 / (contract.CONTROL_HZ * control.substeps)
-        self.model = mujoco.MjModel.from_xml_string(build_mjcf(list(self.task.objects), self.render_settings, timestep))
+        xml = build_mjcf(list(self.task.objects), self.render_settings, timestep)
+        self.fingerprint = hashlib.sha1(f"{xml}|{control!r}".encode()).hexdigest()[:16]
+        """Identity of this task's scene and controller: demos recorded with another
+        fingerprint come from another version of the env and are a silent distribution shift."""
+        self.model = mujoco.MjModel.from_xml_string(xml)
         self.data = mujoco.MjData(self.model)
         self.robot = Robot(self.model, self.data, control)
         self._ids()
