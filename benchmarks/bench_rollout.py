@@ -7,8 +7,9 @@ table. Run it on a quiet machine (other processes on the cores distort every num
 
 ``bare``: ``savla.envs.make_vector_env`` with random actions, one step per call. ``chunk``: the RL
 chunk workers with random chunks (one call per n_exec steps). ``rollout``: the RL collector with
-the policy (prefix + K-step chain + value + dense reward), serial and pipelined; ``ratio`` is the
-better rollout rate over ``bare``. Target: ratio >= 0.8 on 2 cores with the default policy.
+the policy (prefix + K-step chain + value + dense reward), serial (inference on every core) and
+pipelined (one inference thread beside the other group's workers); ``ratio`` is the better rollout
+rate over ``bare``. Target: ratio >= 0.8 on 2 cores with the default policy.
 """
 
 from __future__ import annotations

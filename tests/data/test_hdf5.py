@@ -128,7 +128,7 @@ def test_reads_a_libero_original_file(tmp_path):
         demo["dones"] = np.array([0, 0, 0, 1], np.uint8)
     (ep,) = read_demos(path)
     assert ep.task == "pick_up_the_bowl" and ep.instruction == "pick up the bowl" and ep.perturb is None
-    np.testing.assert_array_equal(ep.agentview, img[:, ::-1, ::-1])
+    np.testing.assert_array_equal(ep.agentview, img[:, ::-1])  # rows reversed, not mirrored
     np.testing.assert_allclose(ep.proprio[:, 6], 0.04 / PANDA_FULL_OPENING_M)
     assert ep.dones.tolist() == [False, False, False, True] and ep.rewards.dtype == np.float32
     (raw,) = read_demos(path, flip_images=False)

@@ -17,7 +17,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--chunks", type=int, default=16, help="chunk steps per iteration (each starts on fresh episodes)")
     p.add_argument("--policy", default=None, help="policy checkpoint folder (default: an untrained default-size policy)")
     p.add_argument("--sync", action="store_true", help="run env workers in this process")
-    p.add_argument("--torch-threads", type=int, default=1, help="intra-op threads of the policy process (0 = torch default)")
+    p.add_argument("--torch-threads", type=int, default=0,
+                   help="intra-op threads of policy inference (0 = auto: all cores serial, 1 pipelined)")
     p.set_defaults(func=run)
 
 
@@ -28,11 +29,7 @@ def run(args: argparse.Namespace) -> int:
         raise SavlaError("--num-envs, --iterations and --chunks must be >= 1")
     if args.torch_threads < 0:
         raise SavlaError("--torch-threads must be >= 0")
-    if args.torch_threads:
-        import torch
-
-        torch.set_num_threads(args.torch_threads)
     result = bench_rollout(args.num_envs, args.iterations, chunks_per_iter=args.chunks, policy_path=args.policy,
-                           asynchronous=not args.sync)
+                           asynchronous=not args.sync, policy_threads=args.torch_threads)
     print(json.dumps({k: round(v, 4) for k, v in result.items()}))
     return 0

@@ -21,6 +21,8 @@ COMMAND_MODULES = [
     "savla.cli.train_cmd",
     "savla.cli.eval_cmd",
     "savla.cli.quickstart_cmd",
+    "savla.cli.experiment_cmd",
+    "savla.cli.report_cmd",
     "savla.cli.bench_cmd",
 ]
 

@@ -294,7 +294,7 @@ def _read_episode(grp: h5py.Group, summary: DemoSummary, flip: bool) -> Episode:
     images = {}
     for view, key in layout.IMAGE_KEYS.items():
         img = obs[key][()]  # (T, H, W, 3) uint8
-        images[view] = np.ascontiguousarray(img[:, ::-1, ::-1]) if flip else img
+        images[view] = np.ascontiguousarray(img[:, ::-1]) if flip else img  # rows reversed: OpenGL's bottom-up order
     proprio = layout.join_proprio({k: obs[k][()] for k in layout.PROPRIO_SLICES})  # (T, 7)
     actions = grp["actions"][()]
     t = actions.shape[0]
@@ -322,9 +322,11 @@ def read_demos(
 ) -> list[Episode]:
     """Load every demo of ``path`` (optionally only those of ``tasks``) into memory.
 
-    ``flip_images``: rotate images by 180 degrees. ``None`` (default) flips only files that savla
-    did not write, because LIBERO stores its renders upside down while savla's observation
-    contract is upright.
+    ``flip_images``: flip images vertically (reverse the rows). ``None`` (default) flips only files
+    that savla did not write: LIBERO stores robosuite's renders as OpenGL reads them, bottom row
+    first, while savla's observation contract (and its LIBERO backend) is top row first. A
+    vertical flip, not a 180-degree rotation: the buffer is not mirrored left to right, and a
+    mirror would break the camera geometry the spatial encoder relies on.
     """
     path = Path(path)
     with _open(path) as f:
@@ -332,7 +334,7 @@ def read_demos(
         problem_info = _json_attr(data.attrs, layout.ATTR_PROBLEM_INFO)
         flip = (layout.ATTR_WRITER not in data.attrs) if flip_images is None else flip_images
         if flip and flip_images is None:
-            log.info("%s was not written by savla: rotating its images by 180 degrees", path)
+            log.info("%s was not written by savla: flipping its images vertically (LIBERO stores them bottom row first)", path)
         episodes = []
         for summary in _summaries(path, data, problem_info):
             if tasks is not None and summary.task not in tasks:

@@ -43,6 +43,7 @@ __all__ = [
     "LEVELS",
     "PERTURBATION_FAMILIES",
     "SUITES",
+    "episode_specs",
     "gym_id",
     "list_tasks",
     "make_env",
@@ -70,10 +71,12 @@ def list_tasks(suite: str = "tabletop") -> list[str]:
 
 
 def task_instruction(task: str, suite: str = "tabletop") -> str:
-    """The language instruction of a tabletop task (LIBERO names spell theirs with underscores)."""
+    """The language instruction of a task (LIBERO's: the base task's name without scene prefix)."""
     _check_suite(suite)
     if suite != TABLETOP:
-        return task.split("_view_")[0].replace("_", " ")
+        from savla.envs.libero import parse_task_name
+
+        return parse_task_name(task).instruction
     from savla.envs.tabletop.tasks import TASKS
 
     if task not in TASKS:
@@ -130,6 +133,23 @@ def make_env(
         render_mode=render_mode,
         **kwargs,
     )
+
+
+def episode_specs(
+    suite: str, tasks: list[str], cells: list[tuple[str, int]], samples_per_cell: int, seed: int = 0
+) -> list[Any]:
+    """``samples_per_cell`` episode specs per (task, cell) of ``suite``; a cell is ``("none", 0)``
+    or ``(family, level)``. Tabletop: :func:`savla.envs.eval_sets.make_eval_set`; LIBERO:
+    :func:`savla.envs.libero.libero_episode_specs` (tasks may name LIBERO-PLUS tasks and lists)."""
+    _check_suite(suite)
+    if suite != TABLETOP:
+        from savla.envs.libero import libero_episode_specs
+
+        return libero_episode_specs(suite, list(tasks), list(cells), samples_per_cell, seed)
+    from savla.envs.eval_sets import make_eval_set
+
+    names = list(tasks) or list_tasks()
+    return [s for fam, lvl in cells for s in make_eval_set(names, [fam], [max(int(lvl), 1)], samples_per_cell, seed)]
 
 
 def make_expert(env: gym.Env) -> Any:

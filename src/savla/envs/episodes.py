@@ -47,6 +47,11 @@ class EpisodeEnv(gym.Env):
 
     def _env_for(self, spec: Any) -> gym.Env:
         if spec.task not in self._envs:
+            if self._env_kwargs.get("suite", "tabletop") != "tabletop":
+                # a LIBERO simulator holds 1-2 GB and each LIBERO-PLUS perturbation is a task: keep one
+                for env in self._envs.values():
+                    env.close()
+                self._envs.clear()
             self._envs[spec.task] = self._make(spec.task, **self._env_kwargs)
         return self._envs[spec.task]
 

@@ -53,13 +53,15 @@ def evaluate(
     num_envs: int = 2,
     seed: int = 0,
     record_frames: int = 0,
+    record_episodes: Sequence[int] | None = None,
     asynchronous: bool = True,
     progress: bool = True,
     env_kwargs: dict[str, Any] | None = None,
 ) -> list[EpisodeRecord]:
     """Play every episode in ``specs`` once with ``act``; records come back in ``specs`` order.
 
-    ``record_frames``: keep the agentview frames of the first that-many episodes (for videos).
+    ``record_frames``: keep the agentview frames of the first that-many episodes (for videos);
+    ``record_episodes``: keep those of exactly these episode indices instead.
     The env seed of episode ``i`` is ``seed + i``, so a set replays identically.
     """
     if not specs:
@@ -70,7 +72,8 @@ def evaluate(
     next_episode = num_envs
     records: dict[int, EpisodeRecord] = {}
     steps = np.zeros(num_envs, dtype=np.int64)
-    frames: dict[int, list[np.ndarray]] = {i: [] for i in range(min(record_frames, len(specs)))}
+    wanted = range(min(record_frames, len(specs))) if record_episodes is None else [i for i in record_episodes if 0 <= i < len(specs)]
+    frames: dict[int, list[np.ndarray]] = {i: [] for i in wanted}
     bar = tqdm(total=len(specs), desc="eval", unit="ep", disable=not progress)
     try:
         obs, _ = vec.reset(seed=[seed + i for i in range(num_envs)])

@@ -79,3 +79,23 @@ def plot_phase_trace(trace: dict[str, np.ndarray], out: str | Path, title: str) 
     axes[3].legend(lines, [h.get_label() for h in lines], loc="upper left", fontsize=8)
     fig.suptitle(title)
     return _save(fig, out, dpi=110)
+
+
+def plot_band_curves(
+    panels: dict[str, dict[str, tuple[list[float], list[float], list[float]]]],
+    out: str | Path,
+    xlabel: str = "RL iteration",
+    ylabel: str = "success rate",
+) -> Path:
+    """One panel per title, one line per label: ``(steps, mean, std)``; a band of one std around the mean."""
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.6 * len(panels), 3.4), squeeze=False)
+    for ax, (title, series) in zip(axes[0], panels.items()):
+        for label, (x, m, s) in series.items():
+            x, m, s = (np.asarray(v, dtype=float) for v in (x, m, s))
+            (line,) = ax.plot(x, m, marker="o", ms=3, label=label)
+            if np.any(s > 0):
+                ax.fill_between(x, m - s, m + s, color=line.get_color(), alpha=0.2, lw=0)
+        ax.set(title=title, xlabel=xlabel, ylabel=ylabel, ylim=(-0.02, 1.02))
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    return _save(fig, out)

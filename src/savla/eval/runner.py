@@ -10,7 +10,7 @@ import json
 import logging
 import re
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -18,9 +18,9 @@ from typing import Any
 import numpy as np
 
 from savla.errors import SavlaError
-from savla.eval.evaluate import evaluate
 from savla.eval.media import keyframe_strip, write_video
-from savla.eval.summary import breakdown_table, family_table, summarize
+from savla.eval.ray_eval import EngineConfig, episodes_runner
+from savla.eval.summary import breakdown_table, ci_text, family_table, summarize
 from savla.utils.atomic import atomic_write_text
 
 log = logging.getLogger(__name__)
@@ -34,22 +34,32 @@ class EvalConfig:
     suite: str = "tabletop"  # env suite
     tasks: list[str] = field(default_factory=list)  # empty = every task of the suite
     perturb: str = "none,camera:1-5,robot_init:1-5"  # families and levels: "none", "camera:1-5", "layout:3"
-    samples_per_cell: int = 2  # episodes per (task, family, level) per seed
+    samples_per_cell: int = 2  # episodes per (task, family, level) per seed and sampling epoch
+    epochs: int = 1  # non-repeating sampling epochs: each draws fresh samples of every cell
     seeds: list[int] = field(default_factory=lambda: [0])  # evaluation seeds (mean +- std over them)
     num_envs: int = 2  # parallel env workers
     image_size: int = 64
-    videos: int = 2  # episodes per seed saved as video + keyframe strip
+    max_steps: int | None = None  # episode step limit; None = the env default
+    fast_render: bool = False  # LIBERO suites only: MSAA and reflections off (use the demos' setting)
+    videos: int = 2  # episodes per seed saved as video + keyframe strip, spread over the set
     noise: str = "ode"  # evaluation is deterministic
     eval_offset: int = 1000  # evaluation sets are drawn from seed + eval_offset, apart from training subsets
     out_dir: str = "runs/eval"
+    engine: EngineConfig = field(default_factory=EngineConfig)  # local, or episodes fanned out over Ray workers (docs/scale_out.md)
 
     def __post_init__(self) -> None:
         if self.samples_per_cell < 1:
             raise ValueError("samples_per_cell must be >= 1")
+        if self.epochs < 1:
+            raise ValueError("epochs must be >= 1")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise ValueError("max_steps must be positive (or null)")
         if self.num_envs < 1:
             raise ValueError("num_envs must be >= 1")
         if not self.seeds:
             raise ValueError("seeds must name at least one seed")
+        if self.fast_render and self.suite == "tabletop":
+            raise ValueError("fast_render applies to the LIBERO suites only")
         parse_perturb_cells(self.perturb)
 
 
@@ -79,63 +89,111 @@ def parse_perturb_cells(text: str) -> list[tuple[str, int]]:
 def build_eval_specs(cfg: EvalConfig, seed: int, exclude: Iterable[Any] = ()) -> list[Any]:
     """The evaluation episodes of one seed, minus any episode of ``exclude`` (a training subset).
 
-    Evaluation sets are drawn from ``seed + eval_offset`` so they do not coincide with training
-    subsets drawn from other seeds; ``exclude`` makes that a guarantee, not a likelihood.
+    Its epochs one after another; see :func:`build_eval_epochs`.
     """
-    from savla.envs import list_tasks
+    return [s for epoch in build_eval_epochs(cfg, seed, exclude) for s in epoch]
+
+
+def build_eval_epochs(cfg: EvalConfig, seed: int, exclude: Iterable[Any] = ()) -> list[list[Any]]:
+    """The evaluation episodes of one seed per sampling epoch, minus any episode of ``exclude``.
+
+    Evaluation sets are drawn from ``seed + eval_offset`` so they do not coincide with training
+    subsets drawn from other seeds; ``exclude`` makes that a guarantee, not a likelihood. With
+    ``epochs`` E each cell draws E * samples_per_cell distinct samples, ordered epoch by epoch
+    (the whole set once, then again on fresh samples), so no episode repeats within a seed.
+    """
+    from savla.envs import episode_specs, list_tasks
     from savla.envs.eval_sets import make_eval_set
 
     tasks = cfg.tasks or list_tasks(cfg.suite)
     banned = {(s.task, s.family, s.level, s.sample) for s in exclude}
-    specs = [
-        spec
-        for fam, lvl in parse_perturb_cells(cfg.perturb)
-        for spec in make_eval_set(tasks, [fam], [max(lvl, 1)], cfg.samples_per_cell, seed=seed + cfg.eval_offset)
+    k = cfg.samples_per_cell
+    if cfg.suite != "tabletop":  # LIBERO: a perturbed cell draws LIBERO-PLUS tasks; blocks of k * epochs per (task, cell)
+        cells = [episode_specs(cfg.suite, list(cfg.tasks), parse_perturb_cells(cfg.perturb), k * cfg.epochs, seed + cfg.eval_offset)]
+    else:
+        cells = [
+            make_eval_set(tasks, [fam], [max(lvl, 1)], k * cfg.epochs, seed=seed + cfg.eval_offset)
+            for fam, lvl in parse_perturb_cells(cfg.perturb)
+        ]  # each: tasks x (k * epochs) samples, task-major
+    per_task = k * cfg.epochs
+    epochs = [
+        [cell[t * per_task + e * k + j] for cell in cells for t in range(len(cell) // per_task) for j in range(k)]
+        for e in range(cfg.epochs)
     ]
-    kept = [s for s in specs if (s.task, s.family, s.level, s.sample) not in banned]
-    if len(kept) < len(specs):
-        log.info("dropped %d evaluation episodes that are in the training subset", len(specs) - len(kept))
+    kept = [[s for s in epoch if (s.task, s.family, s.level, s.sample) not in banned] for epoch in epochs]
+    dropped = sum(map(len, epochs)) - sum(map(len, kept))
+    if dropped:
+        log.info("dropped %d evaluation episodes that are in the training subset", dropped)
     return kept
 
 
-def run_evaluation(cfg: EvalConfig, policy: Any | None = None, exclude: Iterable[Any] = ()) -> dict[str, Any]:
+def video_episodes(n: int, k: int) -> list[int]:
+    """``k`` episode indices spread evenly over a set of ``n`` (so videos cover several cells)."""
+    if n <= 0 or k <= 0:
+        return []
+    return sorted({int(i) for i in np.linspace(0, n - 1, num=min(k, n)).round()})
+
+
+def run_evaluation(
+    cfg: EvalConfig,
+    policy: Any | None = None,
+    exclude: Iterable[Any] = (),
+    specs: Sequence[Any] | None = None,
+    title: str | None = None,
+) -> dict[str, Any]:
     """Evaluate ``policy`` (or the checkpoint in ``cfg``) and write ``eval.json`` / ``eval.md``.
 
     ``exclude``: episode specs that must not be evaluated (e.g. the RL few-shot training subset).
+    ``specs``: evaluate exactly these episodes for every seed instead of the config's set (e.g.
+    the few-shot training subset itself); ``cfg.perturb`` then only names the table's families.
     """
     exclude = list(exclude)
     if policy is None:
         from savla.models.checkpoint import load_policy
 
         policy = load_policy(cfg.checkpoint)
-    cells = parse_perturb_cells(cfg.perturb)
+    import torch
+
+    cells = parse_perturb_cells(cfg.perturb) if specs is None else [(str(getattr(s, "family", "none")), 0) for s in specs]
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     records_by_seed: dict[int, list[dict[str, Any]]] = {}
     t0 = time.time()
+    env_kwargs: dict[str, Any] = {"image_size": cfg.image_size}
+    if cfg.suite != "tabletop":  # the suite travels to the env workers
+        env_kwargs.update(suite=cfg.suite, fast_render=cfg.fast_render)
+    if cfg.max_steps is not None:
+        env_kwargs["max_steps"] = cfg.max_steps
     for seed in cfg.seeds:
-        specs = build_eval_specs(cfg, seed, exclude)
-        records = evaluate(
+        epochs = build_eval_epochs(cfg, seed, exclude) if specs is None else [list(specs)]
+        seed_specs = [s for epoch in epochs for s in epoch]
+        epoch_of = [e for e, epoch in enumerate(epochs) for _ in epoch]
+        torch.manual_seed(seed)  # the flow's initial noise: a seed replays its evaluation exactly
+        picked = video_episodes(len(seed_specs), cfg.videos)
+        records = episodes_runner(cfg.engine, policy)(
             lambda obs: policy.act(obs),
-            specs,
+            seed_specs,
             n_exec=policy.cfg.n_exec,
             num_envs=cfg.num_envs,
             seed=seed * 100_003,
-            record_frames=cfg.videos,
-            env_kwargs={"image_size": cfg.image_size},
+            record_episodes=picked,
+            env_kwargs=env_kwargs,
         )
-        for i, rec in enumerate(records[: cfg.videos]):
+        for i in picked:
+            rec = records[i]
             if rec.frames:
                 stem = out / "videos" / f"seed{seed}_{i:02d}_{rec.task}_{rec.family}{rec.level}_{'ok' if rec.success else 'fail'}"
                 write_video(rec.frames, stem.with_suffix(".mp4"))
                 keyframe_strip(rec.frames, stem.with_suffix(".png"))
-        records_by_seed[seed] = [r.to_dict() for r in records]
+        records_by_seed[seed] = [dict(r.to_dict(), epoch=e) for r, e in zip(records, epoch_of, strict=True)]
     summary = summarize(records_by_seed)
     summary["wall_s"] = round(time.time() - t0, 1)
     families = list(dict.fromkeys(f for f, _ in cells))
+    heading = title or f"Evaluation of `{cfg.checkpoint or 'policy'}`"
     md = (
-        f"# Evaluation of `{cfg.checkpoint or 'policy'}`\n\n"
-        f"{summary['episodes']} episodes over seeds {cfg.seeds}; success % mean ± std over seeds.\n\n"
+        f"# {heading}\n\n"
+        f"{summary['episodes']} episodes over seeds {cfg.seeds} ({cfg.epochs} sampling epoch(s)); success % mean ± std over seeds; "
+        f"overall 95% CI over episodes (Wilson) {ci_text(summary.get('ci95'))}%.\n\n"
         + family_table({"policy": summary}, families)
         + "\n## By family and level\n\n" + breakdown_table(summary, "levels")
         + "\n## By task\n\n" + breakdown_table(summary, "tasks")

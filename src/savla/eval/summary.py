@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -61,7 +62,14 @@ def family_table(rows: Mapping[str, Mapping[str, Any]], families: Sequence[str])
 
 def breakdown_table(summ: Mapping[str, Any], part: str = "levels") -> str:
     """Markdown table of one breakdown (``levels`` or ``tasks``) of a :func:`summarize` result."""
-    lines = [f"| {'Family:level' if part == 'levels' else 'Task'} | Success % |", "|---|---|"]
+    lines = [f"| {'Family:level' if part == 'levels' else 'Task'} | Success % | 95% CI (episodes) |", "|---|---|---|"]
     for key, v in summ[part].items():
-        lines.append(f"| {key} | {_cell(v)} |")
+        lines.append(f"| {key} | {_cell(v)} | {ci_text(v.get('ci95'))} |")
     return "\n".join(lines) + "\n"
+
+
+def ci_text(ci: Sequence[float] | None) -> str:
+    """``[lo, hi]`` in percent, or ``-`` when there were no episodes."""
+    if not ci or any(math.isnan(v) for v in ci):
+        return "-"
+    return f"[{100 * ci[0]:.1f}, {100 * ci[1]:.1f}]"

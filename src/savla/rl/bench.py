@@ -15,7 +15,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
 from savla.models.noise import ExplorationNoise, NoiseConfig
 from savla.models.value import ValueHead
@@ -68,7 +67,7 @@ def chunk_rate(vec: Any, specs: list[Any], n_exec: int, chunks: int) -> float:
 
 
 def rollout_rate(policy: Any, specs: list[Any], num_envs: int, iterations: int, chunks_per_iter: int,
-                 asynchronous: bool, pipeline: bool, noise: str) -> dict[str, float]:
+                 asynchronous: bool, pipeline: bool, noise: str, policy_threads: int = 0) -> dict[str, float]:
     """Env steps per second of the RL collector (policy in the loop), after one warm-up iteration."""
     from savla.rl.trainer import group_sizes
 
@@ -76,7 +75,8 @@ def rollout_rate(policy: Any, specs: list[Any], num_envs: int, iterations: int, 
     sizes = group_sizes(num_envs, pipeline)
     vecs = [make_chunk_vector_env([specs[i % len(specs)] for i in range(k)], n_exec, asynchronous=asynchronous,
                                   image_size=image_size) for k in sizes]
-    cfg = RolloutConfig(num_envs=num_envs, chunks_per_iter=chunks_per_iter, asynchronous=asynchronous, pipeline=pipeline)
+    cfg = RolloutConfig(num_envs=num_envs, chunks_per_iter=chunks_per_iter, asynchronous=asynchronous, pipeline=pipeline,
+                        policy_threads=policy_threads)
     head = ExplorationNoise(NoiseConfig(mode=noise), int(policy.cfg.width), int(policy.cfg.action_dim))
     value = ValueHead(int(policy.cfg.width))
     collector = RolloutCollector(vecs, policy, head, value, [make_reward("dense", k) for k in sizes], specs, cfg,
@@ -93,7 +93,8 @@ def rollout_rate(policy: Any, specs: list[Any], num_envs: int, iterations: int, 
     finally:
         collector.close()
     chunks = iterations * chunks_per_iter
-    return {"env_steps_per_s": steps / wall, "policy_ms_per_chunk": 1e3 * pol / chunks, "env_wait_ms_per_chunk": 1e3 * wait / chunks}
+    return {"env_steps_per_s": steps / wall, "policy_ms_per_chunk": 1e3 * pol / chunks, "env_wait_ms_per_chunk": 1e3 * wait / chunks,
+            "threads": float(collector.inference_threads)}
 
 
 def bench_rollout(
@@ -104,6 +105,7 @@ def bench_rollout(
     policy_path: str | Path | None = None,
     asynchronous: bool = True,
     noise: str = "scan",
+    policy_threads: int = 0,
 ) -> dict[str, float]:
     """Bare, chunk-worker and policy-in-the-loop env rates (serial and pipelined); a flat dict."""
     from savla.envs.eval_sets import make_eval_set
@@ -122,12 +124,14 @@ def bench_rollout(
         chunk = chunk_rate(vec, specs, n_exec, iterations * chunks_per_iter)
     finally:
         vec.close()
-    serial = rollout_rate(policy, specs, num_envs, iterations, chunks_per_iter, asynchronous, False, noise)
-    piped = rollout_rate(policy, specs, num_envs, iterations, chunks_per_iter, asynchronous, True, noise) if num_envs >= 2 else serial
+    serial = rollout_rate(policy, specs, num_envs, iterations, chunks_per_iter, asynchronous, False, noise, policy_threads)
+    piped = (rollout_rate(policy, specs, num_envs, iterations, chunks_per_iter, asynchronous, True, noise, policy_threads)
+             if num_envs >= 2 else serial)
     best = max(serial["env_steps_per_s"], piped["env_steps_per_s"])
     return {
         "num_envs": float(num_envs),
-        "torch_threads": float(torch.get_num_threads()),
+        "serial_torch_threads": serial["threads"],
+        "pipelined_torch_threads": piped["threads"],
         "policy_ms_per_chunk": serial["policy_ms_per_chunk"],
         "chunk_env_steps_per_s": chunk,
         "rollout_serial_env_steps_per_s": serial["env_steps_per_s"],

@@ -12,6 +12,7 @@ from typing import Literal
 from savla.models.noise import NoiseConfig
 from savla.models.value import ValueHeadConfig
 from savla.rewards.config import DenseRewardConfig
+from savla.rl.engines.config import EngineConfig
 from savla.rl.ppo import PPOConfig
 from savla.rl.rollout import RolloutConfig
 
@@ -53,6 +54,8 @@ class RLConfig:
     ppo: PPOConfig = field(default_factory=PPOConfig)
     rollout: RolloutConfig = field(default_factory=RolloutConfig)
     value: ValueHeadConfig = field(default_factory=ValueHeadConfig)
+    engine: EngineConfig = field(default_factory=EngineConfig)
+    """Where env workers (and policy inference) run: local subprocesses or Ray actors (docs/scale_out.md)."""
 
     def __post_init__(self) -> None:
         if self.iterations < 1:

@@ -13,9 +13,11 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import time
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -36,8 +38,10 @@ PHASES = ("reach", "place", "leave")
 class RolloutConfig:
     """Which episodes the workers play and how long an iteration's rollout is."""
 
+    suite: str = "tabletop"
+    """Env suite (``savla envs list``): tabletop or a LIBERO suite such as libero_spatial."""
     tasks: list[str] = field(default_factory=list)
-    """Training tasks; empty = every task of the suite."""
+    """Training tasks; empty = every task of the suite (LIBERO: also LIBERO-PLUS names, or few_shot)."""
     perturb: list[str] = field(default_factory=lambda: ["none", "camera:3", "robot_init:3", "layout:3"])
     """Perturbation cells ``family:level`` (``none`` = unperturbed) the training episodes come from."""
     train_subset: int = 3
@@ -52,11 +56,17 @@ class RolloutConfig:
     """Episode step limit (None = the env's default)."""
     image_size: int = 64
     """Camera resolution; must match the policy's."""
+    fast_render: bool = False
+    """LIBERO suites only: MSAA and reflections off (about 3x faster; use the setting of the demos)."""
     asynchronous: bool = True
     """Run workers in subprocesses (False: in-process, for tiny tests)."""
     pipeline: bool = False
     """Split the workers into two groups and overlap one group's env steps with the other's inference
     (pays off when a chunk's env time exceeds the policy time; inference on half batches costs more)."""
+    policy_threads: int = 0
+    """Intra-op torch threads of inference during the rollout; 0 = auto: every core without pipelining
+    (the workers idle while the policy decides), 1 with it (the other group's workers hold the cores).
+    The trainer's own setting (``torch_threads``) is restored afterwards, for the update."""
     stochastic_steps: StochasticSteps = "all"
     """all: every denoising step draws noise (joint log-prob); one: a random step per chunk."""
 
@@ -73,6 +83,21 @@ class RolloutConfig:
             raise ValueError("image_size must be positive")
         if self.stochastic_steps not in ("all", "one"):
             raise ValueError("stochastic_steps must be all or one")
+        if self.policy_threads < 0:
+            raise ValueError("policy_threads must be >= 0 (0 = auto)")
+        if self.fast_render and self.suite == "tabletop":
+            raise ValueError("fast_render applies to the LIBERO suites only")
+
+
+@contextmanager
+def torch_threads(n: int) -> Iterator[None]:
+    """Run the block with ``n`` intra-op torch threads, then restore the previous count."""
+    prev = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(prev)
 
 
 def take_obs(obs: dict[str, Any], idx: Sequence[int]) -> dict[str, Any]:
@@ -285,7 +310,9 @@ class RolloutCollector:
         # truncation (time limit) and the rollout end bootstrap with V(final obs); termination does not
         cut = trunc | (last & ~term)
         bootstrap = self._values_of(g.obs, np.flatnonzero(cut), g.n)
-        for w in np.flatnonzero(done):
+        dropped = np.asarray(info.get("dropped", np.zeros(g.n, bool)), dtype=bool)  # (n,) lost with a dead worker
+        acc["dropped"] += int(dropped.sum())
+        for w in np.flatnonzero(done & ~dropped):
             acc["finished"].append((float(g.ep.ret[w]), int(g.ep.length[w]), bool(g.ep.success[w])))
         g.ep.clear(done)
         if done.any() and not last:
@@ -298,11 +325,22 @@ class RolloutCollector:
         }
 
     # ------------------------------------------------------------------ one iteration
-    @torch.no_grad()
+    @property
+    def inference_threads(self) -> int:
+        """Torch threads while collecting (see ``RolloutConfig.policy_threads``)."""
+        if self.cfg.policy_threads:
+            return self.cfg.policy_threads
+        return 1 if len(self.groups) > 1 else len(os.sched_getaffinity(0))
+
     def collect(self, iteration: int) -> tuple[RolloutBuffer, dict[str, float]]:
         """Play ``chunks`` chunk steps from fresh episodes; returns the buffer and rollout metrics."""
+        with torch_threads(self.inference_threads):
+            return self._collect(iteration)
+
+    @torch.no_grad()
+    def _collect(self, iteration: int) -> tuple[RolloutBuffer, dict[str, float]]:
         self.policy.eval()
-        acc: dict[str, Any] = {"phase": dict.fromkeys(PHASES, 0.0), "success_reward": 0.0, "stds": [],
+        acc: dict[str, Any] = {"phase": dict.fromkeys(PHASES, 0.0), "success_reward": 0.0, "stds": [], "dropped": 0,
                                "finished": [], "t_wait": 0.0, "t_policy": 0.0}
         start = time.perf_counter()
         for g in self.groups:
@@ -339,6 +377,7 @@ class RolloutCollector:
         running = np.concatenate([g.ep.success[g.ep.length > 0] for g in self.groups])
         out: dict[str, float] = {
             "rollout/episodes": float(len(finished)),
+            "rollout/dropped_episodes": float(acc["dropped"]),  # episodes of env workers that died (Ray engine)
             "rollout/success_rate": float(np.mean([f[2] for f in finished])) if finished else float("nan"),
             "rollout/return_mean": float(np.mean([f[0] for f in finished])) if finished else float("nan"),
             "rollout/length_mean": float(np.mean([f[1] for f in finished])) if finished else float("nan"),

@@ -23,7 +23,6 @@ from savla.errors import SavlaError
 from savla.models.checkpoint import load_policy
 from savla.models.noise import ExplorationNoise
 from savla.models.value import ValueHead
-from savla.rewards import make_reward
 from savla.rl.checkpoint import latest_checkpoint, load_head, load_rl_checkpoint, save_rl_checkpoint, set_global_rng_state
 from savla.rl.config import RLConfig
 from savla.rl.ppo import PPO, train_iteration
@@ -35,9 +34,12 @@ log = logging.getLogger(__name__)
 
 def training_specs(cfg: RolloutConfig) -> list[Any]:
     """The few-shot training set: ``train_subset`` samples per (task, perturbation) cell."""
-    from savla.envs import list_tasks, parse_perturb
+    from savla.envs import episode_specs, list_tasks, parse_perturb
     from savla.envs.eval_sets import make_eval_set
 
+    if cfg.suite != "tabletop":  # LIBERO: perturbed episodes are LIBERO-PLUS tasks
+        cells = [("none", 0) if c in ("none", "") else parse_perturb(c) for c in cfg.perturb]
+        return episode_specs(cfg.suite, list(cfg.tasks), cells, cfg.train_subset, cfg.subset_seed)
     tasks = list(cfg.tasks) or list_tasks()
     unknown = sorted(set(tasks) - set(list_tasks()))
     if unknown:
@@ -60,7 +62,7 @@ def episode_steps(cfg: RolloutConfig, task: str) -> int:
         return cfg.max_steps
     from savla.envs import make_env
 
-    env = make_env(task, image_size=cfg.image_size)
+    env = make_env(task, suite=cfg.suite, image_size=cfg.image_size)
     try:
         steps = getattr(env.unwrapped, "max_steps", None) or getattr(env.spec, "max_episode_steps", None)
     finally:
@@ -84,7 +86,7 @@ class RLParts:
 
 def build(cfg: RLConfig, policy: Any, specs: list[Any], steps_per_episode: int) -> RLParts:
     """Heads, optimisers, vector env, reward and collector around a loaded policy."""
-    from savla.rl.chunk_env import make_chunk_vector_env
+    from savla.rl.engines import make_collector
 
     if cfg.torch_threads:
         torch.set_num_threads(cfg.torch_threads)
@@ -98,14 +100,11 @@ def build(cfg: RLConfig, policy: Any, specs: list[Any], steps_per_episode: int) 
     value = ValueHead(width, cfg.value).to(cfg.device)
     ppo = PPO(policy, noise, value, cfg.ppo, n_exec=int(policy.cfg.n_exec))
     env_kwargs: dict[str, Any] = {"image_size": cfg.rollout.image_size}
+    if cfg.rollout.suite != "tabletop":
+        env_kwargs.update(suite=cfg.rollout.suite, fast_render=cfg.rollout.fast_render)
     if cfg.rollout.max_steps is not None:
         env_kwargs["max_steps"] = cfg.rollout.max_steps
-    vecs, rewards = [], []
-    for size in group_sizes(cfg.rollout.num_envs, cfg.rollout.pipeline):
-        first = [specs[i % len(specs)] for i in range(size)]
-        vecs.append(make_chunk_vector_env(first, int(policy.cfg.n_exec), asynchronous=cfg.rollout.asynchronous, **env_kwargs))
-        rewards.append(make_reward(cfg.reward.kind, size, cfg.reward.dense))
-    collector = RolloutCollector(vecs, policy, noise, value, rewards, specs, cfg.rollout, seed=cfg.seed, episode_steps=steps_per_episode)
+    collector = make_collector(cfg, policy, noise, value, specs, steps_per_episode, env_kwargs)  # engine: local | ray
     update_gen = torch.Generator().manual_seed(cfg.seed + 1)
     return RLParts(policy, noise, value, ppo, collector, update_gen)
 
@@ -122,7 +121,7 @@ def _trainer_state(parts: RLParts) -> dict[str, Any]:
 
 
 def _public(metrics: dict[str, float]) -> dict[str, float]:
-    keep = ("rollout/success_rate", "rollout/success_any", "rollout/return_mean", "rollout/episodes",
+    keep = ("rollout/success_rate", "rollout/success_any", "rollout/return_mean", "rollout/episodes", "rollout/dropped_episodes",
             "train/approx_kl", "train/clipfrac", "noise/std_mean")
     def clean(v: Any) -> Any:
         return None if v is None or (isinstance(v, float) and math.isnan(v)) else v  # NaN is not JSON

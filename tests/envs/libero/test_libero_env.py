@@ -151,3 +151,60 @@ def test_expert_steps_are_recorded_through_the_demo_writer(spatial, tmp_path) ->
         writer.add(recorder.finish(task=BASE, instruction=env.instruction))
     (ep,) = read_demos(tmp_path / "demo.hdf5")
     assert len(ep) == 4 and ep.agentview.shape == (4, SIZE, SIZE, 3) and ep.instruction == env.instruction
+
+
+def test_libero_demo_files_read_back_as_the_backend_renders(spatial, tmp_path) -> None:
+    """LIBERO's own demo files hold robosuite's camera buffers as recorded (bottom row first);
+    the reader must turn them into exactly the backend's observation (a vertical flip, no mirror)."""
+    import h5py
+
+    from savla.data import read_demos
+
+    env, _, _ = spatial
+    obs, _ = env.reset(options={"sample": 2})
+    raw = env.inner._get_observations(force_update=True)  # the same state, rendered as LIBERO records it
+    path = tmp_path / f"{BASE}_demo.hdf5"
+    with h5py.File(path, "w") as f:  # LIBERO's layout, without savla's writer mark
+        demo = f.create_group("data/demo_0")
+        demo["obs/agentview_rgb"] = raw["agentview_image"][None]
+        demo["obs/eye_in_hand_rgb"] = raw["robot0_eye_in_hand_image"][None]
+        demo["obs/ee_pos"] = raw["robot0_eef_pos"][None]
+        demo["obs/ee_ori"] = np.zeros((1, 3))
+        demo["obs/gripper_states"] = raw["robot0_gripper_qpos"][None]
+        demo["actions"] = np.zeros((1, contract.ACTION_DIM))
+    (ep,) = read_demos(path)
+    for view in contract.VIEWS:
+        assert not np.array_equal(obs[view], obs[view][:, ::-1])  # a mirror would be told apart
+        np.testing.assert_array_equal(getattr(ep, view)[0], obs[view])
+
+
+def test_expert_takes_the_bowl_out_of_the_top_drawer() -> None:
+    """The drawer's walls stand above the bowl's rim: the expert must pre-close its fingers."""
+    from savla.envs.libero.expert import LiberoExpert, run_expert_episode
+
+    drawer = list_libero_tasks(SUITE)[4]
+    assert "drawer" in drawer
+    env = make_libero_env(drawer, suite=SUITE, render=False)
+    try:
+        assert run_expert_episode(env, LiberoExpert(env), 0).success
+    finally:
+        env.close()
+
+
+def test_reset_seed_fixes_the_fixture_poses_libero_draws() -> None:
+    """LIBERO draws fixture poses from numpy's global RNG; the env's seed must decide them instead."""
+    drawer = list_libero_tasks(SUITE)[4]
+    env = make_libero_env(drawer, suite=SUITE, render=False)
+    try:
+        cabinet = env.inner.obj_body_id["wooden_cabinet_1"]
+        poses = {}
+        for i, seed in enumerate((3, 4, 3)):
+            np.random.seed(100 + i)  # other code's use of the global RNG must not matter ...
+            before = np.random.get_state()[1].copy()
+            env.reset(seed=seed, options={"sample": 0})
+            assert np.array_equal(np.random.get_state()[1], before)  # ... nor be disturbed
+            poses.setdefault(seed, []).append(np.array(env.sim.model.body_pos[cabinet]))
+        np.testing.assert_array_equal(poses[3][0], poses[3][1])
+        assert not np.array_equal(poses[3][0], poses[4][0])
+    finally:
+        env.close()

@@ -1,11 +1,14 @@
-"""Closed-form checks of the small rotation helpers (no LIBERO package needed)."""
+"""Closed-form checks of the small rotation and distance helpers (no LIBERO package needed)."""
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
+import pytest
 
 from savla.envs.libero.env import quat_xyzw_to_axis_angle
-from savla.envs.libero.expert import DOWN, _yaw_matrix, rotation_error
+from savla.envs.libero.expert import DOWN, _distance, _yaw_matrix, rotation_error
 
 
 def _exp(r: np.ndarray) -> np.ndarray:
@@ -42,3 +45,18 @@ def test_quaternion_to_axis_angle() -> None:
     np.testing.assert_allclose(quat_xyzw_to_axis_angle(q), axis * angle, atol=1e-12)
     np.testing.assert_allclose(quat_xyzw_to_axis_angle(-q), axis * angle, atol=1e-12)  # same rotation
     np.testing.assert_allclose(quat_xyzw_to_axis_angle(np.array([0.0, 0.0, 0.0, 1.0])), np.zeros(3))
+
+
+def test_distance_to_a_turned_box_is_measured_in_its_own_frame() -> None:
+    """A thin wall turned by 45 degrees: its bounding box would swallow points a finger fits beside."""
+    yaw = np.pi / 4
+    box = SimpleNamespace(geom_type=np.array([6]), geom_size=np.array([[0.10, 0.005, 0.03]]), geom_rbound=np.array([0.11]))
+    data = SimpleNamespace(geom_xpos=np.array([[0.0, 0.0, 1.0]]), geom_xmat=np.array([_yaw_matrix(yaw).ravel()]))
+    normal = _yaw_matrix(yaw)[:, 1]  # the wall's thin axis in world
+    for gap in (0.0, 0.02, 0.05):
+        point = np.array([0.0, 0.0, 1.0]) + normal * (0.005 + gap)
+        assert _distance(box, data, 0, point) == pytest.approx(gap, abs=1e-9)
+    above = np.array([0.0, 0.0, 1.0 + 0.03 + 0.04])
+    assert _distance(box, data, 0, above) == pytest.approx(0.04, abs=1e-9)
+    sphere = SimpleNamespace(geom_type=np.array([2]), geom_size=np.zeros((1, 3)), geom_rbound=np.array([0.05]))
+    assert _distance(sphere, data, 0, np.array([0.2, 0.0, 5.0])) == pytest.approx(0.15)  # horizontal, conservative

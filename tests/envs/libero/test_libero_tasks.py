@@ -29,6 +29,25 @@ def test_libero_suites_have_ten_tasks_with_natural_instructions() -> None:
             assert words and all(w.islower() or w.isdigit() for w in words), name  # no SCENE prefix, no suffix
 
 
+def test_instructions_are_libero_task_languages_without_scene_prefix() -> None:
+    """``savla.envs.task_instruction`` and the backend give LIBERO's ``task.language`` (libero_10
+    names start with a scene such as ``KITCHEN_SCENE3_``), for LIBERO-PLUS perturbations too."""
+    from savla.envs import task_instruction
+    from savla.envs.libero import setup
+
+    setup.import_libero()
+    from libero.libero import benchmark
+
+    for suite in SUITES:
+        bench = benchmark.get_benchmark_dict()[suite]()
+        for i in range(bench.n_tasks):
+            task = bench.get_task(i)
+            assert task_instruction(task.name, suite) == task.language == parse_task_name(task.name).instruction
+            assert "SCENE" not in task_instruction(task.name, suite)
+    plus = next(n for n in spatial_perturbation_tasks("libero_10") if n.startswith("KITCHEN_SCENE3_turn_on_the_stove"))
+    assert task_instruction(plus, "libero_10") == "turn on the stove and put the moka pot on it"
+
+
 def test_parse_camera_name_signed_angles_and_level() -> None:
     t = parse_task_name(f"{BASE}_view_0_0_100_2_352_initstate_0")
     assert (t.base, t.rot, t.tilt, t.scale, t.robot) == (BASE, 2.0, -8.0, 1.0, 0)

@@ -67,6 +67,15 @@ def make_libero_vector_env(tasks: list[str], *, suite: str, asynchronous: bool =
     return _make(tasks, suite=suite, asynchronous=asynchronous, **env_kwargs)
 
 
+def libero_episode_specs(
+    suite: str, tasks: list[str], cells: list[tuple[str, int]], samples_per_cell: int, seed: int = 0
+) -> list[Any]:
+    """Episode specs of LIBERO / LIBERO-PLUS tasks per perturbation cell (:mod:`savla.envs.libero.episodes`)."""
+    from savla.envs.libero.episodes import libero_episode_specs as _specs
+
+    return _specs(suite, tasks, cells, samples_per_cell, seed)
+
+
 def make_libero_expert(env: gym.Env) -> Any:
     """The scripted pick-and-place expert for a LIBERO env (On/In goals)."""
     from savla.envs.libero.expert import LiberoExpert
@@ -81,6 +90,7 @@ __all__ = [
     "SUITES",
     "TASK_LISTS",
     "few_shot_tasks",
+    "libero_episode_specs",
     "libero_task_list",
     "list_libero_tasks",
     "make_libero_env",

@@ -9,7 +9,9 @@ LIBERO tasks and from LIBERO-PLUS for perturbed ones; this class only translates
 * actions: 7-dim in [-1, 1], passed through (LIBERO's gripper convention is the contract's:
   +1 closes, -1 opens);
 * episodes: ``reset(options={"sample": i})`` starts from LIBERO's fixed init state ``i`` (of 50),
-  like LIBERO's evaluation protocol, then lets the objects settle for ``settle_steps`` steps
+  like LIBERO's evaluation protocol (a ``perturb`` option may only repeat the task's own
+  ``family:level``, so episode specs of :mod:`savla.envs.libero.episodes` reset it unchanged;
+  the reset seed also fixes where LIBERO puts the fixtures, which init states do not hold), then lets the objects settle for ``settle_steps`` steps
   without rendering. LIBERO-PLUS robot-init tasks re-apply their perturbed joint start after the
   init state is loaded (LIBERO's init states hold the unperturbed joints and would undo it).
 """
@@ -147,16 +149,17 @@ class LiberoEnv(gym.Env):
         """Start an episode from LIBERO init state ``options["sample"]`` (drawn from the seed if absent)."""
         super().reset(seed=seed)
         options = dict(options or {})
-        unknown = sorted(set(options) - {"sample"})
+        unknown = sorted(set(options) - {"sample", "perturb"})
         if unknown:
-            raise SavlaError(f"unknown reset option '{unknown[0]}' for LIBERO; known: sample")
+            raise SavlaError(f"unknown reset option '{unknown[0]}' for LIBERO; known: sample, perturb")
+        self._check_perturb(options.get("perturb"))
         n = self.num_init_states
         self.sample = int(options["sample"]) if "sample" in options else int(self.np_random.integers(0, n))
         if not 0 <= self.sample < n:
             raise SavlaError(f"LIBERO sample {self.sample} is out of range; this task has init states 0-{n - 1}")
 
         self._make_current()
-        self._env.reset()
+        self._reset_with_own_rng()
         self._make_current()  # a hard reset builds a new context
         if self.fast_render:
             self._apply_fast_render()
@@ -169,6 +172,24 @@ class LiberoEnv(gym.Env):
         raw = self.inner._get_observations(force_update=True)
         obs = self._observe(raw)
         return obs, self._info(self._geometry.read())
+
+    def _reset_with_own_rng(self) -> None:
+        """LIBERO places its fixtures (cabinet, stove, ...) from numpy's global RNG at every reset,
+        and init states hold no fixture poses; draw them from this env's seeded generator instead
+        (leaving the global state as it was), so an episode is the same in any process."""
+        saved = np.random.get_state()
+        np.random.seed(int(self.np_random.integers(2**31 - 1)))
+        try:
+            self._env.reset()
+        finally:
+            np.random.set_state(saved)
+
+    def _check_perturb(self, perturb: str | None) -> None:
+        """A ``perturb`` reset option (from episode specs) must be this task's own perturbation:
+        in LIBERO-PLUS the perturbation is the task, so it cannot change at reset."""
+        own = f"{self.task.family}:{self.task.level}" if self.task.family else None
+        if perturb not in (None, own):
+            raise SavlaError(f"LIBERO task '{self.task.name}' is perturbed by its name ({own}), not by reset option perturb={perturb}")
 
     def _restore_robot_init(self) -> None:
         """Put the arm back at the LIBERO-PLUS perturbed joints that ``set_init_state`` overwrote."""

@@ -5,8 +5,9 @@ descend, close, lift, carry over the destination, lower, open, retreat; a descen
 closes where it is, and a lift that leaves the object behind rises and tries the next rim side),
 holding the gripper pointing down.
 Bowls (wider than the open gripper) are grasped by their rim wall on the first side (+-y, then
-+-x with the wrist turned) with room between the fingers and the other objects; other objects
-at their centre, a little below their top. Goals are worked placement by placement (see
++-x with the wrist turned) with room between the fingers and the other objects, the fingers
+pre-closed where only a narrower span fits (a bowl in a drawer, whose walls stand above its
+rim); other objects at their centre, a little below their top. Goals are worked placement by placement (see
 :mod:`savla.envs.libero.goals`).
 
 Actions keep LIBERO's scale: position delta 1.0 = 5 cm of controller goal, rotation 1.0 = 0.5 rad.
@@ -30,6 +31,8 @@ log = logging.getLogger(__name__)
 # Gripper down, finger pads on either side along world y: columns are the gripper's x, y, z axes in world.
 DOWN: Final = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 PAD_HALF_SPAN: Final = 0.045  # finger pad centre to hand centre with the gripper open (m)
+PAD_HALF_SPAN_CLOSED: Final = 0.005  # ... with the fingers closed; in between it is linear in the opening
+FINGER_LENGTH: Final = 0.04  # finger pad to the hand (m): what must fit beside an obstacle above the pad
 
 
 def _geom_top(m: Any, d: Any, g: int) -> float:
@@ -41,13 +44,25 @@ def _geom_top(m: Any, d: Any, g: int) -> float:
 
 
 def _xy_distance(m: Any, d: Any, g: int, point: np.ndarray) -> float:
-    """Horizontal distance from ``point`` (x, y) to a geom (box footprint, bounding circle otherwise)."""
-    rel = np.asarray(point) - d.geom_xpos[g][:2]
+    """Horizontal distance from ``point`` (x, y) to a geom's axis-aligned footprint (bounding circle
+    for non-boxes): conservative, a turned box counts as its bounding box."""
+    rel = np.asarray(point)[:2] - d.geom_xpos[g][:2]
     if int(m.geom_type[g]) == 6:
         r = np.asarray(d.geom_xmat[g]).reshape(3, 3)
         half = np.abs(r[:2]) @ m.geom_size[g]  # (2,) axis-aligned footprint half-extents
         return float(np.linalg.norm(np.maximum(np.abs(rel) - half, 0.0)))
     return float(np.linalg.norm(rel)) - float(m.geom_rbound[g])
+
+
+def _distance(m: Any, d: Any, g: int, point: np.ndarray) -> float:
+    """Distance from a 3-d ``point`` to a geom: exact for boxes (in the box's own frame, so the
+    walls of a turned drawer are not inflated to their bounding box), else horizontal distance to
+    the bounding circle (conservative)."""
+    rel = np.asarray(point, dtype=np.float64) - d.geom_xpos[g]
+    if int(m.geom_type[g]) == 6:  # mjGEOM_BOX
+        local = np.asarray(d.geom_xmat[g]).reshape(3, 3).T @ rel
+        return float(np.linalg.norm(np.maximum(np.abs(local) - m.geom_size[g], 0.0)))
+    return float(np.linalg.norm(rel[:2])) - float(m.geom_rbound[g])
 
 
 def _yaw_matrix(yaw: float) -> np.ndarray:
@@ -61,6 +76,7 @@ class ExpertConfig:
 
     clearance: float = 0.10  # approach / carry height above the higher of object and destination top
     min_room: float = 0.02  # bowls: horizontal room (m) a rim side needs around the fingers
+    narrow_half_span: float = 0.022  # bowls without room for open fingers: pre-close to this pad half-span (m)
     top_depth: float = 0.025  # other objects: grasp this far below the object's top
     release_gap: float = 0.02  # lower the object until its origin is this far above the destination top
     gain: float = 10.0  # position action per metre of error (clipped to [-1, 1])
@@ -118,6 +134,7 @@ class LiberoExpert:
         self._yaw = 0.0  # gripper yaw of the current grasp (0: pads along world y)
         self._safe_z = 0.0  # travel height of the current placement (world z)
         self._side_index = 0  # bowls: index of the rim side in use
+        self._half_span = PAD_HALF_SPAN  # pad centre to hand centre to go down with (narrower in tight spots)
         self._blocked: set[int] = set()  # bowls: rim sides where the hand could not get down
         self._z_trace: list[float] = []  # eef heights during the current phase
         self._grasp_z = (0.0, 0.0)  # eef and object heights when the gripper closed
@@ -128,6 +145,7 @@ class LiberoExpert:
         self._place = None
         self._rim = None
         self._yaw = 0.0
+        self._half_span = PAD_HALF_SPAN
         self._blocked = set()
         self._z_trace = []
 
@@ -165,7 +183,12 @@ class LiberoExpert:
         return [g for g, r, z in zip(geoms, radius, local[:, 2]) if r > 0.8 * radius.max() and z > mid_z]
 
     def _choose_rim_grasp(self, obj: str) -> tuple[int, float]:
-        """Rim wall geom to pinch and gripper yaw: the first side with room for hand and finger pads.
+        """Rim wall geom to pinch and gripper yaw: the first side with room for hand and finger pads,
+        with the gripper open or else (a bowl in a drawer: the drawer walls stand close to the rim)
+        pre-closed to ``narrow_half_span``; without room anywhere, the roomiest side, open.
+        Open grasps are checked against obstacles' footprints (conservative, turned boxes count
+        as their bounding boxes); narrow ones, which must fit between a bowl and the walls around
+        it, against the exact boxes at pad height and finger height.
 
         Works on the rim geoms' world positions, so tilted or offset bowls (on a ramekin, in a
         drawer) are grasped where their wall really is. Sides in order of preference: +-y (no
@@ -180,23 +203,40 @@ class LiberoExpert:
         centre_xy = ring[:, :2].mean(axis=0)
         sides = (((0.0, 1.0), 0.0), ((0.0, -1.0), 0.0), ((-1.0, 0.0), np.pi / 2), ((1.0, 0.0), np.pi / 2))
         best: tuple[float, int, float, int] | None = None
-        for index, (direction, yaw) in enumerate(sides):
-            if index in self._blocked:
-                continue
-            radial = np.asarray(direction)
-            pick = int(np.argmax((ring[:, :2] - centre_xy) @ radial))
-            wall = ring[pick]
-            obstacles = [g for g in self._obstacle_geoms(obj) if _geom_top(m, d, g) > wall[2] - 0.02]
-            points = [wall[:2], wall[:2] + radial * PAD_HALF_SPAN, wall[:2] - radial * PAD_HALF_SPAN]
-            room = min((_xy_distance(m, d, g, p) for g in obstacles for p in points), default=1.0)
-            if room >= self.cfg.min_room:
-                self._side_index = index
-                return rim[pick], yaw
-            if best is None or room > best[0]:
-                best = (room, rim[pick], yaw, index)
+        for half_span in (PAD_HALF_SPAN, self.cfg.narrow_half_span):
+            for index, (direction, yaw) in enumerate(sides):
+                if index in self._blocked:
+                    continue
+                radial = np.asarray(direction)
+                pick = int(np.argmax((ring[:, :2] - centre_xy) @ radial))
+                wall = ring[pick]
+                obstacles = [g for g in self._obstacle_geoms(obj) if _geom_top(m, d, g) > wall[2] - 0.02]
+                pads = [wall[:2], wall[:2] + radial * half_span, wall[:2] - radial * half_span]
+                if half_span == PAD_HALF_SPAN:
+                    room = min((_xy_distance(m, d, g, p) for g in obstacles for p in pads), default=1.0)
+                else:  # pads at the grasp height and the fingers above them
+                    points = [np.array([x, y, wall[2] + dz]) for x, y in pads for dz in (0.0, FINGER_LENGTH)]
+                    room = min((_distance(m, d, g, p) for g in obstacles for p in points), default=1.0)
+                if room >= self.cfg.min_room:
+                    self._side_index, self._half_span = index, half_span
+                    return rim[pick], yaw
+                if half_span == PAD_HALF_SPAN and (best is None or room > best[0]):
+                    best = (room, rim[pick], yaw, index)
         assert best is not None
-        self._side_index = best[3]
+        self._side_index, self._half_span = best[3], PAD_HALF_SPAN
         return best[1], best[2]
+
+    def _open_grip(self) -> float:
+        """Gripper action while going for a grasp: open, or hold a pre-closed opening.
+
+        LIBERO's Panda gripper moves its finger target a fixed step per action sign (0 holds it),
+        so a partial opening is reached by closing until the fingers are there.
+        """
+        if self._half_span >= PAD_HALF_SPAN:
+            return -1.0
+        target = (self._half_span - PAD_HALF_SPAN_CLOSED) / (PAD_HALF_SPAN - PAD_HALF_SPAN_CLOSED)
+        opening = float(self.env._geometry.gripper_opening)
+        return 1.0 if opening > target + 0.03 else (-1.0 if opening < target - 0.03 else 0.0)
 
     def _grasp_point(self, obj: str) -> np.ndarray:
         pos = self.env._geometry.position(obj)
@@ -250,20 +290,20 @@ class LiberoExpert:
             goal = np.array([grasp[0], grasp[1], max(safe_z, grasp[2] + 0.06)])
             if np.linalg.norm(goal - eef) < cfg.approach_tol or self._t > cfg.approach_limit:
                 self._enter("descend")
-            return self._move(eef, goal, rot, -1.0, cfg.gain)
+            return self._move(eef, goal, rot, self._open_grip(), cfg.gain)
         if self.phase == "descend":
             goal = self._grasp_point(place.obj)
             if np.linalg.norm(goal[:2] - eef[:2]) > cfg.align_tol and eef[2] < goal[2] + 0.04:
                 # line up above the grasp point before the last centimetres: a pad coming down off
                 # to the side lands on the rim
                 self._z_trace = []
-                return self._move(eef, np.array([goal[0], goal[1], eef[2]]), rot, -1.0, cfg.gain)
+                return self._move(eef, np.array([goal[0], goal[1], eef[2]]), rot, self._open_grip(), cfg.gain)
             self._z_trace.append(float(eef[2]))
             resting = self._descend_blocked(goal) and bool(info["geometry"]["obj_contact"])
             if resting or np.linalg.norm(goal - eef) < cfg.tol or over:
                 # at the grasp point, or resting on the rim of a tilted bowl: close where we are
                 self._enter("close")
-            return self._move(eef, goal, rot, -1.0, cfg.slow_gain)
+            return self._move(eef, goal, rot, self._open_grip(), cfg.slow_gain)
         if self.phase == "rise":
             goal = np.array([eef[0], eef[1], safe_z])
             if eef[2] > safe_z - 0.03 or over:
@@ -309,6 +349,7 @@ class LiberoExpert:
         if abs(goal[2] - eef[2]) < cfg.tol * 2 or over:
             self._rim = None
             self._yaw = 0.0
+            self._half_span = PAD_HALF_SPAN
             self._enter("approach")
         return self._move(eef, goal, rot, -1.0, cfg.gain)
 
@@ -324,11 +365,12 @@ class RolloutResult:
 
 
 def run_expert_episode(env: Any, expert: LiberoExpert, sample: int, recorder: Any | None = None) -> RolloutResult:
-    """Run one episode from init state ``sample``; record it into ``recorder`` when given.
+    """Run one episode from init state ``sample`` (reset seed ``sample``, so it replays exactly);
+    record it into ``recorder`` when given.
 
     ``recorder`` is a :class:`savla.data.EpisodeRecorder` (or anything with its ``add``).
     """
-    obs, info = env.reset(options={"sample": sample})
+    obs, info = env.reset(seed=sample, options={"sample": sample})
     expert.reset()
     steps, success = 0, False
     while True:

@@ -1,0 +1,31 @@
+# The cumulative ablation (the method's Table 2): each row removes one more part of SA-VLA.
+title: "Ablation: SA-VLA, cumulative"
+description: >
+  SA-VLA (SCAN + dense reward + fusion), then w/o SCAN (learned flow noise instead), w/o DR
+  (sparse reward too), w/o fusion (the plain SFT policy too), and the SFT policy without RL.
+  Zero-shot success under camera and robot_init perturbations, mean ± std over seeds. The method
+  reports SA-VLA > w/o SCAN > w/o DR.
+table_families: [camera, robot_init]
+arms:
+  - {name: "SA-VLA (SCAN + DR + fusion)", policy: fused, rl_preset: configs/rl/scan_dense.yaml}
+  - {name: "w/o SCAN", policy: fused, rl_preset: configs/rl/flow_noise_dense.yaml}
+  - {name: "w/o DR", policy: fused, rl_preset: configs/rl/flow_noise_sparse.yaml}
+  - {name: "w/o fusion", policy: plain, rl_preset: configs/rl/flow_noise_sparse.yaml}
+  - {name: "SFT (no RL)", policy: plain}
+scales:
+  quick:
+    seeds: [0, 1]
+    tasks: [left-cube-plate, right-cube-tray, between-cube-plate, can-left-plate]
+    demo_episodes: 120
+    spatial_preset: configs/spatial/quick.yaml
+    sft_overrides: [steps=800, batch_size=32, warmup_steps=100, val_every=0, ckpt_every=400, final_eval_episodes=0]
+    rl_overrides: [iterations=8, rollout.num_envs=4, rollout.max_steps=80, noise.scan_steps=8]
+    eval: {perturb: "camera:1-5,robot_init:1-5", samples_per_cell: 1, epochs: 1, num_envs: 2, max_steps: 80, videos: 1}
+  full:
+    seeds: [0, 1]
+    tasks: []
+    demo_episodes: 600
+    spatial_preset: configs/spatial/default.yaml
+    sft_overrides: []
+    rl_overrides: [iterations=100, rollout.num_envs=64, rollout.max_steps=240]
+    eval: {perturb: "camera:1-5,robot_init:1-5", samples_per_cell: 1, epochs: 5, num_envs: 80, max_steps: 240, videos: 4}

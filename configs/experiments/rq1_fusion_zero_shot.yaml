@@ -1,0 +1,27 @@
+# RQ1: does Spatial Token Fusion make the SFT policy more robust, zero-shot, to view and
+# initial-state shifts? Two SFT policies that differ only in `policy.fusion`, no RL.
+# `savla experiment rq1_fusion_zero_shot --scale quick|full [sft_checkpoint=DIR fused_sft_checkpoint=DIR]`
+title: "RQ1: Spatial Token Fusion, zero-shot (SFT only)"
+description: >
+  SFT without and with spatial token fusion, evaluated zero-shot on camera-viewpoint (View) and
+  robot initial-state (Init State) perturbations, levels 1-5. The method reports fusion helping
+  view shifts more than init-state shifts (its Table 1).
+table_families: [camera, robot_init]
+arms:
+  - {name: "SFT (no fusion)", policy: plain}
+  - {name: "SFT + fusion", policy: fused}
+scales:
+  quick:
+    seeds: [0, 1]
+    tasks: [left-cube-plate, right-cube-tray, between-cube-plate, can-left-plate]
+    demo_episodes: 120
+    spatial_preset: configs/spatial/quick.yaml
+    sft_overrides: [steps=800, batch_size=32, warmup_steps=100, val_every=0, ckpt_every=400, final_eval_episodes=0]
+    eval: {perturb: "camera:1-5,robot_init:1-5", samples_per_cell: 2, epochs: 1, num_envs: 2, max_steps: 80, videos: 2}
+  full:
+    seeds: [0, 1]
+    tasks: []                 # all 12 tasks
+    demo_episodes: 600
+    spatial_preset: configs/spatial/default.yaml
+    sft_overrides: []         # the presets as they are (1800 steps)
+    eval: {perturb: "camera:1-5,robot_init:1-5", samples_per_cell: 1, epochs: 5, num_envs: 80, max_steps: 240, videos: 4}

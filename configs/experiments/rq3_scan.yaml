@@ -1,0 +1,30 @@
+# RQ3: does SCAN (learned noise above a decaying SDE-shaped floor) explore better than learned
+# flow noise? Curves with a band of one std over 2 seeds.
+title: "RQ3: SCAN exploration"
+description: >
+  RL from the fused SFT policy: learned flow noise with a sparse or a dense reward, and SCAN with
+  the dense reward. Rollout success vs RL iteration (mean and one-std band over 2 seeds) and the
+  final zero-shot success under perturbations.
+table_families: [camera, robot_init]
+arms:
+  - {name: "flow_noise + sparse", policy: fused, rl_preset: configs/rl/flow_noise_sparse.yaml}
+  - {name: "flow_noise + dense", policy: fused, rl_preset: configs/rl/flow_noise_dense.yaml}
+  - {name: "SCAN + dense", policy: fused, rl_preset: configs/rl/scan_dense.yaml}
+scales:
+  quick:
+    seeds: [0, 1]
+    tasks: [left-cube-plate, right-cube-tray, between-cube-plate, can-left-plate]
+    demo_episodes: 120
+    spatial_preset: configs/spatial/quick.yaml
+    sft_overrides: [steps=800, batch_size=32, warmup_steps=100, val_every=0, ckpt_every=400, final_eval_episodes=0]
+    rl_overrides: [iterations=8, rollout.num_envs=4, rollout.max_steps=80, noise.scan_steps=8]   # SCAN's floor decays over the short run
+    eval: {perturb: "camera:1-5,robot_init:1-5", samples_per_cell: 1, epochs: 1, num_envs: 2, max_steps: 80, videos: 1}
+  full:
+    seeds: [0, 1]
+    tasks: []
+    demo_episodes: 600
+    spatial_preset: configs/spatial/default.yaml
+    sft_overrides: []
+    rl_overrides: [iterations=100, rollout.num_envs=64, rollout.max_steps=240]
+    curve_every: 10
+    eval: {perturb: "camera:1-5,robot_init:1-5", samples_per_cell: 1, epochs: 5, num_envs: 80, max_steps: 240, videos: 4}

@@ -1,0 +1,33 @@
+# SA-VLA's RL step alone: SCAN exploration + dense reward from an SFT policy, trained on the few-shot
+# perturbed subset (3 samples per task x perturbation cell). Every `curve_every` iterations the
+# checkpoint is evaluated on that training subset (few-shot) and on held-out samples (zero-shot).
+title: "SCAN + dense reward: few-shot RL from the SFT policy"
+description: >
+  PPO over the denoising chain with SCAN exploration and the Reach -> Place -> Leave dense reward,
+  starting from the SFT policy, on the few-shot training subset (3 samples per task x cell of
+  none, camera:3, robot_init:3, layout:3). Success on that subset vs RL iteration, and zero-shot
+  on disjoint samples.
+table_families: [camera, robot_init]
+arms:
+  - {name: "SCAN + dense", policy: plain, rl_preset: configs/rl/scan_dense.yaml}
+scales:
+  quick:
+    seeds: [0]
+    tasks: [left-cube-plate, right-cube-tray, between-cube-plate, can-left-plate]
+    demo_episodes: 120
+    spatial_preset: configs/spatial/quick.yaml
+    sft_overrides: [steps=800, batch_size=32, warmup_steps=100, val_every=0, ckpt_every=400, final_eval_episodes=0]
+    rl_overrides: [iterations=20, checkpoint_every=5, keep_checkpoints=5, rollout.num_envs=8, rollout.max_steps=100, noise.scan_steps=20]
+    curve_every: 5
+    few_shot_eval: true
+    eval: {perturb: "camera:1-5,robot_init:1-5", curve_perturb: "camera:3,robot_init:3", samples_per_cell: 1, epochs: 1, num_envs: 2, max_steps: 100, videos: 1}
+  full:
+    seeds: [0, 1]
+    tasks: []
+    demo_episodes: 600
+    spatial_preset: configs/spatial/default.yaml
+    sft_overrides: []
+    rl_overrides: [iterations=100, rollout.num_envs=64, rollout.max_steps=240]
+    curve_every: 10
+    few_shot_eval: true
+    eval: {perturb: "camera:1-5,robot_init:1-5", curve_perturb: "camera:3,robot_init:3,layout:3", samples_per_cell: 1, epochs: 5, num_envs: 80, max_steps: 240, videos: 4}

@@ -1,0 +1,98 @@
+"""Evaluation fanned out over Ray workers: contiguous shards of the episode list, one per actor.
+
+Each actor runs the ordinary :func:`savla.eval.evaluate.evaluate` on its shard with a copy of
+the policy, so a shard plays its episodes exactly as a local evaluation would (episode ``i``
+still gets env seed ``seed + i``) and records come back in the order of ``specs``: tables and
+``eval.json`` do not change shape. The initial flow noise is drawn per actor (seeded by the
+shard), so which episodes share a batch, and hence the noise an episode sees, differ from a local
+run with another ``num_envs``, exactly as between two local runs with different ``num_envs``.
+Ray restarts a dead actor and retries its shard (episodes are deterministic, nothing is lost).
+Ray is imported only when ``engine.kind`` is ``ray``.
+"""
+
+from __future__ import annotations
+
+import functools
+import itertools
+from collections.abc import Callable, Sequence
+from typing import Any
+
+from savla.rl.engines.config import EngineConfig
+
+
+def episodes_runner(engine: EngineConfig, policy: Any) -> Callable[..., list[Any]]:
+    """The function that plays an evaluation set with ``policy``: local :func:`evaluate` or the Ray
+    fan-out (which ignores the ``act`` it is given and runs ``policy.act`` in each worker)."""
+    from savla.eval.evaluate import evaluate
+
+    if engine.kind == "local":
+        return evaluate
+    from savla.rl.engines import require_ray
+
+    require_ray()
+    return functools.partial(ray_evaluate, engine=engine, policy=policy)
+
+
+class EvalWorker:
+    """A Ray actor that evaluates one shard of episodes."""
+
+    def __init__(self, policy_pack: dict[str, Any]) -> None:
+        from savla.rl.engines.transfer import unpack_policy
+
+        self.policy = unpack_policy(policy_pack)
+
+    def run(self, specs: Sequence[Any], seed: int, frames: list[int], torch_seed: int, **kwargs: Any) -> list[Any]:
+        import torch
+
+        from savla.eval.evaluate import evaluate
+
+        torch.manual_seed(torch_seed)
+        return evaluate(lambda obs: self.policy.act(obs), specs, seed=seed, record_episodes=frames, asynchronous=False,
+                        progress=False, **kwargs)
+
+
+def ray_evaluate(
+    act: Callable[[dict[str, Any]], Any] | None,
+    specs: Sequence[Any],
+    *,
+    engine: EngineConfig,
+    policy: Any,
+    n_exec: int,
+    num_envs: int = 2,
+    seed: int = 0,
+    record_frames: int = 0,
+    record_episodes: Sequence[int] | None = None,
+    env_kwargs: dict[str, Any] | None = None,
+    **_: Any,
+) -> list[Any]:
+    """:func:`savla.eval.evaluate.evaluate` over ``engine.num_env_workers`` actors (``num_envs`` envs in all).
+
+    ``policy`` is rebuilt in every actor from its config and weights; ``act`` is not sent.
+    """
+    import ray
+
+    from savla.rl.engines.ray_engine import acquire_cluster, release_cluster, split
+    from savla.rl.engines.transfer import pack_policy
+
+    if not specs:
+        return []
+    wanted = set(range(record_frames) if record_episodes is None else record_episodes)
+    acquire_cluster(engine)
+    actors: list[Any] = []
+    try:
+        shards = split(len(specs), min(engine.num_env_workers, len(specs)))
+        per_actor = max(1, num_envs // len(shards))
+        policy_ref = ray.put(pack_policy(policy))  # one copy in the object store, read by every actor
+        actor_cls = ray.remote(EvalWorker).options(num_cpus=engine.cpus_per_env_worker, max_restarts=engine.max_restarts,
+                                                   max_task_retries=engine.max_restarts)
+        actors = [actor_cls.remote(policy_ref) for _ in shards]
+        refs = [
+            a.run.remote(list(specs[lo:hi]), seed + lo, [i - lo for i in sorted(wanted) if lo <= i < hi], seed + lo,
+                         n_exec=n_exec, num_envs=per_actor, env_kwargs=env_kwargs)
+            for a, (lo, hi) in zip(actors, shards)
+        ]
+        return list(itertools.chain.from_iterable(ray.get(refs)))
+    finally:
+        for a in actors:
+            ray.kill(a, no_restart=True)
+        release_cluster()

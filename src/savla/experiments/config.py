@@ -1,0 +1,187 @@
+"""The typed schema of ``configs/experiments/*.yaml``: arms, seeds, evaluation sets, two scales.
+
+An experiment file names its arms (which SFT policy each starts from, which RL preset and diff it
+runs, or none for an SFT-only row) and holds a ``scales`` mapping: the sizes of the run at
+``quick`` (CPU minutes) and ``full`` (the method's protocol). Resolving picks one scale into
+``run``, then applies ``key=value`` overrides (``run.rl_overrides=[iterations=2]``,
+``fused_sft_checkpoint=runs/sft/fusion_300/checkpoints/final``). Every key is checked: a typo is
+a one-line error, never silently ignored.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from savla import config as config_lib
+from savla.errors import SavlaError
+
+EXPERIMENTS_DIR = Path("configs/experiments")
+SCALES = ("quick", "full")  # every committed experiment defines both
+
+
+@dataclass
+class ArmConfig:
+    """One row of the experiment's table (and one curve of its plots)."""
+
+    name: str = ""
+    """Row label, e.g. ``SA-VLA (SCAN + DR + fusion)``."""
+    policy: Literal["plain", "fused"] = "fused"
+    """The SFT policy the arm starts from: ``plain`` (fusion off) or ``fused`` (spatial token fusion)."""
+    rl_preset: str = ""
+    """RL preset (``configs/rl/*.yaml``); empty = no RL, the SFT policy itself is evaluated."""
+    rl_overrides: list[str] = field(default_factory=list)
+    """This arm's diff over its preset (applied after the scale's ``rl_overrides``)."""
+
+    def __post_init__(self) -> None:
+        if not self.name:
+            raise ValueError("every arm needs a name (its row label)")
+
+
+@dataclass
+class EvalSizes:
+    """How much evaluation one checkpoint gets at this scale."""
+
+    perturb: str = "camera:1-5,robot_init:1-5"
+    """Zero-shot cells (held-out perturbed samples, never the RL training subset)."""
+    samples_per_cell: int = 1
+    """Episodes per (task, family, level) cell per sampling epoch."""
+    epochs: int = 1
+    """Non-repeating sampling epochs: each draws fresh samples of every cell."""
+    num_envs: int = 2
+    """Parallel evaluation workers."""
+    max_steps: int | None = None
+    """Episode step limit (None = the env default)."""
+    videos: int = 1
+    """Episodes per seed saved as a video and an 8-keyframe strip."""
+    curve_perturb: str = ""
+    """Zero-shot cells of the intermediate checkpoints' evaluations (empty = ``perturb``)."""
+
+    def __post_init__(self) -> None:
+        if self.samples_per_cell < 1 or self.epochs < 1 or self.num_envs < 1:
+            raise ValueError("eval samples_per_cell, epochs and num_envs must be >= 1")
+        if self.videos < 0:
+            raise ValueError("eval videos must be >= 0")
+
+
+@dataclass
+class ScaleConfig:
+    """The sizes of one scale; every arm of the experiment runs at them."""
+
+    seeds: list[int] = field(default_factory=lambda: [0])
+    """RL seeds (one RL run per arm and seed); also the evaluation seeds (mean +- std over them)."""
+    tasks: list[str] = field(default_factory=list)
+    """Tasks of demos, RL training and evaluation; empty = every task of the suite."""
+    demo_episodes: int = 120
+    """Scripted-expert demos collected when an SFT policy has to be trained here."""
+    spatial_preset: str = "configs/spatial/default.yaml"
+    """Spatial-encoder preset, when the encoder has to be pretrained here."""
+    spatial_overrides: list[str] = field(default_factory=list)
+    """Diff over ``spatial_preset``."""
+    sft_overrides: list[str] = field(default_factory=list)
+    """Diff over the SFT presets when an SFT policy has to be trained here."""
+    rl_overrides: list[str] = field(default_factory=list)
+    """Diff applied to every RL arm: iterations, rollout.num_envs, rollout.max_steps, ..."""
+    curve_every: int = 0
+    """Evaluate RL checkpoints every this many iterations (0 = only the final policy)."""
+    few_shot_eval: bool = False
+    """Also evaluate every checkpoint on the RL training subset (few-shot, rq2)."""
+    eval: EvalSizes = field(default_factory=EvalSizes)
+
+    def __post_init__(self) -> None:
+        if not self.seeds:
+            raise ValueError("seeds must name at least one seed")
+        if len(set(self.seeds)) != len(self.seeds):
+            raise ValueError(f"seeds must be distinct, got {self.seeds}")
+        if self.curve_every < 0 or self.demo_episodes < 1:
+            raise ValueError("curve_every must be >= 0 and demo_episodes >= 1")
+
+
+@dataclass
+class ExperimentConfig:
+    """One experiment at one scale, as resolved from its YAML file and the command line."""
+
+    name: str = ""
+    """The experiment's name (the YAML file's stem)."""
+    title: str = ""
+    """Heading of the report."""
+    description: str = ""
+    """What the experiment asks, shown at the top of the report."""
+    scale: str = "quick"
+    """Which entry of the file's ``scales`` ``run`` holds."""
+    out_dir: str = ""
+    """Run folder (report, results.json); empty = ``runs/experiments/<name>/<scale>``."""
+    stage_root: str = "runs/experiments/stages"
+    """Cached stages, shared by every experiment so demos, encoders, SFT and RL runs are reused."""
+    image_size: int = 64
+    demo_seed: int = 0
+    spatial_checkpoint: str = ""
+    """An existing spatial encoder for the fused SFT (empty = pretrain one with ``run.spatial_preset``)."""
+    sft_preset: str = "configs/sft/default.yaml"
+    """Preset of the plain SFT policy (fusion off)."""
+    fused_sft_preset: str = "configs/sft/fusion.yaml"
+    """Preset of the fused SFT policy (spatial token fusion on)."""
+    sft_checkpoint: str = ""
+    """An existing plain SFT checkpoint to start from instead of training one."""
+    fused_sft_checkpoint: str = ""
+    """An existing fused SFT checkpoint to start from instead of training one."""
+    table_families: list[str] = field(default_factory=lambda: ["camera", "robot_init"])
+    """Columns of the main table (a Total column follows)."""
+    arms: list[ArmConfig] = field(default_factory=list)
+    run: ScaleConfig = field(default_factory=ScaleConfig)
+
+    def __post_init__(self) -> None:
+        if not self.arms:
+            raise ValueError("an experiment needs at least one arm")
+        names = [a.name for a in self.arms]
+        if len(set(names)) != len(names):
+            raise ValueError(f"arm names must be distinct, got {names}")
+
+    @property
+    def folder(self) -> Path:
+        return Path(self.out_dir or f"runs/experiments/{self.name}/{self.scale}")
+
+
+def experiment_path(name: str) -> Path:
+    """``NAME`` -> ``configs/experiments/NAME.yaml``; a path to a YAML file is taken as is."""
+    p = Path(name)
+    if p.suffix in (".yaml", ".yml"):
+        return p
+    path = EXPERIMENTS_DIR / f"{name}.yaml"
+    if not path.is_file():
+        known = sorted(q.stem for q in EXPERIMENTS_DIR.glob("*.yaml")) if EXPERIMENTS_DIR.is_dir() else []
+        raise SavlaError(f"no experiment '{name}'; choose from {', '.join(known) or '(none found in configs/experiments)'}")
+    return path
+
+
+def read_scales(data: dict[str, Any], where: str) -> dict[str, ScaleConfig]:
+    """Validate every scale of a file (not only the chosen one), so a typo in ``full`` fails at once."""
+    raw = data.get("scales")
+    if not isinstance(raw, dict) or not raw:
+        raise SavlaError(f"{where} needs a 'scales' mapping (quick: ..., full: ...)")
+    out: dict[str, ScaleConfig] = {}
+    for name, body in raw.items():
+        if not isinstance(body, dict):
+            raise SavlaError(f"{where}: scale '{name}' must be a mapping")
+        out[str(name)] = config_lib.from_dict(ScaleConfig, body, prefix=f"scales.{name}.")
+    return out
+
+
+def load_experiment(name: str, scale: str = "quick", overrides: list[str] | None = None) -> ExperimentConfig:
+    """defaults <- the experiment's YAML (its ``scales[scale]`` as ``run``) <- ``key=value`` overrides."""
+    path = experiment_path(name)
+    data = config_lib.load_yaml(path)
+    scales = read_scales(data, str(path))
+    if scale not in scales:
+        raise SavlaError(f"experiment '{path.stem}' has no scale '{scale}'; choose from {', '.join(scales)}")
+    body = {k: v for k, v in data.items() if k != "scales"}
+    if "run" in body:
+        raise SavlaError(f"{path}: put sizes under 'scales', not 'run' (run is the chosen scale)")
+    extra = config_lib.parse_overrides(list(overrides or []))
+    for key in ("scale", "scales", "name"):
+        if key in extra:
+            raise SavlaError(f"'{key}' cannot be overridden; pick the scale with --scale and the experiment by NAME")
+    merged = {"name": path.stem, **body, "scale": scale, "run": config_lib.to_dict(scales[scale])}
+    merged = config_lib._merge(merged, extra)
+    return config_lib.from_dict(ExperimentConfig, merged)

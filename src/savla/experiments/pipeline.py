@@ -1,0 +1,310 @@
+"""``savla experiment NAME``: run an experiment's arms over its seeds and write its report.
+
+Stages (each cached by its config in ``stage_root``, shared by all experiments, see
+:mod:`savla.experiments.cache`): demos -> spatial encoder -> SFT policies (skipped when
+``sft_checkpoint`` / ``fused_sft_checkpoint`` name existing ones) -> one RL run per RL arm and
+seed -> evaluations (final zero-shot; with ``curve_every`` every saved RL checkpoint, zero-shot
+and, with ``few_shot_eval``, on the RL training subset). Every arm is evaluated on the same
+episodes for a seed, none of them from any arm's training subset.
+
+The run folder gets ``results.json`` (every episode record and curve point behind the report, so
+``savla report`` can rebuild it from the folder alone), then the report itself.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import platform
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from savla import config as config_lib
+from savla.errors import SavlaError
+from savla.experiments.cache import config_hash, run_stage
+from savla.experiments.config import ArmConfig, ExperimentConfig
+
+log = logging.getLogger(__name__)
+
+RESULTS_FILE = "results.json"
+
+
+@dataclass
+class Stages:
+    """Runs cached stages and keeps their wall times: in this run (a reused stage: its lookup) and
+    when they were computed (from the stage's own record), so a rerun still reports the real cost."""
+
+    root: Path
+    timings: dict[str, float] = field(default_factory=dict)
+    computed: dict[str, float] = field(default_factory=dict)
+
+    def __call__(self, stage: str, label: str, payload: dict[str, Any], fn: Callable[[Path], dict[str, Any]]) -> tuple[Path, dict[str, Any]]:
+        t0 = time.time()
+        folder, result, reused = run_stage(self.root, stage, payload, fn)
+        wall = round(time.time() - t0, 1)
+        self.timings[label] = round(self.timings.get(label, 0.0) + wall, 1)
+        first = json.loads((folder / "stage.json").read_text()).get("wall_s", wall)
+        self.computed[label] = round(self.computed.get(label, 0.0) + float(first), 1)
+        log.info("[%s] %s in %.1fs -> %s", label, "reused" if reused else "done", wall, folder)
+        return folder, result
+
+
+def checkpoint_id(path: str | Path) -> dict[str, Any]:
+    """A checkpoint's identity in a stage payload: its path and when its weights were written."""
+    p = Path(path)
+    weights = p / "model.safetensors"
+    if not weights.is_file():
+        raise SavlaError(f"'{p}' is not a policy checkpoint folder (no model.safetensors); pass a checkpoints/final folder")
+    return {"path": str(p.resolve()), "mtime_ns": weights.stat().st_mtime_ns}
+
+
+# ----------------------------------------------------------------------------- SFT policies
+def check_sft_checkpoint(path: str, kind: str, image_size: int) -> None:
+    """A given checkpoint must be what its key says (fusion on for ``fused``), or the table would lie."""
+    from savla.models.checkpoint import read_policy_config
+
+    pc = read_policy_config(path)
+    fused = pc.fusion in ("on", True)
+    key = "fused_sft_checkpoint" if kind == "fused" else "sft_checkpoint"
+    if fused != (kind == "fused"):
+        raise SavlaError(f"{key}='{path}' is a policy with fusion {'on' if fused else 'off'}; "
+                         f"pass a fusion-{'on' if kind == 'fused' else 'off'} checkpoint")
+    if pc.image_size != image_size:
+        raise SavlaError(f"{key}='{path}' was trained at image_size={pc.image_size}; set image_size={pc.image_size}")
+    checkpoint_id(path)
+
+
+def sft_policies(cfg: ExperimentConfig, stages: Stages) -> dict[str, str]:
+    """The checkpoint of each SFT policy the arms need (``plain`` / ``fused``): given, or trained here."""
+    needed = sorted({a.policy for a in cfg.arms})
+    given = {"plain": cfg.sft_checkpoint, "fused": cfg.fused_sft_checkpoint}
+    out = {k: given[k] for k in needed if given[k]}
+    for kind, path in out.items():
+        check_sft_checkpoint(path, kind, cfg.image_size)
+    missing = [k for k in needed if k not in out]
+    if not missing:
+        return out
+    from savla.data.collect import collect_demos
+    from savla.train.sft import SFTConfig, run_sft
+
+    tasks = list(cfg.run.tasks) or None
+    demo_payload = {"tasks": cfg.run.tasks, "episodes": cfg.run.demo_episodes, "seed": cfg.demo_seed, "image_size": cfg.image_size}
+    demo_dir, _ = stages("demos", "demos", demo_payload, lambda d: collect_demos(
+        tasks, cfg.run.demo_episodes, d / "demos.hdf5", seed=cfg.demo_seed, image_size=cfg.image_size))
+    demo_file = str(demo_dir / "demos.hdf5")
+    for kind in missing:
+        over = [*cfg.run.sft_overrides, f"policy.image_size={cfg.image_size}"]
+        if kind == "fused":
+            over += ["policy.fusion=on", f"policy.spatial_checkpoint={spatial_encoder(cfg, stages)}"]
+        else:
+            over += ["policy.fusion=off"]
+        sft_cfg = config_lib.resolve(SFTConfig, cfg.fused_sft_preset if kind == "fused" else cfg.sft_preset, over)
+
+        def train(d: Path, c: Any = sft_cfg) -> dict[str, Any]:
+            resume = (d / "checkpoints" / "last" / "train_state.pt").is_file()  # an interrupted stage goes on
+            return run_sft(c, [demo_file], d, resume=resume)
+
+        _, res = stages("sft", f"sft_{kind}", {"cfg": config_lib.to_dict(sft_cfg), "demos": demo_payload}, train)
+        out[kind] = res["checkpoint"]
+    return out
+
+
+def spatial_encoder(cfg: ExperimentConfig, stages: Stages) -> str:
+    """The spatial-encoder checkpoint for a fused SFT: given, or pretrained (cached) here."""
+    if cfg.spatial_checkpoint:
+        return cfg.spatial_checkpoint
+    from savla.train.spatial import SpatialPretrainConfig, pretrain
+
+    sp_cfg = config_lib.resolve(SpatialPretrainConfig, cfg.run.spatial_preset, cfg.run.spatial_overrides)
+    _, res = stages("spatial", "spatial", config_lib.to_dict(sp_cfg), lambda d: pretrain(sp_cfg, d))
+    return str(res["checkpoint"])
+
+
+# ----------------------------------------------------------------------------- RL and evaluation
+def rl_config(cfg: ExperimentConfig, arm: ArmConfig, seed: int) -> Any:
+    """The RL config of one arm and seed (defaults <- preset <- scale diff <- arm diff)."""
+    from savla.rl.config import RLConfig
+
+    over = [f"rollout.image_size={cfg.image_size}", f"seed={seed}", "tensorboard=false"]
+    if cfg.run.tasks:
+        over.append(f"rollout.tasks=[{', '.join(cfg.run.tasks)}]")
+    over += [*cfg.run.rl_overrides, *arm.rl_overrides]
+    if cfg.run.curve_every:
+        over += [f"checkpoint_every={cfg.run.curve_every}", "keep_checkpoints=100000"]
+    return config_lib.resolve(RLConfig, arm.rl_preset or None, over)
+
+
+def excluded_specs(cfg: ExperimentConfig) -> list[Any]:
+    """Union of every arm's RL training subset: no evaluation episode may come from any of them."""
+    from savla.rl.trainer import training_specs
+
+    seen: dict[tuple[Any, ...], Any] = {}
+    for arm in cfg.arms:
+        for seed in cfg.run.seeds:
+            for s in training_specs(rl_config(cfg, arm, seed).rollout):
+                seen.setdefault((s.task, s.family, s.level, s.sample), s)
+    return list(seen.values())
+
+
+def _eval_cfg(cfg: ExperimentConfig, checkpoint: str, seed: int, perturb: str, videos: int) -> Any:
+    from savla.eval.runner import EvalConfig
+
+    ev = cfg.run.eval
+    return EvalConfig(
+        checkpoint=checkpoint, tasks=list(cfg.run.tasks), perturb=perturb, samples_per_cell=ev.samples_per_cell,
+        epochs=ev.epochs, seeds=[seed], num_envs=ev.num_envs, image_size=cfg.image_size, max_steps=ev.max_steps,
+        videos=videos, out_dir="(stage)",
+    )
+
+
+def evaluate_checkpoint(
+    cfg: ExperimentConfig,
+    stages: Stages,
+    checkpoint: str,
+    seed: int,
+    *,
+    exclude: list[Any],
+    perturb: str,
+    videos: int = 0,
+    specs: list[Any] | None = None,
+    label: str = "eval",
+) -> dict[str, Any]:
+    """One cached evaluation of a checkpoint for one seed; returns its folder and episode records."""
+    from savla.eval.runner import run_evaluation
+
+    ev_cfg = _eval_cfg(cfg, checkpoint, seed, perturb, videos)
+    key = lambda items: config_hash(sorted((s.task, s.family, s.level, s.sample) for s in items))
+    payload = {
+        "eval": config_lib.to_dict(ev_cfg), "policy": checkpoint_id(checkpoint),
+        "exclude": key(exclude), "specs": key(specs) if specs is not None else None,
+    }
+
+    def run(d: Path) -> dict[str, Any]:
+        ev_cfg.out_dir = str(d)
+        summary = run_evaluation(ev_cfg, exclude=exclude, specs=specs)
+        return {"success_rate": summary["success_rate"], "episodes": summary["episodes"]}
+
+    folder, _ = stages("eval", label, payload, run)
+    records = json.loads((folder / "eval.json").read_text())["episodes"]
+    return {"dir": str(folder), "records": records[str(seed)]}
+
+
+def _rl_checkpoints(run_dir: Path) -> list[tuple[int, str]]:
+    """(iteration, folder) of every saved RL checkpoint, oldest first."""
+    out = []
+    for p in sorted((run_dir / "checkpoints").glob("iter_*")):
+        if (p / "model.safetensors").is_file():
+            out.append((int(p.name.split("_")[1]), str(p)))
+    return out
+
+
+def train_curve(run_dir: Path) -> list[dict[str, Any]]:
+    """The RL run's per-iteration rollout metrics (success rate, return) from metrics.jsonl."""
+    from savla.utils.run_dir import read_metrics
+
+    keep = ("rollout/success_rate", "rollout/return_mean", "rollout/episodes")
+    return [{"step": r["step"], **{k: r[k] for k in keep if k in r}} for r in read_metrics(run_dir)]
+
+
+def run_arm_seed(
+    cfg: ExperimentConfig, stages: Stages, arm: ArmConfig, seed: int, init: str, exclude: list[Any]
+) -> dict[str, Any]:
+    """Train (if an RL arm) and evaluate one arm for one seed."""
+    from savla.rl.checkpoint import latest_checkpoint
+    from savla.rl.trainer import train_rl, training_specs
+
+    ev = cfg.run.eval
+    out: dict[str, Any] = {"init": init}
+    final = init
+    if arm.rl_preset:
+        rl_cfg = rl_config(cfg, arm, seed)
+
+        def train(d: Path, c: Any = rl_cfg) -> dict[str, Any]:
+            resume = latest_checkpoint(d / "run" / "checkpoints") is not None  # an interrupted stage goes on
+            return train_rl(c, None if resume else init, d / "run", resume=resume)
+
+        rl_dir, rl = stages("rl", f"rl:{arm.name}", {"cfg": config_lib.to_dict(rl_cfg), "init": checkpoint_id(init)}, train)
+        final = str(rl["checkpoint"])
+        out["rl_run"] = str(rl_dir / "run")
+        out["train_curve"] = train_curve(rl_dir / "run")
+        if cfg.run.curve_every:
+            train_set = training_specs(rl_cfg.rollout)
+            points = [(0, init), *_rl_checkpoints(rl_dir / "run")]
+            curve_perturb = ev.curve_perturb or ev.perturb
+            out["eval_curve"] = []
+            for step, ckpt in points:
+                point: dict[str, Any] = {"step": step, "zero_shot": _rate(evaluate_checkpoint(
+                    cfg, stages, ckpt, seed, exclude=exclude, perturb=curve_perturb, label="eval_curve")["records"])}
+                if cfg.run.few_shot_eval:
+                    point["few_shot"] = _rate(evaluate_checkpoint(
+                        cfg, stages, ckpt, seed, exclude=[], perturb=curve_perturb, specs=train_set, label="eval_curve")["records"])
+                out["eval_curve"].append(point)
+    res = evaluate_checkpoint(cfg, stages, final, seed, exclude=exclude, perturb=ev.perturb, videos=ev.videos, label="eval_final")
+    out.update(checkpoint=final, zero_shot_dir=res["dir"], zero_shot=res["records"])
+    if cfg.run.few_shot_eval and arm.rl_preset:
+        # the same payload as the curve's last point (its cells only name the table's families): reused
+        few = evaluate_checkpoint(cfg, stages, final, seed, exclude=[], perturb=(ev.curve_perturb or ev.perturb) if cfg.run.curve_every else ev.perturb,
+                                  specs=training_specs(rl_config(cfg, arm, seed).rollout), label="eval_final")
+        out["few_shot"] = few["records"]
+    return out
+
+
+def _rate(records: list[dict[str, Any]]) -> dict[str, Any]:
+    n = len(records)
+    k = sum(bool(r["success"]) for r in records)
+    return {"successes": k, "episodes": n, "success_rate": k / n if n else float("nan")}
+
+
+# ----------------------------------------------------------------------------- the experiment
+def machine() -> dict[str, Any]:
+    """Where the numbers were measured."""
+    info: dict[str, Any] = {"platform": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version()}
+    try:
+        info["load_avg"] = [round(v, 2) for v in os.getloadavg()]
+    except OSError:
+        pass
+    cpuinfo = Path("/proc/cpuinfo")
+    if cpuinfo.is_file():
+        names = [ln.split(":", 1)[1].strip() for ln in cpuinfo.read_text().splitlines() if ln.startswith("model name")]
+        if names:
+            info["cpu"] = names[0]
+    return info
+
+
+def run_experiment(cfg: ExperimentConfig, command: str = "") -> dict[str, Any]:
+    """Run (or reuse) every stage, write ``results.json`` and the report; returns the closing summary."""
+    from savla.eval.report import build_experiment_report
+    from savla.utils.atomic import atomic_write_text
+
+    t0 = time.time()
+    folder = cfg.folder
+    folder.mkdir(parents=True, exist_ok=True)
+    config_lib.save(cfg, folder / "config.yaml")
+    stages = Stages(Path(cfg.stage_root))
+    start_machine = machine()
+    policies = sft_policies(cfg, stages)
+    exclude = excluded_specs(cfg)
+    arms: list[dict[str, Any]] = []
+    for arm in cfg.arms:
+        seeds = {str(seed): run_arm_seed(cfg, stages, arm, seed, policies[arm.policy], exclude) for seed in cfg.run.seeds}
+        arms.append({"name": arm.name, "policy": arm.policy, "sft_checkpoint": policies[arm.policy],
+                     "rl_preset": arm.rl_preset, "rl_overrides": arm.rl_overrides, "seeds": seeds})
+    results = {
+        "experiment": cfg.name, "title": cfg.title or cfg.name, "description": cfg.description, "scale": cfg.scale,
+        "command": command, "families": cfg.table_families, "eval": config_lib.to_dict(cfg.run.eval),
+        "seeds": cfg.run.seeds, "excluded_training_episodes": len(exclude), "arms": arms,
+        "machine": {"start": start_machine, "end": machine()}, "timings": stages.timings, "computed_s": stages.computed,
+        "wall_s": round(time.time() - t0, 1),
+    }
+    atomic_write_text(folder / RESULTS_FILE, json.dumps(results, indent=1, default=str))
+    report = build_experiment_report(folder)
+    summary = json.loads((folder / "report.json").read_text())
+    return {
+        "experiment": cfg.name, "scale": cfg.scale, "wall_s": results["wall_s"], "report": str(report),
+        "success": {a["name"]: a["zero_shot"]["success_rate"] for a in summary["arms"]},
+        "episodes": {a["name"]: a["zero_shot"]["episodes"] for a in summary["arms"]},
+    }

@@ -1,0 +1,74 @@
+"""Execution engines of the RL rollout: ``local`` (subprocess vector envs) or ``ray`` (actors).
+
+The trainer asks :func:`make_collector` for its rollout collector; the engine decides where the
+env groups live and where policy inference runs. Ray is imported only when ``engine.kind`` is
+``ray``, so a local run never needs it installed.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+from savla.errors import SavlaError
+from savla.rl.engines.config import EngineConfig
+
+__all__ = ["EngineConfig", "make_collector", "make_env_groups", "require_ray"]
+
+
+def require_ray() -> None:
+    """Fail with the install hint when ``engine.kind=ray`` is asked for without Ray."""
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        raise SavlaError("engine.kind=ray needs Ray: pip install 'savla[ray]'") from None
+
+
+def make_env_groups(engine: EngineConfig, firsts: Sequence[Sequence[Any]], n_exec: int, *, asynchronous: bool,
+                    **env_kwargs: Any) -> list[Any]:
+    """One vector env per group; ``firsts[g]`` are the first episodes of group ``g``'s envs."""
+    if engine.kind == "local":
+        from savla.rl.chunk_env import make_chunk_vector_env
+
+        return [make_chunk_vector_env(list(first), n_exec, asynchronous=asynchronous, **env_kwargs) for first in firsts]
+    require_ray()
+    from savla.rl.engines.ray_engine import make_ray_env_groups
+
+    extra = engine.cpus_per_rollout_worker if engine.placement == "disaggregated" else 0.0
+    return make_ray_env_groups(engine, firsts, n_exec, env_kwargs, extra_cpus=extra)
+
+
+def make_collector(cfg: Any, policy: Any, noise: Any, value: Any, specs: list[Any], steps_per_episode: int,
+                   env_kwargs: dict[str, Any]) -> Any:
+    """The rollout collector of an :class:`~savla.rl.config.RLConfig` run, on its engine.
+
+    colocated (and local): a :class:`~savla.rl.rollout.RolloutCollector` in this process over the
+    engine's env groups. disaggregated: the same collector inside a rollout actor, driven through a
+    proxy that sends it the learner's weights before every rollout.
+    """
+    if cfg.engine.kind == "ray" and cfg.engine.placement == "disaggregated":
+        require_ray()
+        from savla.rl.engines.rollout_actor import RemoteCollector
+
+        return RemoteCollector(cfg, policy, noise, value, specs, steps_per_episode, env_kwargs)
+    return build_local_collector(cfg, policy, noise, value, specs, steps_per_episode, env_kwargs)
+
+
+def build_local_collector(cfg: Any, policy: Any, noise: Any, value: Any, specs: list[Any], steps_per_episode: int,
+                          env_kwargs: dict[str, Any]) -> Any:
+    """A collector in this process; its env groups come from ``cfg.engine`` (``env_kwargs`` go to every env)."""
+    from savla.rewards import make_reward
+    from savla.rl.rollout import RolloutCollector
+    from savla.rl.trainer import group_sizes
+
+    sizes = group_sizes(cfg.rollout.num_envs, cfg.rollout.pipeline)
+    firsts = [[specs[i % len(specs)] for i in range(size)] for size in sizes]
+    vecs = make_env_groups(cfg.engine, firsts, int(policy.cfg.n_exec), asynchronous=cfg.rollout.asynchronous, **env_kwargs)
+    rewards = [make_reward(cfg.reward.kind, size, cfg.reward.dense) for size in sizes]
+    try:
+        return RolloutCollector(vecs, policy, noise, value, rewards, specs, cfg.rollout, seed=cfg.seed,
+                                episode_steps=steps_per_episode)
+    except BaseException:
+        for v in vecs:
+            v.close()
+        raise

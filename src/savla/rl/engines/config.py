@@ -1,0 +1,49 @@
+"""Where rollouts run: ``engine.kind: local|ray`` and the Ray cluster's knobs.
+
+A plain dataclass with no Ray import, so configs that never ask for Ray never load it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+
+@dataclass
+class EngineConfig:
+    """The execution engine of env workers (and of evaluation fan-out)."""
+
+    kind: Literal["local", "ray"] = "local"
+    """local: vector envs in subprocesses of this machine; ray: env workers as Ray actors."""
+    address: str | None = None
+    """Ray cluster to join (``auto`` or ``HOST:PORT`` of ``ray start --head``); None starts a private one."""
+    num_env_workers: int = 2
+    """Ray actors that step envs; each holds a share of ``rollout.num_envs`` (eval: of the episodes)."""
+    placement: Literal["colocated", "disaggregated"] = "colocated"
+    """Where policy inference runs. colocated: in the learner process, batched over every env
+    worker (no weight copies); disaggregated: in a rollout actor that holds a copy of the policy and
+    receives the learner's weights after each update, so the learner's device only trains."""
+    max_restarts: int = 3
+    """Times each env worker may be replaced after it dies; its running episodes are dropped and counted."""
+    cpus_per_env_worker: float = 1.0
+    """Ray CPU resource each env worker asks for (one simulator process per core is the intended layout)."""
+    cpus_per_rollout_worker: float = 1.0
+    """Ray CPU resource of the rollout actor (placement disaggregated)."""
+    num_cpus: int | None = None
+    """CPUs of the private cluster started when ``address`` is None (None = every core)."""
+    namespace: str = "savla"
+    """Ray namespace this run's jobs and actors live in (keeps runs sharing a cluster apart)."""
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("local", "ray"):
+            raise ValueError(f"engine.kind must be local or ray, got {self.kind!r}")
+        if self.placement not in ("colocated", "disaggregated"):
+            raise ValueError(f"engine.placement must be colocated or disaggregated, got {self.placement!r}")
+        if self.num_env_workers < 1:
+            raise ValueError("engine.num_env_workers must be >= 1")
+        if self.max_restarts < 0:
+            raise ValueError("engine.max_restarts must be >= 0")
+        if self.cpus_per_env_worker < 0 or self.cpus_per_rollout_worker < 0:
+            raise ValueError("engine.cpus_per_env_worker and cpus_per_rollout_worker must be >= 0")
+        if self.num_cpus is not None and self.num_cpus < 1:
+            raise ValueError("engine.num_cpus must be >= 1 (or null = every core)")

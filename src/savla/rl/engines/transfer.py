@@ -1,0 +1,59 @@
+"""Ship a policy (and heads) to Ray actors as config + numpy weights, and rebuild it there.
+
+Pickling an ``nn.Module`` sends every tensor through ``torch.load`` on the receiving side and
+all pretrained encoder weights with it (minutes on a loaded 2-core machine). A package holds
+only the config, the normalisation statistics and the weights a checkpoint saves, as numpy
+arrays that Ray's object store hands over without copying; the actor builds the policy from
+its config (pretrained encoders come from the installed packages, as in ``load_policy``) and
+loads them strictly.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+
+
+def _numpy(state: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
+    return {k: v.detach().cpu().numpy() for k, v in state.items()}
+
+
+def _torch(state: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+    return {k: torch.from_numpy(np.array(v)) for k, v in state.items()}  # np.array: a writable copy
+
+
+def pack_policy(policy: Any) -> dict[str, Any]:
+    """Everything needed to rebuild ``policy`` elsewhere."""
+    return {"cfg": policy.cfg, "stats": policy.norm_stats, "weights": _numpy(policy.saved_state_dict())}
+
+
+def unpack_policy(pack: dict[str, Any], device: str = "cpu") -> Any:
+    from savla.models.checkpoint import load_weights_strict
+    from savla.models.policy import FlowMatchingPolicy
+
+    policy = FlowMatchingPolicy(pack["cfg"], pack["stats"])
+    load_weights_strict(policy, _torch(pack["weights"]), "sent by the learner")
+    return policy.to(device).eval()
+
+
+def pack_heads(noise: Any, value: Any) -> dict[str, dict[str, np.ndarray]]:
+    return {"noise": _numpy(noise.state_dict()), "value": _numpy(value.state_dict())}
+
+
+def load_heads(noise: Any, value: Any, pack: dict[str, dict[str, np.ndarray]]) -> None:
+    noise.load_state_dict(_torch(pack["noise"]))
+    value.load_state_dict(_torch(pack["value"]))
+
+
+def trainable_weights(policy: Any) -> dict[str, np.ndarray]:
+    """The policy weights one PPO update can change (frozen encoders never travel)."""
+    return {n: p.detach().cpu().numpy() for n, p in policy.named_parameters() if p.requires_grad}
+
+
+@torch.no_grad()
+def load_trainable(policy: Any, weights: dict[str, np.ndarray]) -> None:
+    params = dict(policy.named_parameters())
+    for name, w in weights.items():
+        params[name].copy_(torch.from_numpy(np.asarray(w)))

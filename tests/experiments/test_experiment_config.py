@@ -1,0 +1,82 @@
+"""Experiment configs: every committed experiment resolves at both scales; typos are errors."""
+
+from pathlib import Path
+
+import pytest
+
+from savla.errors import SavlaError
+from savla.experiments.config import SCALES, load_experiment
+
+ROOT = Path(__file__).resolve().parents[2]
+NAMES = ["rq1_fusion_zero_shot", "rq2_reward_density", "rq3_scan", "ablation", "noise_comparison", "scan_few_shot"]
+
+
+def _path(name: str) -> str:
+    return str(ROOT / "configs" / "experiments" / f"{name}.yaml")
+
+
+@pytest.mark.parametrize("name", NAMES)
+@pytest.mark.parametrize("scale", SCALES)
+def test_every_experiment_resolves_at_both_scales(name, scale):
+    from savla.experiments.pipeline import rl_config
+
+    cfg = load_experiment(_path(name), scale)
+    assert cfg.name == name and cfg.scale == scale and cfg.arms
+    for arm in cfg.arms:  # every arm's RL config resolves too (presets exist, overrides are known keys)
+        rl = rl_config(cfg, arm, cfg.run.seeds[0])
+        assert rl.seed == cfg.run.seeds[0]
+    if scale == "full":  # the method's protocol
+        ev = cfg.run.eval
+        assert (ev.num_envs, ev.epochs, ev.max_steps, len(cfg.run.seeds)) == (80, 5, 240, 2)
+        rl_arm = next((a for a in cfg.arms if a.rl_preset), None)
+        if rl_arm is not None:
+            rl = rl_config(cfg, rl_arm, 0)
+            assert (rl.rollout.num_envs, rl.rollout.max_steps, rl.iterations) == (64, 240, 100)
+            assert rl.rollout.train_subset == 3
+
+
+def test_quick_is_smaller_than_full():
+    quick, full = load_experiment(_path("ablation"), "quick"), load_experiment(_path("ablation"), "full")
+    assert quick.run.eval.num_envs < full.run.eval.num_envs
+    assert 0 < len(quick.run.tasks) < 12 and full.run.tasks == []
+
+
+def test_overrides_reach_the_resolved_config():
+    cfg = load_experiment(_path("ablation"), "quick", ["fused_sft_checkpoint=some/ckpt", "run.seeds=[3]", "run.eval.epochs=2"])
+    assert cfg.fused_sft_checkpoint == "some/ckpt" and cfg.run.seeds == [3] and cfg.run.eval.epochs == 2
+    assert cfg.run.eval.num_envs == 2  # a partial override keeps the scale's other values
+
+
+def _write(tmp_path, text: str) -> str:
+    p = tmp_path / "exp.yaml"
+    p.write_text(text)
+    return str(p)
+
+
+GOOD = """
+arms: [{name: a, policy: plain}]
+scales:
+  quick: {seeds: [0]}
+  full: {seeds: [0, 1]}
+"""
+
+
+def test_unknown_keys_are_errors_at_every_level(tmp_path):
+    assert load_experiment(_write(tmp_path, GOOD), "full").run.seeds == [0, 1]
+    with pytest.raises(SavlaError, match="unknown config key 'colour'"):
+        load_experiment(_write(tmp_path, "colour: red\n" + GOOD), "quick")
+    with pytest.raises(SavlaError, match="unknown config key 'arms.rl_preest'"):
+        load_experiment(_write(tmp_path, GOOD.replace("policy: plain", "rl_preest: x")), "quick")
+    # a typo in the scale that is not run still fails
+    with pytest.raises(SavlaError, match="unknown config key 'scales.full.sedes'"):
+        load_experiment(_write(tmp_path, GOOD.replace("full: {seeds", "full: {sedes")), "quick")
+    with pytest.raises(SavlaError, match="unknown config key 'run.eval.epoch'"):
+        load_experiment(_write(tmp_path, GOOD), "quick", ["run.eval.epoch=2"])
+    with pytest.raises(SavlaError, match="'scale' cannot be overridden"):
+        load_experiment(_write(tmp_path, GOOD), "quick", ["scale=full"])
+    with pytest.raises(SavlaError, match="no scale 'huge'"):
+        load_experiment(_write(tmp_path, GOOD), "huge")
+    with pytest.raises(SavlaError, match="no experiment 'rq9'"):
+        load_experiment("rq9", "quick")
+    with pytest.raises(SavlaError, match="arm names must be distinct"):
+        load_experiment(_write(tmp_path, GOOD.replace("[{name: a, policy: plain}]", "[{name: a}, {name: a}]")), "quick")
