@@ -41,6 +41,7 @@ class EpisodeEnv(gym.Env):
         self.pending: Any = first
         self.current: Any = None
         self._final: tuple[Any, dict[str, Any]] | None = None
+        self.render_images = True  # False: the inner steps of a chunk skip camera renders (see ChunkEnv)
         env = self._env_for(first)
         self.observation_space = env.observation_space
         self.action_space = env.action_space
@@ -81,11 +82,24 @@ class EpisodeEnv(gym.Env):
         if self._final is not None:
             obs, info = self._final
             return obs, 0.0, False, False, info
-        obs, reward, terminated, truncated, info = self._env_for(self.current).step(action)
+        env = self._env_for(self.current)
+        if hasattr(env.unwrapped, "render_images"):
+            env.unwrapped.render_images = self.render_images
+        obs, reward, terminated, truncated, info = env.step(action)
         info = dict(info, episode_done=bool(terminated or truncated), terminated=bool(terminated), held=False)
         if terminated or truncated:
             self._final = (obs, dict(info, held=True))
         return obs, reward, False, False, info
+
+    def refresh_observation(self) -> Any:
+        """The current episode's observation rendered now, or None when its env cannot skip renders."""
+        env = self._env_for(self.current).unwrapped
+        if not hasattr(env, "refresh_observation"):
+            return None
+        obs = env.refresh_observation()
+        if self._final is not None:
+            self._final = (obs, self._final[1])
+        return obs
 
     def close(self) -> None:
         for env in self._envs.values():

@@ -114,6 +114,9 @@ class TabletopEnv(gym.Env):
         self.camera_offset = pert.CameraOffset()
         self.dest_yaw = 0.0
         self._expert: Any = None  # built on first expert_action() call
+        self.render_images = True
+        """False: steps keep the previous camera images (a chunk's inner steps, which no policy
+        sees); :meth:`refresh_observation` renders the current state again."""
 
     # --- setup -----------------------------------------------------------------------------------
     def _ids(self) -> None:
@@ -229,7 +232,19 @@ class TabletopEnv(gym.Env):
         return obs, float(success), terminated, truncated, self._info(geometry)
 
     # --- observation / info ----------------------------------------------------------------------
+    def refresh_observation(self) -> dict[str, Any]:
+        """The observation of the current state, rendered now (after steps with ``render_images`` off)."""
+        keep, self.render_images = self.render_images, True
+        try:
+            return self._observe()
+        finally:
+            self.render_images = keep
+
     def _observe(self) -> dict[str, Any]:
+        if not self.render_images and self._last_obs is not None:
+            obs = dict(self._last_obs, proprio=self.robot.proprio())  # images (and matrices) of the last render
+            self._last_obs = obs
+            return obs
         t0 = time.perf_counter()
         r, d = self.renderer, self.data
         obs: dict[str, Any] = {}
