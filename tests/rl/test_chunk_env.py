@@ -17,10 +17,15 @@ def _play(skip: bool, chunks: np.ndarray) -> tuple[list, list, int]:
         env.inner.pending = spec
         env.reset(seed=3)
         observations, geometries = [], []
-        for chunk in chunks:
-            obs, _, term, trunc, info = env.step(chunk)
-            observations.append({k: np.array(obs[k]) for k in ("agentview", "wrist", "proprio")})
-            geometries.append(info["geometry"])
+        for episode_seed in (3, 4):  # the second episode's reset must not see the first one's frames
+            if episode_seed != 3:
+                env.inner.pending = spec
+                obs, _ = env.reset(seed=episode_seed)
+                observations.append({k: np.array(obs[k]) for k in ("agentview", "wrist", "proprio")})
+            for chunk in chunks:
+                obs, _, term, trunc, info = env.step(chunk)
+                observations.append({k: np.array(obs[k]) for k in ("agentview", "wrist", "proprio")})
+                geometries.append(info["geometry"])
         renders = env.inner.active_env.unwrapped.timing(reset=False)["steps"]
         return observations, geometries, renders
     finally:

@@ -41,7 +41,7 @@ class EpisodeEnv(gym.Env):
         self.pending: Any = first
         self.current: Any = None
         self._final: tuple[Any, dict[str, Any]] | None = None
-        self.render_images = True  # False: the inner steps of a chunk skip camera renders (see ChunkEnv)
+        self._render_images = True
         env = self._env_for(first)
         self.observation_space = env.observation_space
         self.action_space = env.action_space
@@ -84,12 +84,24 @@ class EpisodeEnv(gym.Env):
             return obs, 0.0, False, False, info
         env = self._env_for(self.current)
         if hasattr(env.unwrapped, "render_images"):
-            env.unwrapped.render_images = self.render_images
+            env.unwrapped.render_images = self._render_images
         obs, reward, terminated, truncated, info = env.step(action)
         info = dict(info, episode_done=bool(terminated or truncated), terminated=bool(terminated), held=False)
         if terminated or truncated:
             self._final = (obs, dict(info, held=True))
         return obs, reward, False, False, info
+
+    @property
+    def render_images(self) -> bool:
+        """False: the inner steps of a chunk skip camera renders (see ChunkEnv)."""
+        return self._render_images
+
+    @render_images.setter
+    def render_images(self, on: bool) -> None:
+        self._render_images = bool(on)
+        for env in self._envs.values():  # applied at once, so no later reset or step sees a stale switch
+            if hasattr(env.unwrapped, "render_images"):
+                env.unwrapped.render_images = self._render_images
 
     def refresh_observation(self) -> Any:
         """The current episode's observation rendered now, or None when its env cannot skip renders."""

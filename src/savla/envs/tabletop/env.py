@@ -208,7 +208,7 @@ class TabletopEnv(gym.Env):
         self._steps = 0
         if self._expert is not None:
             self._expert.reset()
-        obs = self._observe()
+        obs = self.refresh_observation()  # a new episode always renders its first frame
         return obs, self._info(self.geometry())
 
     def step(self, action: np.ndarray) -> tuple[dict[str, Any], float, bool, bool, dict[str, Any]]:
