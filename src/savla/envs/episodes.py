@@ -53,7 +53,10 @@ class EpisodeEnv(gym.Env):
                 for env in self._envs.values():
                     env.close()
                 self._envs.clear()
-            self._envs[spec.task] = self._make(spec.task, **self._env_kwargs)
+            env = self._make(spec.task, **self._env_kwargs)
+            if hasattr(env.unwrapped, "render_images"):
+                env.unwrapped.render_images = self._render_images
+            self._envs[spec.task] = env
         return self._envs[spec.task]
 
     @property
@@ -82,10 +85,7 @@ class EpisodeEnv(gym.Env):
         if self._final is not None:
             obs, info = self._final
             return obs, 0.0, False, False, info
-        env = self._env_for(self.current)
-        if hasattr(env.unwrapped, "render_images"):
-            env.unwrapped.render_images = self._render_images
-        obs, reward, terminated, truncated, info = env.step(action)
+        obs, reward, terminated, truncated, info = self._env_for(self.current).step(action)
         info = dict(info, episode_done=bool(terminated or truncated), terminated=bool(terminated), held=False)
         if terminated or truncated:
             self._final = (obs, dict(info, held=True))

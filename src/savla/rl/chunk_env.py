@@ -32,7 +32,7 @@ class ChunkEnv(gym.Env):
     def __init__(self, inner: gym.Env, n_exec: int, skip_inner_renders: bool = True) -> None:
         self.inner = inner
         self.n_exec = n_exec
-        self.skip_inner_renders = skip_inner_renders  # same final observation, ~40% less env CPU per chunk
+        self.skip_inner_renders = skip_inner_renders  # same observations; `savla bench rollout` chunk_env_steps_per_s
         self.observation_space = inner.observation_space
         space = inner.action_space
         self.action_space = gym.spaces.Box(
