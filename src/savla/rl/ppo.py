@@ -10,6 +10,12 @@ Loss (per minibatch), with r = exp(log pi_new(chain) - log pi_old(chain)):
     v    = 0.5 * max((V - R)^2, (V_old + clip(V - V_old, -eps_v, eps_v) - R)^2)
     loss = pg - ent_coef * H + vf_coef * v
 The policy (expert + noise head) and the critic have separate optimisers and learning rates.
+
+Several learners (``engine.num_learners`` >= 2, :mod:`savla.rl.engines.learners`) run this same
+update as torch.distributed ranks: every rank draws the same minibatch, normalises its advantages
+over the whole minibatch, and scores a 1/world share of it; the loss is wrapped in
+``DistributedDataParallel``, whose gradient all-reduce makes every rank take the step one learner
+would have taken on the whole minibatch.
 """
 
 from __future__ import annotations
@@ -93,15 +99,20 @@ def ppo_loss(
     returns: torch.Tensor,  # (M,)
     entropy: torch.Tensor,  # (M,)
     cfg: PPOConfig,
+    normalize_advantages: bool | None = None,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """The clipped PPO objective and its monitors (approx-KL, clip fraction, ratio)."""
+    """The clipped PPO objective and its monitors (approx-KL, clip fraction, ratio).
+
+    ``normalize_advantages`` (default ``cfg.norm_adv``): False when the caller normalised them
+    already, over a larger minibatch than these rows (the distributed update).
+    """
     logratio = new_log_prob - old_log_prob
     ratio = logratio.exp()
     with torch.no_grad():
         approx_kl = ((ratio - 1) - logratio).mean()  # the k3 estimator: unbiased and >= 0
         clipfrac = ((ratio - 1.0).abs() > cfg.clip_coef).float().mean()
 
-    if cfg.norm_adv:
+    if cfg.norm_adv if normalize_advantages is None else normalize_advantages:
         advantages = normalize(advantages)
     pg_loss1 = -advantages * ratio
     pg_loss2 = -advantages * torch.clamp(ratio, 1 - cfg.clip_coef, 1 + cfg.clip_coef)
@@ -127,8 +138,37 @@ def ppo_loss(
 
 
 # ====================================================================== update
+class PPOObjective(nn.Module):
+    """The PPO loss of (a share of) one minibatch as a module's forward, so DDP can wrap it."""
+
+    def __init__(self, policy: nn.Module, noise: ExplorationNoise, value: ValueHead, cfg: PPOConfig, n_exec: int) -> None:
+        super().__init__()
+        self.policy, self.noise, self.value, self.cfg, self.n_exec = policy, noise, value, cfg, n_exec
+
+    def forward(self, prefix: Any, chain: torch.Tensor, stochastic: torch.Tensor, old_log_prob: torch.Tensor,
+                advantages: torch.Tensor, old_values: torch.Tensor, returns: torch.Tensor,
+                train_step: int) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        ev = chain_log_prob(self.policy, self.noise, prefix, chain, stochastic, n_exec=self.n_exec, train_step=train_step)
+        new_values = self.value(prefix.pooled)  # (M,)
+        loss, stats = ppo_loss(ev.log_prob, old_log_prob, advantages, new_values, old_values, returns, ev.entropy,
+                               self.cfg, normalize_advantages=False)
+        stats["std_mean"] = ev.std[stochastic].mean().detach() if stochastic.any() else torch.tensor(0.0)
+        return loss, stats
+
+
+def _distributed_world() -> tuple[int, int]:
+    """(rank, world size) of this process's torch.distributed group; (0, 1) without one."""
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
 class PPO:
     """Optimisers and the minibatch update of the expert, the noise head and the critic."""
+
+    _MAX_STATS = ("ratio_max_dev",)  # monitors combined over ranks by max, not by mean
 
     def __init__(self, policy: nn.Module, noise: ExplorationNoise, value: ValueHead, cfg: PPOConfig, n_exec: int) -> None:
         self.policy, self.noise, self.value, self.cfg, self.n_exec = policy, noise, value, cfg, n_exec
@@ -141,40 +181,45 @@ class PPO:
             groups.append({"params": self.noise_params, "lr": cfg.lr_noise})
         self.policy_opt = torch.optim.Adam(groups, eps=1e-5)
         self.value_opt = torch.optim.Adam(value.parameters(), lr=cfg.lr_value, eps=1e-5)
+        self.rank, self.world = _distributed_world()
+        objective = PPOObjective(policy, noise, value, cfg, n_exec)
+        self.objective: nn.Module = objective if self.world == 1 else _ddp(objective)
 
     def update(self, data: Transitions, train_step: int, generator: torch.Generator) -> dict[str, float]:
         """Several epochs of shuffled minibatches; returns mean monitors (and the first ratio)."""
         cfg = self.cfg
         n = len(data)
         mb_size = max(1, n // cfg.num_minibatches)
+        if mb_size < self.world:
+            raise ValueError(f"minibatches of {mb_size} rows cannot be shared by {self.world} learners; "
+                             "collect more per iteration or lower ppo.num_minibatches / engine.num_learners")
         sums: dict[str, float] = {}
         count, first_ratio_dev, stopped = 0, None, False
         for epoch in range(cfg.update_epochs):
             perm = torch.randperm(n, generator=generator)
             for start in range(0, n - mb_size + 1, mb_size):
                 idx = perm[start : start + mb_size]
-                ev = chain_log_prob(
-                    self.policy, self.noise, data.prefix.index(idx), data.chain[idx], data.stochastic[idx],
-                    n_exec=self.n_exec, train_step=train_step,
+                adv = normalize(data.advantages[idx]) if cfg.norm_adv else data.advantages[idx]
+                mine = slice(self.rank, None, self.world)  # this learner's share of the minibatch
+                idx, adv = idx[mine], adv[mine]
+                loss, stats = self.objective(
+                    data.prefix.index(idx), data.chain[idx], data.stochastic[idx], data.log_prob[idx], adv,
+                    data.values[idx], data.returns[idx], train_step,
                 )
-                new_values = self.value(data.prefix.index(idx).pooled)  # (M,)
-                loss, stats = ppo_loss(
-                    ev.log_prob, data.log_prob[idx], data.advantages[idx], new_values,
-                    data.values[idx], data.returns[idx], ev.entropy, cfg,
-                )
-                if first_ratio_dev is None:
-                    first_ratio_dev = float(stats["ratio_max_dev"])
+                share = len(idx) * self.world / mb_size  # DDP averages over ranks: weight by rows held
                 self.policy_opt.zero_grad(set_to_none=True)
                 self.value_opt.zero_grad(set_to_none=True)
-                loss.backward()
+                (loss * share).backward()
                 gn_pi = nn.utils.clip_grad_norm_(self.policy_params + self.noise_params, cfg.max_grad_norm)
                 gn_v = nn.utils.clip_grad_norm_(list(self.value.parameters()), cfg.max_grad_norm)
                 self.policy_opt.step()
                 self.value_opt.step()
-                stats["grad_norm_policy"], stats["grad_norm_value"] = gn_pi.detach(), gn_v.detach()
-                stats["std_mean"] = ev.std[data.stochastic[idx]].mean().detach() if data.stochastic[idx].any() else torch.tensor(0.0)
+                stats = self._combine({k: float(v) for k, v in stats.items()}, len(idx) / mb_size)
+                if first_ratio_dev is None:
+                    first_ratio_dev = stats["ratio_max_dev"]
+                stats["grad_norm_policy"], stats["grad_norm_value"] = float(gn_pi), float(gn_v)
                 for k, v in stats.items():
-                    sums[k] = sums.get(k, 0.0) + float(v)
+                    sums[k] = sums.get(k, 0.0) + v
                 count += 1
             if cfg.target_kl is not None and sums.get("approx_kl", 0.0) / max(count, 1) > cfg.target_kl:
                 log.info("early stop at epoch %d: approx_kl %.4f > %.4f", epoch, sums["approx_kl"] / count, cfg.target_kl)
@@ -189,12 +234,44 @@ class PPO:
         out["train/early_stop"] = float(stopped)
         return out
 
+    def _combine(self, stats: dict[str, float], weight: float) -> dict[str, float]:
+        """Monitors of the whole minibatch: row-weighted means (max for deviations) over the ranks,
+        so every rank sees the same numbers (and takes the same early-stop decision)."""
+        if self.world == 1:
+            return stats
+        import torch.distributed as dist
+
+        keys = sorted(stats)
+        mean_keys = [k for k in keys if k not in self._MAX_STATS]
+        means = torch.tensor([stats[k] * weight for k in mean_keys], dtype=torch.float64)
+        maxes = torch.tensor([stats[k] for k in self._MAX_STATS if k in stats], dtype=torch.float64)
+        dist.all_reduce(means, op=dist.ReduceOp.SUM)
+        if len(maxes):
+            dist.all_reduce(maxes, op=dist.ReduceOp.MAX)
+        out = dict(zip(mean_keys, means.tolist()))
+        out.update(zip([k for k in self._MAX_STATS if k in stats], maxes.tolist()))
+        return out
+
     def state_dict(self) -> dict[str, Any]:
         return {"policy_opt": self.policy_opt.state_dict(), "value_opt": self.value_opt.state_dict()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.policy_opt.load_state_dict(state["policy_opt"])
         self.value_opt.load_state_dict(state["value_opt"])
+
+
+def _ddp(objective: PPOObjective) -> nn.Module:
+    """``objective`` under DistributedDataParallel: gradients of the trainable weights all-reduced.
+
+    Frozen weights and buffers are left out of DDP's start-up broadcast (every rank built them from
+    the same checkpoint; they are large and never change); an unused head (a step the mask skipped)
+    must not stall the reducer.
+    """
+    from torch.nn.parallel import DistributedDataParallel
+
+    skip = [n for n, p in objective.named_parameters() if not p.requires_grad] + [n for n, _ in objective.named_buffers()]
+    DistributedDataParallel._set_params_and_buffers_to_ignore_for_model(objective, skip)
+    return DistributedDataParallel(objective, broadcast_buffers=False, find_unused_parameters=True)
 
 
 # ====================================================================== iteration
