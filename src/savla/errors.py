@@ -7,3 +7,7 @@ ends in a traceback. Library code raises it with a message that says what to do.
 
 class SavlaError(Exception):
     """A user-facing error: the message is a single line that says what went wrong and what to do."""
+
+
+class LearnerLost(SavlaError):
+    """A learner actor died during an update; the trainer rewinds to its newest checkpoint."""

@@ -1,8 +1,8 @@
 """The Ray scenarios, run as one script inside a loopback-only network namespace (see netns.py).
 
 One Ray start serves every scenario (it costs seconds): short RL runs on ``engine=local`` and
-``engine=ray`` (both placements) from the same seed, the Ray run's learner stopping and resuming
-from its checkpoint, a run whose env worker is killed mid-rollout, and an evaluation fanned out
+``engine=ray`` (all three placements, and two DDP learner actors) from the same seed, the Ray run's learner stopping and resuming
+from its checkpoint, a run whose env worker is killed mid-rollout, a run whose learner is killed mid-update, and an evaluation fanned out
 over Ray workers. Prints one JSON object
 that ``test_ray_engine.py`` asserts on.
 """
@@ -77,6 +77,34 @@ def kill_second_worker_mid_rollout(chunk_call: int) -> None:
     RayEnvGroup.step_async = step_async  # type: ignore[method-assign]
 
 
+def kill_second_learner_mid_update(update_call: int) -> Any:
+    """Fault injection: on the ``update_call``-th update, kill learner 1 while the ranks train.
+    Returns a function that removes the patch."""
+    import ray
+
+    from savla.rl.engines.learners import RemoteLearners
+
+    original = RemoteLearners.update
+    calls = {"n": 0}
+
+    def update(self: RemoteLearners, data: Any, train_step: int, generator: Any) -> Any:
+        calls["n"] += 1
+        if calls["n"] == update_call:
+            victim = self.actors[1]
+            original_wait = self._wait
+
+            def wait_then_kill(refs: list[Any], what: str) -> list[Any]:
+                ray.kill(victim)  # the update is in flight on both ranks
+                self._wait = original_wait  # type: ignore[method-assign]
+                return original_wait(refs, what)
+
+            self._wait = wait_then_kill  # type: ignore[method-assign]
+        return original(self, data, train_step, generator)
+
+    RemoteLearners.update = update  # type: ignore[method-assign]
+    return lambda: setattr(RemoteLearners, "update", original)
+
+
 def evaluate(policy: Path, out: Path, engine: list[str]) -> dict[str, Any]:
     from savla import config as config_lib
     from savla.eval.runner import EvalConfig, run_evaluation
@@ -111,6 +139,15 @@ def main(stages: list[str]) -> None:
             train(policy, root / "ray", ray_engine, iterations=2)
             return train(policy, root / "ray", ray_engine, resume=True)
 
+        ddp = [*ray_engine, "engine.num_learners=2", "engine.cpus_per_learner=0"]
+
+        def ddp_killed() -> dict[str, Any]:
+            undo = kill_second_learner_mid_update(update_call=3)  # iteration 2; checkpoint iter_000002 exists
+            try:
+                return train(policy, root / "ray_ddp_killed", ddp)
+            finally:
+                undo()
+
         def ray_killed() -> dict[str, Any]:
             kill_second_worker_mid_rollout(chunk_call=3)  # iteration 1, its first chunk (one chunk per episode)
             return train(policy, root / "ray_killed", ray_engine)
@@ -121,6 +158,11 @@ def main(stages: list[str]) -> None:
             # the rollout actor asks for no CPU: the two env workers hold this cluster's two
             "ray_disaggregated": lambda: train(policy, root / "ray_dis", [*ray_engine, "engine.placement=disaggregated",
                                                                           "engine.cpus_per_rollout_worker=0"]),
+            # inference inside each env worker: two shards of one env each, seeds of their own
+            "ray_env_worker": lambda: train(policy, root / "ray_env_worker", [*ray_engine, "engine.placement=env_worker"]),
+            # the update on two DDP learner actors (the cluster's CPUs stay with the env workers)
+            "ray_ddp": lambda: train(policy, root / "ray_ddp", ddp),
+            "ray_ddp_killed": ddp_killed,
             "eval_local": lambda: evaluate(policy, root / "eval_local", []),
             "eval_ray": lambda: evaluate(policy, root / "eval_ray", ray_engine),
             "ray_killed": ray_killed,  # last: it patches RayEnvGroup for the rest of the process

@@ -98,3 +98,46 @@ def test_eval_fans_out_with_the_local_format(runs: dict[str, Any]) -> None:
     assert [stem(v) for v in ray_eval["videos"]] == [stem(v) for v in local["videos"]]  # the same episodes recorded
     structure = lambda md: [line.split("|")[1] if "|" in line else line for line in md.splitlines()]
     assert structure(ray_eval["md"]) == structure(local["md"])
+
+
+def _assert_close_to(reference: list[dict[str, Any]], run: list[dict[str, Any]], abs_tol: float) -> None:
+    assert len(run) == len(reference) == 3
+    for a, b in zip(reference, run):
+        assert b.keys() == a.keys()
+        for key, va in a.items():
+            if isinstance(va, float):
+                assert math.isfinite(b[key]), key
+                assert b[key] == pytest.approx(va, rel=1e-3, abs=abs_tol), key
+            else:
+                assert b[key] == va, key
+
+
+def test_inference_in_env_workers_plays_every_env(runs: dict[str, Any]) -> None:
+    """placement=env_worker: each worker samples its own env's chunks (its own seed), so the
+    episodes differ from the local run's, but every env plays, nothing is dropped, and the
+    merged rollout has the local run's shape and metrics."""
+    local, shard = runs["local"]["metrics"], runs["ray_env_worker"]["metrics"]
+    assert [m["step"] for m in shard] == [0, 1, 2]
+    for a, b in zip(local, shard):
+        assert b.keys() == a.keys()
+        assert b["rollout/episodes"] == a["rollout/episodes"] > 0  # 5-step episodes: every env finishes each chunk
+        assert b["rollout/env_steps"] == a["rollout/env_steps"] and b["rollout/dropped_episodes"] == 0
+        assert b["train/minibatches"] == a["train/minibatches"]
+        assert all(math.isfinite(b[k]) for k in ("train/approx_kl", "train/v_loss", "noise/std_mean"))
+    differs = lambda a, b: [k for k, v in a.items() if isinstance(v, float) and not k.startswith("rollout/") and b[k] != v]  # noqa: E731
+    assert any(differs(a, b) for a, b in zip(local, shard))  # other chains were sampled
+
+
+def test_two_ddp_learners_match_the_single_learner(runs: dict[str, Any]) -> None:
+    """engine.num_learners=2: the update on two torch.distributed ranks gives the local run's
+    metrics within float tolerance (the all-reduced gradient is one learner's; log-probs scored
+    in half batches round differently, hence ratio deviations of ~1e-5 where one learner has 0)."""
+    _assert_close_to(runs["local"]["metrics"], runs["ray_ddp"]["metrics"], abs_tol=1e-4)
+
+
+def test_a_killed_learner_rewinds_to_the_checkpoint_and_replays(runs: dict[str, Any]) -> None:
+    """Learner 1 dies in iteration 2's update: the run rewinds to iter_000002, restarts both
+    learners, and ends with exactly the metrics of the run that never lost one."""
+    killed, ref = runs["ray_ddp_killed"], runs["ray_ddp"]
+    assert Path(killed["result"]["checkpoint"]).name == "iter_000003"
+    assert killed["metrics"] == ref["metrics"]

@@ -75,6 +75,18 @@ class RolloutBuffer:
         self._episode_end.append(episode_end)
         self._next_values.append(torch.where(terminated, torch.zeros_like(bootstrap), bootstrap))
 
+    @classmethod
+    def concat_envs(cls, buffers: list[RolloutBuffer]) -> RolloutBuffer:
+        """Rollouts of disjoint envs over the same chunk steps as one rollout of all their envs."""
+        if not buffers or len({len(b) for b in buffers}) != 1:
+            raise ValueError("need buffers of the same number of chunk steps")
+        out = cls(sum(b.num_envs for b in buffers))
+        prefix_cls = type(buffers[0]._prefix[0])
+        out._prefix = [prefix_cls.cat([b._prefix[t] for b in buffers]) for t in range(len(buffers[0]))]
+        for name in ("_chain", "_stochastic", "_log_prob", "_values", "_rewards", "_terminated", "_episode_end", "_next_values"):
+            setattr(out, name, [torch.cat([getattr(b, name)[t] for b in buffers]) for t in range(len(buffers[0]))])
+        return out
+
     def finish(self, gamma: float, gae_lambda: float) -> Transitions:
         """GAE over the (T, N) grid, then flatten t-major."""
         if not self._chain:

@@ -201,6 +201,7 @@ class RolloutCollector:
         *,
         seed: int,
         episode_steps: int,
+        worker_specs: Sequence[Sequence[Any]] | None = None,
     ) -> None:
         if not specs:
             raise ValueError("no training episodes")
@@ -215,7 +216,9 @@ class RolloutCollector:
             offset += int(v.num_envs)
         self.policy, self.noise, self.value = policy, noise, value
         self.specs = list(specs)
-        self.worker_specs = partition_specs(self.specs, offset)
+        self.worker_specs = [list(p) for p in worker_specs] if worker_specs is not None else partition_specs(self.specs, offset)
+        if len(self.worker_specs) != offset or not all(self.worker_specs):
+            raise ValueError(f"need a non-empty episode pool for each of the {offset} workers")
         self.cfg = cfg
         self.num_envs = offset
         self.n_exec = int(policy.cfg.n_exec)
@@ -334,11 +337,16 @@ class RolloutCollector:
 
     def collect(self, iteration: int) -> tuple[RolloutBuffer, dict[str, float]]:
         """Play ``chunks`` chunk steps from fresh episodes; returns the buffer and rollout metrics."""
+        buffer, acc, wall = self.collect_raw(iteration)
+        return buffer, rollout_stats(acc, self.noise, int(self.policy.cfg.num_steps), iteration, wall)
+
+    def collect_raw(self, iteration: int) -> tuple[RolloutBuffer, dict[str, Any], float]:
+        """The buffer, the raw tallies (episodes, rewards, stds; see :func:`merge_tallies`) and the wall time."""
         with torch_threads(self.inference_threads):
             return self._collect(iteration)
 
     @torch.no_grad()
-    def _collect(self, iteration: int) -> tuple[RolloutBuffer, dict[str, float]]:
+    def _collect(self, iteration: int) -> tuple[RolloutBuffer, dict[str, Any], float]:
         self.policy.eval()
         acc: dict[str, Any] = {"phase": dict.fromkeys(PHASES, 0.0), "success_reward": 0.0, "stds": [], "dropped": 0,
                                "finished": [], "t_wait": 0.0, "t_policy": 0.0}
@@ -370,35 +378,53 @@ class RolloutCollector:
             prefix = parts[0]["prefix"] if G == 1 else type(parts[0]["prefix"]).cat([p["prefix"] for p in parts])
             buffer.add(prefix, cat("chain"), cat("stochastic"), cat("log_prob"), cat("values"), cat("rewards"),
                        cat("terminated"), cat("episode_end"), cat("bootstrap"))
-        return buffer, self._stats(acc, iteration, time.perf_counter() - start)
+        acc["running_success"] = np.concatenate([g.ep.success[g.ep.length > 0] for g in self.groups])
+        acc["running_steps"] = int(sum(int(g.ep.length.sum()) for g in self.groups))
+        return buffer, acc, time.perf_counter() - start
 
-    def _stats(self, acc: dict[str, Any], iteration: int, wall: float) -> dict[str, float]:
-        finished = acc["finished"]
-        running = np.concatenate([g.ep.success[g.ep.length > 0] for g in self.groups])
-        out: dict[str, float] = {
-            "rollout/episodes": float(len(finished)),
-            "rollout/dropped_episodes": float(acc["dropped"]),  # episodes of env workers that died (Ray engine)
-            "rollout/success_rate": float(np.mean([f[2] for f in finished])) if finished else float("nan"),
-            "rollout/return_mean": float(np.mean([f[0] for f in finished])) if finished else float("nan"),
-            "rollout/length_mean": float(np.mean([f[1] for f in finished])) if finished else float("nan"),
-            # episodes still running at the rollout end count towards "any success seen"
-            "rollout/success_any": float(np.mean([f[2] for f in finished] + list(running))) if finished or len(running) else 0.0,
-            "reward/success_total": acc["success_reward"],
-        }
-        for name, v in acc["phase"].items():
-            out[f"reward/phase_{name}_total"] = v
-        if acc["stds"]:
-            s = torch.cat(acc["stds"])
-            out.update({"noise/std_mean": float(s.mean()), "noise/std_min": float(s.min()), "noise/std_max": float(s.max())})
-        if self.noise.cfg.mode == "scan":
-            K = int(self.policy.cfg.num_steps)
-            floor = self.noise.floor_value(time_grid(K), 1.0 / K, iteration)
-            out["noise/scan_alpha"] = self.noise.schedule.alpha(iteration)
-            out["noise/scan_floor_mean"] = float(floor.mean())
-        steps = float(sum(int(g.ep.length.sum()) for g in self.groups) + sum(f[1] for f in finished))
-        out["rollout/env_steps"] = steps
-        out["time/rollout_s"] = wall
-        out["time/env_wait_s"] = acc["t_wait"]
-        out["time/policy_s"] = acc["t_policy"]
-        out["time/env_steps_per_s"] = steps / max(wall, 1e-9)
-        return out
+
+def merge_tallies(accs: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """The tallies of several collectors' rollouts (shards played in parallel) as one rollout's."""
+    out: dict[str, Any] = {
+        "phase": {name: float(sum(a["phase"][name] for a in accs)) for name in PHASES},
+        "stds": [s for a in accs for s in a["stds"]],
+        "finished": [f for a in accs for f in a["finished"]],
+        "running_success": np.concatenate([a["running_success"] for a in accs]) if accs else np.zeros(0, bool),
+    }
+    for key in ("success_reward", "dropped", "running_steps"):
+        out[key] = sum(a[key] for a in accs)
+    for key in ("t_wait", "t_policy"):  # the shards ran side by side
+        out[key] = max((a[key] for a in accs), default=0.0)
+    return out
+
+
+def rollout_stats(acc: dict[str, Any], noise: ExplorationNoise, num_steps: int, iteration: int, wall: float) -> dict[str, float]:
+    """The iteration's rollout metrics from its tallies."""
+    finished = acc["finished"]
+    running = acc["running_success"]
+    out: dict[str, float] = {
+        "rollout/episodes": float(len(finished)),
+        "rollout/dropped_episodes": float(acc["dropped"]),  # episodes of env workers that died (Ray engine)
+        "rollout/success_rate": float(np.mean([f[2] for f in finished])) if finished else float("nan"),
+        "rollout/return_mean": float(np.mean([f[0] for f in finished])) if finished else float("nan"),
+        "rollout/length_mean": float(np.mean([f[1] for f in finished])) if finished else float("nan"),
+        # episodes still running at the rollout end count towards "any success seen"
+        "rollout/success_any": float(np.mean([f[2] for f in finished] + list(running))) if finished or len(running) else 0.0,
+        "reward/success_total": acc["success_reward"],
+    }
+    for name, v in acc["phase"].items():
+        out[f"reward/phase_{name}_total"] = v
+    if acc["stds"]:
+        s = torch.cat(acc["stds"])
+        out.update({"noise/std_mean": float(s.mean()), "noise/std_min": float(s.min()), "noise/std_max": float(s.max())})
+    if noise.cfg.mode == "scan":
+        floor = noise.floor_value(time_grid(num_steps), 1.0 / num_steps, iteration)
+        out["noise/scan_alpha"] = noise.schedule.alpha(iteration)
+        out["noise/scan_floor_mean"] = float(floor.mean())
+    steps = float(acc["running_steps"] + sum(f[1] for f in finished))
+    out["rollout/env_steps"] = steps
+    out["time/rollout_s"] = wall
+    out["time/env_wait_s"] = acc["t_wait"]
+    out["time/policy_s"] = acc["t_policy"]
+    out["time/env_steps_per_s"] = steps / max(wall, 1e-9)
+    return out

@@ -19,13 +19,13 @@ import numpy as np
 import torch
 
 from savla import config as config_lib
-from savla.errors import SavlaError
+from savla.errors import LearnerLost, SavlaError
 from savla.models.checkpoint import load_policy
 from savla.models.noise import ExplorationNoise
 from savla.models.value import ValueHead
 from savla.rl.checkpoint import latest_checkpoint, load_head, load_rl_checkpoint, save_rl_checkpoint, set_global_rng_state
 from savla.rl.config import RLConfig
-from savla.rl.ppo import PPO, train_iteration
+from savla.rl.ppo import train_iteration
 from savla.rl.rollout import RolloutCollector, RolloutConfig
 from savla.utils.run_dir import MetricsLogger, prepare_run_dir
 
@@ -79,14 +79,14 @@ class RLParts:
     policy: Any
     noise: ExplorationNoise
     value: ValueHead
-    ppo: PPO
+    ppo: Any  # savla.rl.ppo.PPO, or RemoteLearners (engine.num_learners >= 1) with its interface
     collector: RolloutCollector
     update_gen: torch.Generator
 
 
 def build(cfg: RLConfig, policy: Any, specs: list[Any], steps_per_episode: int) -> RLParts:
     """Heads, optimisers, vector env, reward and collector around a loaded policy."""
-    from savla.rl.engines import make_collector
+    from savla.rl.engines import make_collector, make_learner
 
     if cfg.torch_threads:
         torch.set_num_threads(cfg.torch_threads)
@@ -98,7 +98,7 @@ def build(cfg: RLConfig, policy: Any, specs: list[Any], steps_per_episode: int) 
     width = int(policy.cfg.width)
     noise = ExplorationNoise(cfg.noise, width, int(policy.cfg.action_dim)).to(cfg.device)
     value = ValueHead(width, cfg.value).to(cfg.device)
-    ppo = PPO(policy, noise, value, cfg.ppo, n_exec=int(policy.cfg.n_exec))
+    ppo = make_learner(cfg, policy, noise, value)  # engine.num_learners: in this process or learner actors
     env_kwargs: dict[str, Any] = {"image_size": cfg.rollout.image_size}
     if cfg.rollout.suite != "tabletop":
         env_kwargs.update(suite=cfg.rollout.suite, fast_render=cfg.rollout.fast_render)
@@ -168,22 +168,54 @@ def train_rl(cfg: RLConfig, init: str | Path | None, out: str | Path, resume: bo
     ckpt_path: Path | None = latest_checkpoint(ckpt_root) if resume else None
     if ckpt_path is not None:
         metrics = json.loads((ckpt_path / "state.json").read_text()).get("metrics", {})
+    recoveries = 0
     try:
-        for it in range(start, cfg.iterations):
-            metrics = train_iteration(parts.collector, parts.ppo, it, parts.update_gen)
+        it = start
+        while it < cfg.iterations:
+            try:
+                metrics = train_iteration(parts.collector, parts.ppo, it, parts.update_gen)
+            except LearnerLost as err:
+                recoveries += 1
+                ckpt = latest_checkpoint(ckpt_root)
+                if ckpt is None or recoveries > cfg.engine.max_restarts:
+                    raise SavlaError(f"{err}; no checkpoint to rewind to or engine.max_restarts spent: "
+                                     f"fix the cause, then `savla train rl --out {out} --resume`") from err
+                log.warning("%s; rewinding to %s (%d/%d)", err, ckpt, recoveries, cfg.engine.max_restarts)
+                it = rewind(parts, ckpt, cfg.device, logger)
+                continue
             logger.log(it, metrics)
             log.info("iter %d success %.3f return %.3f kl %.4f", it, metrics.get("rollout/success_rate", math.nan),
                      metrics.get("rollout/return_mean", math.nan), metrics.get("train/approx_kl", math.nan))
-            done = it + 1
-            if done % cfg.checkpoint_every == 0 or done == cfg.iterations:
+            it += 1
+            if it % cfg.checkpoint_every == 0 or it == cfg.iterations:
                 ckpt_path = save_rl_checkpoint(
-                    ckpt_root, done, parts.policy, {"noise": parts.noise, "value": parts.value},
+                    ckpt_root, it, parts.policy, {"noise": parts.noise, "value": parts.value},
                     _trainer_state(parts), _public(metrics), cfg.keep_checkpoints,
                 )
     finally:
         logger.close()
         parts.collector.close()
+        if hasattr(parts.ppo, "close"):
+            parts.ppo.close()
     return {"iterations": cfg.iterations, "checkpoint": str(ckpt_path) if ckpt_path else None, **_public(metrics)}
+
+
+def rewind(parts: RLParts, ckpt: Path, device: str, logger: MetricsLogger) -> int:
+    """Put a running run back at checkpoint ``ckpt`` (weights, heads, optimisers, every RNG, the
+    collector's episode counter), restart its learner actors, drop the metrics logged after it;
+    returns the iteration to play next. Iterations replay as an uninterrupted run plays them."""
+    policy, heads, state, done = load_rl_checkpoint(ckpt, device=device)
+    parts.policy.load_state_dict(policy.state_dict())
+    load_head(parts.noise, heads, "noise")
+    load_head(parts.value, heads, "value")
+    if hasattr(parts.ppo, "restart"):
+        parts.ppo.restart()
+    parts.ppo.load_state_dict(state["ppo"])
+    parts.collector.load_state_dict(state["collector"])
+    parts.update_gen.set_state(state["update_gen"])
+    set_global_rng_state(state["global_rng"])
+    logger.truncate_after(done - 1)
+    return done
 
 
 def resolve_config(preset: str | Path | None, overrides: list[str], out: Path, resume: bool) -> RLConfig:

@@ -13,7 +13,7 @@ from typing import Any
 from savla.errors import SavlaError
 from savla.rl.engines.config import EngineConfig
 
-__all__ = ["EngineConfig", "make_collector", "make_env_groups", "require_ray"]
+__all__ = ["EngineConfig", "make_collector", "make_env_groups", "make_learner", "require_ray"]
 
 
 def require_ray() -> None:
@@ -44,30 +44,54 @@ def make_collector(cfg: Any, policy: Any, noise: Any, value: Any, specs: list[An
 
     colocated (and local): a :class:`~savla.rl.rollout.RolloutCollector` in this process over the
     engine's env groups. disaggregated: the same collector inside a rollout actor, driven through a
-    proxy that sends it the learner's weights before every rollout.
+    proxy that sends it the learner's weights before every rollout. env_worker: one such collector
+    per env worker over its own share of the envs, their rollouts merged.
     """
     if cfg.engine.kind == "ray" and cfg.engine.placement == "disaggregated":
         require_ray()
         from savla.rl.engines.rollout_actor import RemoteCollector
 
         return RemoteCollector(cfg, policy, noise, value, specs, steps_per_episode, env_kwargs)
+    if cfg.engine.kind == "ray" and cfg.engine.placement == "env_worker":
+        require_ray()
+        from savla.rl.engines.rollout_actor import ShardedCollector
+
+        return ShardedCollector(cfg, policy, noise, value, specs, steps_per_episode, env_kwargs)
     return build_local_collector(cfg, policy, noise, value, specs, steps_per_episode, env_kwargs)
 
 
+def make_learner(cfg: Any, policy: Any, noise: Any, value: Any) -> Any:
+    """The PPO update of an :class:`~savla.rl.config.RLConfig` run: in this process
+    (``engine.num_learners=0``) or in learner actors (DDP ranks when there are several)."""
+    from savla.rl.ppo import PPO
+
+    if cfg.engine.num_learners == 0:
+        return PPO(policy, noise, value, cfg.ppo, n_exec=int(policy.cfg.n_exec))
+    require_ray()
+    from savla.rl.engines.learners import RemoteLearners
+
+    return RemoteLearners(cfg, policy, noise, value)
+
+
 def build_local_collector(cfg: Any, policy: Any, noise: Any, value: Any, specs: list[Any], steps_per_episode: int,
-                          env_kwargs: dict[str, Any]) -> Any:
-    """A collector in this process; its env groups come from ``cfg.engine`` (``env_kwargs`` go to every env)."""
+                          env_kwargs: dict[str, Any], worker_specs: list[list[Any]] | None = None) -> Any:
+    """A collector in this process; its env groups come from ``cfg.engine`` (``env_kwargs`` go to every env).
+
+    ``worker_specs``: the episode pool of each env (default: ``specs`` dealt out by cell).
+    """
     from savla.rewards import make_reward
     from savla.rl.rollout import RolloutCollector
     from savla.rl.trainer import group_sizes
 
     sizes = group_sizes(cfg.rollout.num_envs, cfg.rollout.pipeline)
-    firsts = [[specs[i % len(specs)] for i in range(size)] for size in sizes]
+    pools = worker_specs or [[specs[i % len(specs)]] for i in range(sum(sizes))]
+    bounds = [sum(sizes[:g]) for g in range(len(sizes) + 1)]
+    firsts = [[pools[i][0] for i in range(bounds[g], bounds[g + 1])] for g in range(len(sizes))]
     vecs = make_env_groups(cfg.engine, firsts, int(policy.cfg.n_exec), asynchronous=cfg.rollout.asynchronous, **env_kwargs)
     rewards = [make_reward(cfg.reward.kind, size, cfg.reward.dense) for size in sizes]
     try:
         return RolloutCollector(vecs, policy, noise, value, rewards, specs, cfg.rollout, seed=cfg.seed,
-                                episode_steps=steps_per_episode)
+                                episode_steps=steps_per_episode, worker_specs=worker_specs)
     except BaseException:
         for v in vecs:
             v.close()

@@ -19,10 +19,18 @@ class EngineConfig:
     """Ray cluster to join (``auto`` or ``HOST:PORT`` of ``ray start --head``); None starts a private one."""
     num_env_workers: int = 2
     """Ray actors that step envs; each holds a share of ``rollout.num_envs`` (eval: of the episodes)."""
-    placement: Literal["colocated", "disaggregated"] = "colocated"
+    placement: Literal["colocated", "disaggregated", "env_worker"] = "colocated"
     """Where policy inference runs. colocated: in the learner process, batched over every env
     worker (no weight copies); disaggregated: in a rollout actor that holds a copy of the policy and
-    receives the learner's weights after each update, so the learner's device only trains."""
+    receives the learner's weights after each update, so the learner's device only trains;
+    env_worker: every env worker holds a policy copy and plays its share of the envs on its own
+    (inference and stepping in one process, no per-chunk round trips; weights broadcast per update)."""
+    num_learners: int = 0
+    """0: the PPO update runs in the ``savla train rl`` process. 1: in a learner actor. >= 2: that
+    many learner actors as torch.distributed (gloo) DDP ranks, each scoring a share of every
+    minibatch; gradients all-reduced, so the step equals one learner's."""
+    cpus_per_learner: float = 1.0
+    """Ray CPU resource each learner actor asks for."""
     max_restarts: int = 3
     """Times each env worker may be replaced after it dies; its running episodes are dropped and counted."""
     cpus_per_env_worker: float = 1.0
@@ -37,13 +45,17 @@ class EngineConfig:
     def __post_init__(self) -> None:
         if self.kind not in ("local", "ray"):
             raise ValueError(f"engine.kind must be local or ray, got {self.kind!r}")
-        if self.placement not in ("colocated", "disaggregated"):
-            raise ValueError(f"engine.placement must be colocated or disaggregated, got {self.placement!r}")
+        if self.placement not in ("colocated", "disaggregated", "env_worker"):
+            raise ValueError(f"engine.placement must be colocated, disaggregated or env_worker, got {self.placement!r}")
+        if self.num_learners < 0:
+            raise ValueError("engine.num_learners must be >= 0 (0 = the update runs in the trainer process)")
+        if self.num_learners and self.kind != "ray":
+            raise ValueError("engine.num_learners >= 1 runs learner actors on Ray; set engine.kind=ray (or num_learners=0)")
         if self.num_env_workers < 1:
             raise ValueError("engine.num_env_workers must be >= 1")
         if self.max_restarts < 0:
             raise ValueError("engine.max_restarts must be >= 0")
-        if self.cpus_per_env_worker < 0 or self.cpus_per_rollout_worker < 0:
-            raise ValueError("engine.cpus_per_env_worker and cpus_per_rollout_worker must be >= 0")
+        if min(self.cpus_per_env_worker, self.cpus_per_rollout_worker, self.cpus_per_learner) < 0:
+            raise ValueError("engine.cpus_per_env_worker, cpus_per_rollout_worker and cpus_per_learner must be >= 0")
         if self.num_cpus is not None and self.num_cpus < 1:
             raise ValueError("engine.num_cpus must be >= 1 (or null = every core)")

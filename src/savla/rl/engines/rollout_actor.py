@@ -1,4 +1,5 @@
-"""Disaggregated placement: policy inference in a rollout actor, the PPO update in the learner.
+"""Policy inference away from the learner: one rollout actor (``disaggregated``) or every env
+worker (``env_worker``), each with a policy copy fed the learner's weights before every rollout.
 
 The rollout actor holds a copy of the policy and heads and the usual in-process
 :class:`~savla.rl.rollout.RolloutCollector` over Ray env workers; the learner holds the
@@ -7,17 +8,31 @@ originals and trains them. Before every rollout the learner broadcasts the weigh
 actor samples from exactly the policy being trained. The buffer (cached prefixes included) comes
 back by value. Collector state (RNGs, episode counter) lives in the actor and travels with the
 learner's checkpoints, so ``--resume`` works the same as on the other placements.
+
+``env_worker``: :class:`ShardedCollector` starts ``engine.num_env_workers`` rollout actors, each
+with a contiguous share of ``rollout.num_envs`` stepped in its own process (no env-worker
+actors behind it, so no per-chunk round trips) and its own seed; their buffers are joined env by
+env and their tallies merged, so the learner sees one rollout of all the envs. A shard that dies
+is replaced (``engine.max_restarts``); its iteration is lost, and its envs' episodes are counted
+as dropped (one per env).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import logging
 from typing import Any
 
 import ray
 import torch
+from ray.exceptions import RayActorError
+
+from savla.errors import SavlaError
+from savla.rl.buffer import RolloutBuffer
+from savla.rl.rollout import merge_tallies, partition_specs, rollout_stats
 
 from savla.rl.engines.ray_engine import acquire_cluster, check_cpus, release_cluster
+from savla.rl.engines.ray_engine import split
 from savla.rl.engines.transfer import (
     load_heads,
     load_trainable,
@@ -27,12 +42,14 @@ from savla.rl.engines.transfer import (
     unpack_policy,
 )
 
+log = logging.getLogger(__name__)
+
 
 class RolloutWorker:
     """A Ray actor running the collector with its own copy of the policy and heads."""
 
     def __init__(self, cfg: Any, policy_pack: dict[str, Any], heads_pack: dict[str, Any], specs: list[Any], steps: int,
-                 env_kwargs: dict[str, Any]) -> None:
+                 env_kwargs: dict[str, Any], worker_specs: list[list[Any]] | None = None) -> None:
         from savla.models.noise import ExplorationNoise
         from savla.models.value import ValueHead
         from savla.rl.engines import build_local_collector
@@ -46,7 +63,7 @@ class RolloutWorker:
         self.value = ValueHead(width, cfg.value).to(cfg.device)
         load_heads(self.noise, self.value, heads_pack)
         inner = dataclasses.replace(cfg, engine=dataclasses.replace(cfg.engine, placement="colocated"))
-        self.collector = build_local_collector(inner, self.policy, self.noise, self.value, specs, steps, env_kwargs)
+        self.collector = build_local_collector(inner, self.policy, self.noise, self.value, specs, steps, env_kwargs, worker_specs)
 
     def load_weights(self, weights: dict[str, Any]) -> None:
         load_trainable(self.policy, weights["policy"])
@@ -54,6 +71,9 @@ class RolloutWorker:
 
     def collect(self, iteration: int) -> tuple[Any, dict[str, float]]:
         return self.collector.collect(iteration)
+
+    def collect_raw(self, iteration: int) -> tuple[Any, dict[str, Any], float]:
+        return self.collector.collect_raw(iteration)
 
     def state_dict(self) -> dict[str, Any]:
         return self.collector.state_dict()
@@ -97,4 +117,104 @@ class RemoteCollector:
             ray.get(self.actor.close.remote())
         finally:
             ray.kill(self.actor, no_restart=True)
+            release_cluster()
+
+
+class ShardedCollector:
+    """``placement=env_worker``: every env worker a rollout actor over its share of the envs."""
+
+    def __init__(self, cfg: Any, policy: Any, noise: Any, value: Any, specs: list[Any], steps: int, env_kwargs: dict[str, Any]) -> None:
+        e = cfg.engine
+        if e.num_env_workers > cfg.rollout.num_envs:
+            raise SavlaError(f"{e.num_env_workers} env workers for {cfg.rollout.num_envs} envs; raise rollout.num_envs "
+                             "or lower engine.num_env_workers")
+        if cfg.rollout.pipeline:
+            raise SavlaError("rollout.pipeline overlaps inference with remote env steps; with engine.placement=env_worker "
+                             "each worker does both in one process: set rollout.pipeline=false")
+        acquire_cluster(e)
+        try:
+            check_cpus(e.num_env_workers * e.cpus_per_env_worker, f"{e.num_env_workers} env workers (with inference)")
+        except BaseException:
+            release_cluster()
+            raise
+        self.cfg, self.specs, self.steps, self.env_kwargs = cfg, specs, steps, env_kwargs
+        self.policy, self.noise, self.value = policy, noise, value
+        pools = partition_specs(specs, cfg.rollout.num_envs)  # the same pool per env as one collector would use
+        self.slices = split(cfg.rollout.num_envs, e.num_env_workers)
+        self.pools = [pools[lo:hi] for lo, hi in self.slices]
+        self.restarts = [0] * e.num_env_workers
+        self._actor_cls = ray.remote(RolloutWorker).options(num_cpus=e.cpus_per_env_worker, max_restarts=0)
+        self.actors = [self._spawn(k) for k in range(e.num_env_workers)]
+
+    def _shard_cfg(self, k: int) -> Any:
+        """Shard ``k``'s run config: its envs in its own process, its own seed (replacements get new ones)."""
+        lo, hi = self.slices[k]
+        rollout = dataclasses.replace(self.cfg.rollout, num_envs=hi - lo, asynchronous=False, pipeline=False)
+        seed = self.cfg.seed + 10_007 * (k + 1) + 1_000_003 * self.restarts[k]
+        return dataclasses.replace(self.cfg, seed=seed, rollout=rollout, engine=dataclasses.replace(self.cfg.engine, kind="local"))
+
+    def _spawn(self, k: int) -> Any:
+        return self._actor_cls.remote(self._shard_cfg(k), pack_policy(self.policy), pack_heads(self.noise, self.value),
+                                      self.specs, self.steps, self.env_kwargs, self.pools[k])
+
+    def collect(self, iteration: int) -> tuple[Any, dict[str, float]]:
+        import time
+
+        start = time.perf_counter()
+        weights = ray.put({"policy": trainable_weights(self.policy), "heads": pack_heads(self.noise, self.value)})
+        refs = []
+        for a in self.actors:
+            a.load_weights.remote(weights)  # in order: collect_raw sees these weights
+            refs.append(a.collect_raw.remote(iteration))
+        buffers, tallies, dropped = [], [], 0
+        for k, ref in enumerate(refs):
+            try:
+                buf, acc, _ = ray.get(ref)
+            except RayActorError as err:
+                dropped += self._replace(k, err)
+                continue
+            buffers.append(buf)
+            tallies.append(acc)
+        if not buffers:
+            raise SavlaError("every env worker died in this iteration; check the workers' logs")
+        acc = merge_tallies(tallies)
+        acc["dropped"] += dropped
+        stats = rollout_stats(acc, self.noise, int(self.policy.cfg.num_steps), iteration, time.perf_counter() - start)
+        return RolloutBuffer.concat_envs(buffers), stats
+
+    def _replace(self, k: int, err: Exception) -> int:
+        """A fresh shard ``k`` on the learner's current weights; returns the episodes lost (one per env)."""
+        self.restarts[k] += 1
+        if self.restarts[k] > self.cfg.engine.max_restarts:
+            raise SavlaError(f"env worker {k} died {self.restarts[k]} times (last: {type(err).__name__}); "
+                             "check the workers' logs or raise engine.max_restarts") from err
+        log.warning("env worker %d died (%s); starting a replacement (%d/%d)", k, type(err).__name__,
+                    self.restarts[k], self.cfg.engine.max_restarts)
+        try:
+            ray.kill(self.actors[k], no_restart=True)
+        except RayActorError:
+            pass
+        self.actors[k] = self._spawn(k)
+        lo, hi = self.slices[k]
+        return hi - lo
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"shards": ray.get([a.state_dict.remote() for a in self.actors]), "restarts": list(self.restarts)}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        for k, restarts in enumerate(state["restarts"]):
+            if restarts != self.restarts[k]:  # a replaced shard plays under its replacement's seed
+                self.restarts[k] = restarts
+                ray.kill(self.actors[k], no_restart=True)
+                self.actors[k] = self._spawn(k)
+        ray.get([a.load_state_dict.remote(s) for a, s in zip(self.actors, state["shards"])])
+
+    def close(self) -> None:
+        try:
+            ray.get([a.close.remote() for a in self.actors])
+        except RayActorError:
+            pass
+        finally:
+            for a in self.actors:
+                ray.kill(a, no_restart=True)
             release_cluster()

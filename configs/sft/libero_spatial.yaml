@@ -1,0 +1,14 @@
+# SFT on scripted-expert LIBERO-spatial demos (python -m savla.envs.libero.demos ... --image-size 64
+# --fast-render), fusion off. Success is measured afterwards with `savla eval --suite libero_spatial`
+# in the LIBERO environment (fast_render=true, as the demos were rendered).
+policy:
+  vision: efficientnet
+  fusion: off
+steps: 3000
+batch_size: 64
+lr: 5.0e-4
+ema_decay: 0.995
+warmup_steps: 200
+val_every: 500
+ckpt_every: 500
+final_eval_episodes: 0   # the tabletop evaluator does not apply; see the comment above
