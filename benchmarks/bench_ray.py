@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/bench_ray.py [--chunks 200] [--rollout-iterations 2]
 
 Ray must stay on loopback here, so the script re-runs itself inside a fresh network namespace
-with only ``lo`` up (root needed; see ``savla.rl.engines.netns``) and measures every
+with only ``lo`` up (root needed; see ``savla.engines.netns``) and measures every
 configuration there, local ones included, against one Ray start. Rows:
 
 - ``bare``: random action chunks through the engine's env groups (``make_env_groups``), one call
@@ -12,7 +12,8 @@ configuration there, local ones included, against one Ray start. Rows:
   placement colocated), the rate an RL iteration's rollout reaches.
 
 ``local``: one subprocess per env (``AsyncVectorEnv``). ``ray xW``: W env-worker actors sharing
-the envs. Prints a markdown table; run it on a quiet machine and report ``uptime`` beside it.
+the envs. ``ray xW env_worker``: the same actors each running inference for its own envs
+(``engine.placement=env_worker``; rollout row only, its env stepping is ``ray xW``'s). Prints a markdown table; run it on a quiet machine and report ``uptime`` beside it.
 """
 
 from __future__ import annotations
@@ -29,8 +30,9 @@ from typing import Any
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-# (label, engine kind, total envs, Ray env workers)
-CONFIGS = [("local", "local", 1, 1), ("ray x1", "ray", 1, 1), ("local", "local", 2, 2), ("ray x1", "ray", 2, 1), ("ray x2", "ray", 2, 2)]
+# (label, engine kind, total envs, Ray env workers, placement)
+CONFIGS = [("local", "local", 1, 1, "colocated"), ("ray x1", "ray", 1, 1, "colocated"), ("local", "local", 2, 2, "colocated"),
+           ("ray x1", "ray", 2, 1, "colocated"), ("ray x2", "ray", 2, 2, "colocated"), ("ray x2 env_worker", "ray", 2, 2, "env_worker")]
 
 
 def bare_rate(kind: str, num_envs: int, workers: int, chunks: int, n_exec: int) -> float:
@@ -65,14 +67,14 @@ def bare_rate(kind: str, num_envs: int, workers: int, chunks: int, n_exec: int) 
         vec.close()
 
 
-def rollout_rate(kind: str, num_envs: int, workers: int, iterations: int, policy_dir: Path) -> float:
+def rollout_rate(kind: str, num_envs: int, workers: int, iterations: int, policy_dir: Path, placement: str = "colocated") -> float:
     """Env steps/s of the RL collector (tiny policy, one episode per iteration)."""
     from savla import config as config_lib
     from savla.models.checkpoint import load_policy
     from savla.rl.config import RLConfig
     from savla.rl.trainer import build, episode_steps, training_specs
 
-    cfg = config_lib.resolve(RLConfig, None, [f"engine.kind={kind}", f"engine.num_env_workers={workers}",
+    cfg = config_lib.resolve(RLConfig, None, [f"engine.kind={kind}", f"engine.num_env_workers={workers}", f"engine.placement={placement}",
                                               f"rollout.num_envs={num_envs}", "rollout.perturb=[none]", "rollout.train_subset=1"])
     specs = training_specs(cfg.rollout)
     parts = build(cfg, load_policy(policy_dir), specs, episode_steps(cfg.rollout, specs[0].task))
@@ -99,7 +101,7 @@ def tiny_policy(root: Path) -> Path:
 def inside(args: argparse.Namespace) -> None:
     import ray
 
-    from savla.rl.engines.ray_engine import start_private_cluster
+    from savla.engines.cluster import start_private_cluster
 
     start_private_cluster(2, "savla-bench")
     from savla.models.policy import PolicyConfig
@@ -108,10 +110,13 @@ def inside(args: argparse.Namespace) -> None:
     rows: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory() as tmp:
         policy = tiny_policy(Path(tmp))
-        for label, kind, n, w in CONFIGS:
-            row = {"engine": label, "envs": n, "bare_env_steps_per_s": bare_rate(kind, n, w, args.chunks, n_exec)}
+        for label, kind, n, w, placement in CONFIGS:
+            if placement != "colocated" and not args.rollout_iterations:
+                continue
+            row: dict[str, Any] = {"engine": label, "envs": n}
+            row["bare_env_steps_per_s"] = bare_rate(kind, n, w, args.chunks, n_exec) if placement == "colocated" else None
             if args.rollout_iterations:
-                row["rollout_env_steps_per_s"] = rollout_rate(kind, n, w, args.rollout_iterations, policy)
+                row["rollout_env_steps_per_s"] = rollout_rate(kind, n, w, args.rollout_iterations, policy, placement)
             rows.append(row)
             print(json.dumps(row), file=sys.stderr, flush=True)
     ray.shutdown()
@@ -123,8 +128,9 @@ def table(rows: list[dict[str, Any]]) -> str:
     lines = ["| engine | envs | bare env-steps/s | vs local | rollout env-steps/s | vs local |", "|---|---:|---:|---:|---:|---:|"]
     for r in rows:
         b = base[r["envs"]]
-        roll = r.get("rollout_env_steps_per_s")
-        lines.append(f"| {r['engine']} | {r['envs']} | {r['bare_env_steps_per_s']:.0f} | {r['bare_env_steps_per_s'] / b['bare_env_steps_per_s']:.2f} | "
+        roll, bare = r.get("rollout_env_steps_per_s"), r["bare_env_steps_per_s"]
+        lines.append(f"| {r['engine']} | {r['envs']} | "
+                     + (f"{bare:.0f} | {bare / b['bare_env_steps_per_s']:.2f} | " if bare else "- | - | ")
                      + (f"{roll:.0f} | {roll / b['rollout_env_steps_per_s']:.2f} |" if roll else "- | - |"))
     return "\n".join(lines)
 
@@ -139,7 +145,7 @@ def main() -> None:
         inside(args)
         return
     sys.path.insert(0, str(ROOT / "src"))
-    from savla.rl.engines.netns import netns_available, run_in_netns
+    from savla.engines.netns import netns_available, run_in_netns
 
     if not netns_available():
         sys.exit("bench_ray needs `ip netns` (root) to keep Ray on loopback")

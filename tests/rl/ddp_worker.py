@@ -6,8 +6,8 @@ import os
 from pathlib import Path
 
 import torch
-
 from double import DoublePolicy
+
 from savla.models.noise import ExplorationNoise, NoiseConfig
 from savla.models.value import ValueHead
 from savla.rl.buffer import RolloutBuffer, Transitions

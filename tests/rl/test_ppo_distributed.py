@@ -11,7 +11,6 @@ from __future__ import annotations
 import pytest
 import torch
 import torch.multiprocessing as mp
-
 from ddp_worker import rank_main, toy_run, trained_weights
 
 

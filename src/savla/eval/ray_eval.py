@@ -17,7 +17,7 @@ import itertools
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from savla.rl.engines.config import EngineConfig
+from savla.engines.config import EngineConfig
 
 
 def episodes_runner(engine: EngineConfig, policy: Any) -> Callable[..., list[Any]]:
@@ -27,7 +27,7 @@ def episodes_runner(engine: EngineConfig, policy: Any) -> Callable[..., list[Any
 
     if engine.kind == "local":
         return evaluate
-    from savla.rl.engines import require_ray
+    from savla.engines import require_ray
 
     require_ray()
     return functools.partial(ray_evaluate, engine=engine, policy=policy)
@@ -37,7 +37,7 @@ class EvalWorker:
     """A Ray actor that evaluates one shard of episodes."""
 
     def __init__(self, policy_pack: dict[str, Any]) -> None:
-        from savla.rl.engines.transfer import unpack_policy
+        from savla.engines.transfer import unpack_policy
 
         self.policy = unpack_policy(policy_pack)
 
@@ -71,8 +71,8 @@ def ray_evaluate(
     """
     import ray
 
-    from savla.rl.engines.ray_engine import acquire_cluster, release_cluster, split
-    from savla.rl.engines.transfer import pack_policy
+    from savla.engines.cluster import acquire_cluster, release_cluster, split
+    from savla.engines.transfer import pack_policy
 
     if not specs:
         return []

@@ -10,18 +10,10 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
-from savla.errors import SavlaError
-from savla.rl.engines.config import EngineConfig
+from savla.engines import require_ray
+from savla.engines.config import EngineConfig
 
 __all__ = ["EngineConfig", "make_collector", "make_env_groups", "make_learner", "require_ray"]
-
-
-def require_ray() -> None:
-    """Fail with the install hint when ``engine.kind=ray`` is asked for without Ray."""
-    try:
-        import ray  # noqa: F401
-    except ImportError:
-        raise SavlaError("engine.kind=ray needs Ray: pip install 'savla[ray]'") from None
 
 
 def make_env_groups(engine: EngineConfig, firsts: Sequence[Sequence[Any]], n_exec: int, *, asynchronous: bool,

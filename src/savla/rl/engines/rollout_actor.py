@@ -27,13 +27,8 @@ import ray
 import torch
 from ray.exceptions import RayActorError
 
-from savla.errors import SavlaError
-from savla.rl.buffer import RolloutBuffer
-from savla.rl.rollout import merge_tallies, partition_specs, rollout_stats
-
-from savla.rl.engines.ray_engine import acquire_cluster, check_cpus, release_cluster
-from savla.rl.engines.ray_engine import split
-from savla.rl.engines.transfer import (
+from savla.engines.cluster import acquire_cluster, check_cpus, release_cluster, split
+from savla.engines.transfer import (
     load_heads,
     load_trainable,
     pack_heads,
@@ -41,6 +36,9 @@ from savla.rl.engines.transfer import (
     trainable_weights,
     unpack_policy,
 )
+from savla.errors import SavlaError
+from savla.rl.buffer import RolloutBuffer
+from savla.rl.rollout import merge_tallies, partition_specs, rollout_stats
 
 log = logging.getLogger(__name__)
 
