@@ -40,3 +40,34 @@ def test_ppo_moves_chunks_towards_the_reward(mode: str) -> None:
         buf.add(prefix, s.chain, s.stochastic, s.log_prob, values, r, ones, ones, torch.zeros(64))
         ppo.update(buf.finish(0.99, 0.95), train_step=it, generator=gen)
     assert sum(history[-3:]) / 3 > sum(history[:3]) / 3 + 0.1, history
+
+
+def test_critic_warmup_trains_only_the_value_head_then_the_policy() -> None:
+    torch.manual_seed(0)
+    policy = DoublePolicy()
+    noise = ExplorationNoise(NoiseConfig(mode="flow_noise"), policy.cfg.dim, 7)
+    value = ValueHead(policy.cfg.dim, None)
+    ppo = PPO(policy, noise, value, PPOConfig(lr_policy=3e-3, lr_value=1e-3, critic_warmup_iterations=2), n_exec=5)
+    gen = torch.Generator().manual_seed(0)
+    obs = torch.randn(32, policy.cfg.obs_dim, generator=gen)
+
+    def snapshot(module: torch.nn.Module) -> list[torch.Tensor]:
+        return [p.detach().clone() for p in module.parameters() if p.requires_grad]
+
+    def changed(before: list[torch.Tensor], module: torch.nn.Module) -> bool:
+        return any(not torch.equal(a, b) for a, b in zip(before, snapshot(module)))
+
+    for it, warm in [(0, True), (1, True), (2, False)]:
+        with torch.no_grad():
+            prefix = policy.encode_prefix(obs)
+            s = sample_chain(policy, noise, prefix, batch=32, n_exec=5, train_step=it, generator=gen)
+            values = value(prefix.pooled)
+        buf = RolloutBuffer(32)
+        ones = torch.ones(32, dtype=torch.bool)
+        buf.add(prefix, s.chain, s.stochastic, s.log_prob, values, -s.actions[:, :5].pow(2).mean(dim=(1, 2)), ones, ones,
+                torch.zeros(32))
+        pol, noi, val = snapshot(policy), snapshot(noise), snapshot(value)
+        stats = ppo.update(buf.finish(0.99, 0.95), train_step=it, generator=gen)
+        assert stats["train/critic_only"] == float(warm)
+        assert changed(val, value)
+        assert changed(pol, policy) != warm and changed(noi, noise) != warm

@@ -72,6 +72,9 @@ class PPOConfig:
     """Minibatches per epoch."""
     target_kl: float | None = None
     """Stop the epoch loop once approx-KL exceeds this; None never stops early."""
+    critic_warmup_iterations: int = 0
+    """Train only the value head for this many first iterations: a fresh critic's advantages are
+    noise, and PPO steps on them move a pretrained expert away from its demos for nothing."""
 
     def __post_init__(self) -> None:
         if not 0 < self.gamma <= 1 or not 0 <= self.gae_lambda <= 1:
@@ -87,6 +90,8 @@ class PPOConfig:
             raise ValueError("update_epochs and num_minibatches must be >= 1")
         if self.target_kl is not None and self.target_kl <= 0:
             raise ValueError("target_kl must be positive (or null)")
+        if self.critic_warmup_iterations < 0:
+            raise ValueError("critic_warmup_iterations must be >= 0")
 
 
 # ====================================================================== loss
@@ -195,6 +200,7 @@ class PPO:
                              "collect more per iteration or lower ppo.num_minibatches / engine.num_learners")
         sums: dict[str, float] = {}
         count, first_ratio_dev, stopped = 0, None, False
+        critic_only = train_step < cfg.critic_warmup_iterations
         for epoch in range(cfg.update_epochs):
             perm = torch.randperm(n, generator=generator)
             for start in range(0, n - mb_size + 1, mb_size):
@@ -212,7 +218,8 @@ class PPO:
                 (loss * share).backward()
                 gn_pi = nn.utils.clip_grad_norm_(self.policy_params + self.noise_params, cfg.max_grad_norm)
                 gn_v = nn.utils.clip_grad_norm_(list(self.value.parameters()), cfg.max_grad_norm)
-                self.policy_opt.step()
+                if not critic_only:
+                    self.policy_opt.step()
                 self.value_opt.step()
                 stats = self._combine({k: float(v) for k, v in stats.items()}, len(idx) / mb_size)
                 if first_ratio_dev is None:
@@ -221,7 +228,7 @@ class PPO:
                 for k, v in stats.items():
                     sums[k] = sums.get(k, 0.0) + v
                 count += 1
-            if cfg.target_kl is not None and sums.get("approx_kl", 0.0) / max(count, 1) > cfg.target_kl:
+            if not critic_only and cfg.target_kl is not None and sums.get("approx_kl", 0.0) / max(count, 1) > cfg.target_kl:
                 log.info("early stop at epoch %d: approx_kl %.4f > %.4f", epoch, sums["approx_kl"] / count, cfg.target_kl)
                 stopped = True
                 break
@@ -232,6 +239,7 @@ class PPO:
         out["train/first_ratio_max_dev"] = float(first_ratio_dev or 0.0)
         out["train/minibatches"] = float(count)
         out["train/early_stop"] = float(stopped)
+        out["train/critic_only"] = float(critic_only)
         return out
 
     def _combine(self, stats: dict[str, float], weight: float) -> dict[str, float]:
