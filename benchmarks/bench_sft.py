@@ -2,7 +2,7 @@
 
     MUJOCO_GL=egl .venv/bin/python benchmarks/bench_sft.py --data runs/demos/tabletop_600.hdf5 \
         [--config configs/sft/default.yaml] [--slice 500] [--target 0.8] [--episodes 3] \
-        [--out runs/bench/sft] [key=value ...]
+        [--out runs/bench/sft] [--until STEP] [key=value ...]
 
 Trains in slices of ``--slice`` optimiser steps (``run_sft(stop_at=...)`` + exact resume, so the
 sliced run is the same run as an uninterrupted one), and after each slice evaluates the EMA weights
@@ -50,6 +50,8 @@ def main() -> None:
     ap.add_argument("--target", type=float, default=0.8)
     ap.add_argument("--episodes", type=int, default=3, help="evaluation episodes per task")
     ap.add_argument("--stop-at-target", action="store_true", help="stop at the first slice that reaches --target")
+    ap.add_argument("--until", type=int, default=None,
+                    help="stop after this step (the schedule still spans `steps`: a matched prefix of a longer run)")
     ap.add_argument("overrides", nargs="*", metavar="key=value")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
@@ -62,9 +64,10 @@ def main() -> None:
     rows, train_s, reached = [], 0.0, None
     resume = (out / "checkpoints" / "last" / TRAIN_STATE).is_file()
     step = 0
-    while step < cfg.steps:
+    end = cfg.steps if args.until is None else min(args.until, cfg.steps)
+    while step < end:
         t0 = time.perf_counter()
-        summary = run_sft(cfg, list(args.data), out, resume=resume, stop_at=min(step + args.slice, cfg.steps))
+        summary = run_sft(cfg, list(args.data), out, resume=resume, stop_at=min(step + args.slice, end))
         train_s += time.perf_counter() - t0
         resume, step = True, int(summary["steps"])
         res = evaluate_success(ema_policy(out / "checkpoints" / "last"), tasks, args.episodes)

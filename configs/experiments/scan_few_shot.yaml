@@ -17,7 +17,8 @@ scales:
     demo_episodes: 120
     spatial_preset: configs/spatial/quick.yaml
     sft_overrides: [steps=800, batch_size=32, warmup_steps=100, val_every=0, ckpt_every=400, final_eval_episodes=0]
-    rl_overrides: [iterations=20, checkpoint_every=5, keep_checkpoints=5, rollout.num_envs=8, rollout.max_steps=100, noise.scan_steps=20]
+    rl_overrides: [iterations=20, checkpoint_every=5, keep_checkpoints=5, rollout.num_envs=16, rollout.max_steps=100, noise.scan_steps=20,
+                   ppo.critic_warmup_iterations=3, ppo.target_kl=0.05]   # value head first; stop an update that moves the expert far
     curve_every: 5
     few_shot_eval: true
     eval: {perturb: "camera:1-5,robot_init:1-5", curve_perturb: "camera:3,robot_init:3", samples_per_cell: 1, epochs: 1, num_envs: 2, max_steps: 100, videos: 1}

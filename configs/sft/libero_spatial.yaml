@@ -4,7 +4,7 @@
 policy:
   vision: efficientnet
   fusion: off
-steps: 3000
+steps: 5000
 batch_size: 64
 lr: 5.0e-4
 ema_decay: 0.995
