@@ -33,7 +33,7 @@ class QuickstartConfig:
     spatial_preset: str = "configs/spatial/quick.yaml"
     spatial_overrides: list[str] = field(default_factory=list)
     sft_preset: str = "configs/sft/quick.yaml"
-    sft_overrides: list[str] = field(default_factory=lambda: ["policy.fusion=on", "steps=800", "final_eval_episodes=0"])
+    sft_overrides: list[str] = field(default_factory=lambda: ["policy.fusion=on", "steps=1500", "final_eval_episodes=0"])
     rl_preset: str = "configs/rl/scan_dense.yaml"
     rl_overrides: list[str] = field(default_factory=lambda: ["iterations=4"])
     eval_perturb: str = "camera:1-5,robot_init:1-5"  # the method's spatial-perturbation families
