@@ -87,7 +87,8 @@ def test_camera_task_changes_only_the_agentview(spatial) -> None:
     ref, *_ = base_env.step(still)
     env = make_libero_env(name, suite=SUITE, image_size=SIZE)
     try:
-        obs, info = env.reset(options={"sample": 0})
+        # the base env's reset seed: the same fixture poses, so only the camera differs
+        obs, info = env.reset(seed=0, options={"sample": 0})
         # two envs in one process: each must still render its own scene and camera
         again, *_ = base_env.step(still)
         assert np.abs(again["agentview"].astype(float) - ref["agentview"]).mean() < 5.0
