@@ -101,3 +101,18 @@ def test_real_policy_rescoring_matches_rollout() -> None:
     ev.log_prob.sum().backward()
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in params)
     assert all(p.grad is None for n, p in policy.named_parameters() if not n.startswith("expert."))
+
+
+def test_log_prob_terms_sum_to_the_chain_log_prob() -> None:
+    from savla.rl.ppo import ratio_factors
+
+    policy, noise, prefix = _setup("scan")
+    s = sample_chain(policy, noise, prefix, batch=6, n_exec=5, train_step=3, stochastic_steps="one",
+                     generator=torch.Generator().manual_seed(1))
+    ev = chain_log_prob(policy, noise, prefix, s.chain, s.stochastic, n_exec=5, train_step=3)
+    torch.testing.assert_close(ev.terms.sum(dim=(1, 2, 3)), s.log_prob, rtol=1e-5, atol=1e-4)
+    steps, mask = ratio_factors(ev.terms, s.stochastic, "step")
+    assert steps.shape == (6, policy.cfg.num_steps) and bool((steps[~mask] == 0).all())
+    dims, dmask = ratio_factors(ev.terms, s.stochastic, "dim")
+    assert dims.shape == (6, policy.cfg.num_steps * 5 * policy.cfg.action_dim)
+    assert int(dmask.sum()) == 6 * 5 * policy.cfg.action_dim  # one stochastic step per chunk

@@ -13,13 +13,14 @@ from savla.rl.chain import sample_chain
 from savla.rl.ppo import PPO, PPOConfig
 
 
-@pytest.mark.parametrize("mode", ["sde", "flow_noise"])
-def test_ppo_moves_chunks_towards_the_reward(mode: str) -> None:
+@pytest.mark.parametrize("mode,level", [("sde", "chunk"), ("flow_noise", "chunk"), ("scan", "step"), ("sde", "dim")])
+def test_ppo_moves_chunks_towards_the_reward(mode: str, level: str) -> None:
     torch.manual_seed(0)
     policy = DoublePolicy()
     noise = ExplorationNoise(NoiseConfig(mode=mode, sde_a=0.5), policy.cfg.dim, 7)
     value = ValueHead(policy.cfg.dim, None)
-    ppo = PPO(policy, noise, value, PPOConfig(lr_policy=3e-3, lr_value=1e-3, num_minibatches=2, update_epochs=2), n_exec=5)
+    ppo = PPO(policy, noise, value, PPOConfig(lr_policy=3e-3, lr_value=1e-3, num_minibatches=2, update_epochs=2,
+                                                       ratio_level=level), n_exec=5)
     gen = torch.Generator().manual_seed(0)
     obs = torch.randn(64, policy.cfg.obs_dim, generator=gen)
     target = torch.full((5, 7), 0.8)

@@ -50,3 +50,29 @@ def test_ratio_one_gives_zero_normalised_policy_loss() -> None:
     loss, stats = _loss([1.0, 1.0, 1.0, 1.0], [1.0, -2.0, 3.0, 0.5], PPOConfig(vf_coef=0.0))
     assert abs(loss.item()) < 1e-6 and stats["ratio_max_dev"].item() == 0.0
     assert math.isclose(stats["clipfrac"].item(), 0.0)
+
+
+def test_factor_level_ratios_clip_each_factor_and_average_per_decision() -> None:
+    cfg = PPOConfig(norm_adv=False, vf_coef=0.0)
+    # decision 0 (A = 1): factor ratios 1.5 (clipped at 1.2) and 0.9; decision 1 (A = -1): 0.5
+    # (clipped at 0.8) and a masked-out factor whose ratio must not count
+    ratio = torch.tensor([[1.5, 0.9], [0.5, 7.0]])
+    mask = torch.tensor([[True, True], [True, False]])
+    z = torch.zeros(2)
+    loss, stats = ppo_loss(ratio.log(), torch.zeros(2, 2), torch.tensor([1.0, -1.0]), z, z, z, z, cfg, mask=mask)
+    expected = (-(1.2 + 0.9) / 2 + 0.8) / 2
+    assert loss.item() == pytest.approx(expected, rel=1e-5)
+    assert stats["clipfrac"].item() == pytest.approx(2 / 3)
+    assert stats["ratio_max_dev"].item() == pytest.approx(0.5)
+    # approx-KL is the decision's: the factors' log-ratios summed (1.5 * 0.9 and 0.5)
+    chunk = torch.tensor([1.5 * 0.9, 0.5])
+    assert stats["approx_kl"].item() == pytest.approx(((chunk - 1) - chunk.log()).mean().item(), rel=1e-5)
+
+
+def test_one_factor_per_decision_equals_the_chunk_ratio() -> None:
+    cfg = PPOConfig(norm_adv=False, vf_coef=0.0)
+    lp = torch.log(torch.tensor([1.5, 0.5, 0.9]))
+    adv, z = torch.tensor([1.0, -1.0, 2.0]), torch.zeros(3)
+    chunk, _ = ppo_loss(lp, z, adv, z, z, z, z, cfg)
+    factored, _ = ppo_loss(lp[:, None], z[:, None], adv, z, z, z, z, cfg)
+    assert factored.item() == pytest.approx(chunk.item(), rel=1e-6)

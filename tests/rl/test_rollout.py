@@ -95,9 +95,11 @@ def test_chunk_boundaries_termination_and_truncation(pipeline: bool) -> None:
     assert stats["rollout/env_steps"] == 7 + 7 + 12 + 5
 
 
-def test_first_minibatch_ratio_is_one_and_update_moves_policy() -> None:
+@pytest.mark.parametrize("level", ["chunk", "step", "dim"])
+def test_first_minibatch_ratio_is_one_and_update_moves_policy(level: str) -> None:
     col = _collector(mode="flow_noise")
-    ppo = PPO(col.policy, col.noise, col.value, PPOConfig(lr_policy=1e-3, num_minibatches=2, update_epochs=2), n_exec=5)
+    ppo = PPO(col.policy, col.noise, col.value,
+              PPOConfig(lr_policy=1e-3, num_minibatches=2, update_epochs=2, ratio_level=level), n_exec=5)
     before = [p.clone() for p in col.policy.parameters()]
     try:
         stats = train_iteration(col, ppo, 0, torch.Generator().manual_seed(0))

@@ -55,6 +55,7 @@ class ChainEval:
     log_prob: torch.Tensor  # (B,)
     entropy: torch.Tensor  # (B,) Gaussian entropy of the stochastic steps' executed part
     std: torch.Tensor  # (B, K, H, A)
+    terms: torch.Tensor  # (B, K, n_exec, A) per-dimension log-densities (0 on deterministic steps); sum = log_prob
 
 
 def time_grid(num_steps: int) -> torch.Tensor:
@@ -88,6 +89,21 @@ def step_gaussians(
     return mu, std
 
 
+def gaussian_log_prob_terms(
+    x_next: torch.Tensor,  # (B, S, H, A)
+    mu: torch.Tensor,  # (B, S, H, A)
+    std: torch.Tensor,  # (B, S, H, A)
+    stochastic: torch.Tensor,  # (B, S) bool
+    n_exec: int,
+) -> torch.Tensor:
+    """Per-dimension N(mu, std^2) log-densities of the first n_exec actions, 0 on deterministic
+    steps: (B, S, n_exec, A). PPO can form its ratio from their sum (the chain) or per dimension."""
+    safe_std = torch.where(stochastic[..., None, None], std, torch.ones_like(std))
+    z = (x_next - mu) / safe_std
+    lp = -0.5 * z**2 - torch.log(safe_std) - 0.5 * math.log(2 * math.pi)  # (B, S, H, A)
+    return lp[:, :, :n_exec] * stochastic[..., None, None].float()
+
+
 def gaussian_log_prob(
     x_next: torch.Tensor,  # (B, S, H, A)
     mu: torch.Tensor,  # (B, S, H, A)
@@ -96,11 +112,7 @@ def gaussian_log_prob(
     n_exec: int,
 ) -> torch.Tensor:
     """Sum of N(mu, std^2) log-densities over stochastic steps and the first n_exec actions: (B,)."""
-    safe_std = torch.where(stochastic[..., None, None], std, torch.ones_like(std))
-    z = (x_next - mu) / safe_std
-    lp = -0.5 * z**2 - torch.log(safe_std) - 0.5 * math.log(2 * math.pi)  # (B, S, H, A)
-    lp = lp[:, :, :n_exec].sum(dim=(2, 3))  # (B, S)
-    return (lp * stochastic.float()).sum(dim=1)  # (B,)
+    return gaussian_log_prob_terms(x_next, mu, std, stochastic, n_exec).sum(dim=(1, 2, 3))
 
 
 def gaussian_entropy(std: torch.Tensor, stochastic: torch.Tensor, n_exec: int) -> torch.Tensor:
@@ -165,5 +177,6 @@ def chain_log_prob(
     t = time_grid(K).expand(B, K)  # (B, K)
     v, feats = policy.expert_velocity(prefix, x_t, t)  # (B, K, H, A), (B, K, H, D)
     mu, std = step_gaussians(noise, x_t, v, feats, t, dt, train_step, stochastic)
-    log_prob = gaussian_log_prob(chain[:, 1:], mu, std, stochastic, n_exec)
-    return ChainEval(log_prob=log_prob, entropy=gaussian_entropy(std, stochastic, n_exec), std=std)
+    terms = gaussian_log_prob_terms(chain[:, 1:], mu, std, stochastic, n_exec)
+    return ChainEval(log_prob=terms.sum(dim=(1, 2, 3)), entropy=gaussian_entropy(std, stochastic, n_exec), std=std,
+                     terms=terms)

@@ -7,6 +7,8 @@ head train; the frozen prefix is cached in the buffer, so an update never re-run
 
 Loss (per minibatch), with r = exp(log pi_new(chain) - log pi_old(chain)):
     pg   = max(-A r, -A clip(r, 1 - eps, 1 + eps)); dual clip caps it at -A * c for A < 0
+(``ratio_level`` step|dim: one ratio per denoising step or per Gaussian dimension instead, each
+clipped on its own and averaged per decision, like per-token PPO; approx-KL stays chunk-level)
     v    = 0.5 * max((V - R)^2, (V_old + clip(V - V_old, -eps_v, eps_v) - R)^2)
     loss = pg - ent_coef * H + vf_coef * v
 The policy (expert + noise head) and the critic have separate optimisers and learning rates.
@@ -22,7 +24,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import torch
 from torch import nn
@@ -72,6 +74,12 @@ class PPOConfig:
     """Minibatches per epoch."""
     target_kl: float | None = None
     """Stop the epoch loop once approx-KL exceeds this; None never stops early."""
+    ratio_level: Literal["chunk", "step", "dim"] = "chunk"
+    """Where the importance ratio is formed and clipped: ``chunk`` (one ratio of the joint chain
+    log-prob per decision), ``step`` (one per stochastic denoising step) or ``dim`` (one per
+    Gaussian dimension). The chain sums K x n_exec x A log-densities (140 in the default policy),
+    so a joint ratio leaves the clip range for a large share of decisions even at small updates
+    and their signal is cut; finer levels clip each factor on its own."""
     critic_warmup_iterations: int = 0
     """Train only the value head for this many first iterations: a fresh critic's advantages are
     noise, and PPO steps on them move a pretrained expert away from its demos for nothing."""
@@ -90,14 +98,16 @@ class PPOConfig:
             raise ValueError("update_epochs and num_minibatches must be >= 1")
         if self.target_kl is not None and self.target_kl <= 0:
             raise ValueError("target_kl must be positive (or null)")
+        if self.ratio_level not in ("chunk", "step", "dim"):
+            raise ValueError(f"ppo.ratio_level must be chunk, step or dim, got {self.ratio_level!r}")
         if self.critic_warmup_iterations < 0:
             raise ValueError("critic_warmup_iterations must be >= 0")
 
 
 # ====================================================================== loss
 def ppo_loss(
-    new_log_prob: torch.Tensor,  # (M,)
-    old_log_prob: torch.Tensor,  # (M,)
+    new_log_prob: torch.Tensor,  # (M,) or (M, N)
+    old_log_prob: torch.Tensor,  # (M,) or (M, N)
     advantages: torch.Tensor,  # (M,)
     new_values: torch.Tensor,  # (M,)
     old_values: torch.Tensor,  # (M,)
@@ -105,25 +115,41 @@ def ppo_loss(
     entropy: torch.Tensor,  # (M,)
     cfg: PPOConfig,
     normalize_advantages: bool | None = None,
+    mask: torch.Tensor | None = None,  # (M, N) bool: which factors exist
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """The clipped PPO objective and its monitors (approx-KL, clip fraction, ratio).
 
+    Log-probs of shape (M,) give one ratio per decision; (M, N) give N factor ratios per decision
+    (those where ``mask`` holds), each clipped on its own, their losses averaged per decision and
+    then over decisions. approx-KL is always that of the decision (the factors' log-ratios summed).
     ``normalize_advantages`` (default ``cfg.norm_adv``): False when the caller normalised them
     already, over a larger minibatch than these rows (the distributed update).
     """
     logratio = new_log_prob - old_log_prob
+    factored = logratio.dim() == 2
+    if factored and mask is None:
+        mask = torch.ones_like(logratio, dtype=torch.bool)
+    if factored:
+        logratio = torch.where(mask, logratio, torch.zeros_like(logratio))
     ratio = logratio.exp()
     with torch.no_grad():
-        approx_kl = ((ratio - 1) - logratio).mean()  # the k3 estimator: unbiased and >= 0
-        clipfrac = ((ratio - 1.0).abs() > cfg.clip_coef).float().mean()
+        chunk_logratio = logratio.sum(-1) if factored else logratio
+        approx_kl = (chunk_logratio.exp() - 1 - chunk_logratio).mean()  # the k3 estimator: unbiased and >= 0
+        clipped = ((ratio - 1.0).abs() > cfg.clip_coef).float()
+        clipfrac = clipped[mask].mean() if factored else clipped.mean()
+        live_ratio = (ratio[mask] if factored else ratio).detach()
 
     if cfg.norm_adv if normalize_advantages is None else normalize_advantages:
         advantages = normalize(advantages)
-    pg_loss1 = -advantages * ratio
-    pg_loss2 = -advantages * torch.clamp(ratio, 1 - cfg.clip_coef, 1 + cfg.clip_coef)
+    adv = advantages[:, None] if factored else advantages
+    pg_loss1 = -adv * ratio
+    pg_loss2 = -adv * torch.clamp(ratio, 1 - cfg.clip_coef, 1 + cfg.clip_coef)
     pg_loss = torch.max(pg_loss1, pg_loss2)
     if cfg.dual_clip is not None:
-        pg_loss = torch.where(advantages < 0, torch.min(pg_loss, -cfg.dual_clip * advantages), pg_loss)
+        pg_loss = torch.where(adv < 0, torch.min(pg_loss, -cfg.dual_clip * adv), pg_loss)
+    if factored:
+        m = mask.float()
+        pg_loss = (pg_loss * m).sum(-1) / m.sum(-1).clamp(min=1.0)  # (M,) mean over the decision's factors
     pg_loss = pg_loss.mean()
 
     if cfg.clip_vloss:
@@ -137,7 +163,7 @@ def ppo_loss(
     stats = {
         "pg_loss": pg_loss.detach(), "v_loss": v_loss.detach(), "entropy": ent.detach(),
         "approx_kl": approx_kl, "clipfrac": clipfrac,
-        "ratio_mean": ratio.detach().mean(), "ratio_max_dev": (ratio.detach() - 1).abs().max(),
+        "ratio_mean": live_ratio.mean(), "ratio_max_dev": (live_ratio - 1).abs().max(),
     }
     return loss, stats
 
@@ -153,12 +179,26 @@ class PPOObjective(nn.Module):
     def forward(self, prefix: Any, chain: torch.Tensor, stochastic: torch.Tensor, old_log_prob: torch.Tensor,
                 advantages: torch.Tensor, old_values: torch.Tensor, returns: torch.Tensor,
                 train_step: int) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """``old_log_prob``: (M,) chain log-probs for ``ratio_level=chunk``, else (M, K, n_exec, A) terms."""
         ev = chain_log_prob(self.policy, self.noise, prefix, chain, stochastic, n_exec=self.n_exec, train_step=train_step)
         new_values = self.value(prefix.pooled)  # (M,)
-        loss, stats = ppo_loss(ev.log_prob, old_log_prob, advantages, new_values, old_values, returns, ev.entropy,
-                               self.cfg, normalize_advantages=False)
+        level = self.cfg.ratio_level
+        new_lp, mask = (ev.log_prob, None) if level == "chunk" else ratio_factors(ev.terms, stochastic, level)
+        old_lp = old_log_prob if level == "chunk" else ratio_factors(old_log_prob, stochastic, level)[0]
+        loss, stats = ppo_loss(new_lp, old_lp, advantages, new_values, old_values, returns, ev.entropy,
+                               self.cfg, normalize_advantages=False, mask=mask)
         stats["std_mean"] = ev.std[stochastic].mean().detach() if stochastic.any() else torch.tensor(0.0)
         return loss, stats
+
+
+def ratio_factors(terms: torch.Tensor, stochastic: torch.Tensor, level: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-dimension chain log-densities (M, K, n_exec, A) grouped into the ratio's factors:
+    ``step`` -> (M, K) with the stochastic steps as mask, ``dim`` -> (M, K * n_exec * A)."""
+    if level == "step":
+        return terms.sum(dim=(2, 3)), stochastic
+    if level == "dim":
+        return terms.flatten(1), stochastic[:, :, None, None].expand_as(terms).flatten(1)
+    raise ValueError(f"no factors for ratio level {level!r}")
 
 
 def _distributed_world() -> tuple[int, int]:
@@ -201,6 +241,7 @@ class PPO:
         sums: dict[str, float] = {}
         count, first_ratio_dev, stopped = 0, None, False
         critic_only = train_step < cfg.critic_warmup_iterations
+        old_log_prob = data.log_prob if cfg.ratio_level == "chunk" else self._rollout_terms(data, train_step, mb_size)
         for epoch in range(cfg.update_epochs):
             perm = torch.randperm(n, generator=generator)
             for start in range(0, n - mb_size + 1, mb_size):
@@ -209,7 +250,7 @@ class PPO:
                 mine = slice(self.rank, None, self.world)  # this learner's share of the minibatch
                 idx, adv = idx[mine], adv[mine]
                 loss, stats = self.objective(
-                    data.prefix.index(idx), data.chain[idx], data.stochastic[idx], data.log_prob[idx], adv,
+                    data.prefix.index(idx), data.chain[idx], data.stochastic[idx], old_log_prob[idx], adv,
                     data.values[idx], data.returns[idx], train_step,
                 )
                 share = len(idx) * self.world / mb_size  # DDP averages over ranks: weight by rows held
@@ -241,6 +282,19 @@ class PPO:
         out["train/early_stop"] = float(stopped)
         out["train/critic_only"] = float(critic_only)
         return out
+
+    @torch.no_grad()
+    def _rollout_terms(self, data: Transitions, train_step: int, batch: int) -> torch.Tensor:
+        """Per-dimension log-densities of the stored chains under the rollout's parameters (the
+        update has not stepped yet), for factor-level ratios: (n, K, n_exec, A). The buffer keeps
+        only their sum, which these reproduce."""
+        out = []
+        for start in range(0, len(data), batch):
+            idx = torch.arange(start, min(start + batch, len(data)))
+            ev = chain_log_prob(self.policy, self.noise, data.prefix.index(idx), data.chain[idx], data.stochastic[idx],
+                                n_exec=self.n_exec, train_step=train_step)
+            out.append(ev.terms)
+        return torch.cat(out)
 
     def _combine(self, stats: dict[str, float], weight: float) -> dict[str, float]:
         """Monitors of the whole minibatch: row-weighted means (max for deviations) over the ranks,
