@@ -17,9 +17,14 @@ scales:
     demo_episodes: 120
     spatial_preset: configs/spatial/quick.yaml
     sft_overrides: [steps=800, batch_size=32, warmup_steps=100, val_every=0, ckpt_every=400, final_eval_episodes=0]
-    rl_overrides: [iterations=20, checkpoint_every=5, keep_checkpoints=5, rollout.num_envs=16, rollout.max_steps=100, noise.scan_steps=20,
-                   ppo.critic_warmup_iterations=3, ppo.target_kl=0.05]   # value head first; stop an update that moves the expert far
-    curve_every: 5
+    # every iteration plays the whole 48-episode subset (48 envs); one ratio per Gaussian dimension
+    # (the chunk ratio of 140 dims clipped a third of each update away); low exploration noise, so
+    # the training rollouts stay close to the policy that is evaluated; value head first; an update
+    # stops once it moves the chain distribution by approx-KL 0.05; SCAN's floor over K = 80.
+    rl_overrides: [iterations=80, checkpoint_every=10, keep_checkpoints=10, rollout.num_envs=48, rollout.max_steps=100,
+                   noise.scan_steps=80, noise.scan_alpha0=0.1, noise.std_min=0.04, noise.std_max=0.08,
+                   ppo.ratio_level=dim, ppo.lr_policy=5e-6, ppo.critic_warmup_iterations=3, ppo.target_kl=0.05]
+    curve_every: 10
     few_shot_eval: true
     eval: {perturb: "camera:1-5,robot_init:1-5", curve_perturb: "camera:3,robot_init:3", samples_per_cell: 1, epochs: 1, num_envs: 2, max_steps: 100, videos: 1}
   full:
