@@ -17,13 +17,14 @@ from savla.rl.ppo import PPO, PPOConfig
 BATCH = 30  # minibatches of 15 rows: unequal shares (8 + 7) on two ranks
 
 
-def toy_run(mode: str) -> tuple[PPO, Transitions, torch.Generator]:
+def toy_run(mode: str, level: str = "chunk") -> tuple[PPO, Transitions, torch.Generator]:
     """Heads, PPO and one rollout's transitions, identical in every process (fixed seeds)."""
     torch.manual_seed(0)
     policy = DoublePolicy()
     noise = ExplorationNoise(NoiseConfig(mode=mode, sde_a=0.5), policy.cfg.dim, 7)
     value = ValueHead(policy.cfg.dim, None)
-    ppo = PPO(policy, noise, value, PPOConfig(lr_policy=3e-3, lr_value=1e-3, num_minibatches=2, update_epochs=2), n_exec=5)
+    ppo = PPO(policy, noise, value, PPOConfig(lr_policy=3e-3, lr_value=1e-3, num_minibatches=2, update_epochs=2,
+                                                       ratio_level=level), n_exec=5)
     gen = torch.Generator().manual_seed(0)
     obs = torch.randn(BATCH, policy.cfg.obs_dim, generator=gen)
     with torch.no_grad():
@@ -44,14 +45,14 @@ def trained_weights(ppo: PPO) -> dict[str, torch.Tensor]:
     return out
 
 
-def rank_main(rank: int, world: int, store: str, out_dir: str, mode: str) -> None:
+def rank_main(rank: int, world: int, store: str, out_dir: str, mode: str, level: str = "chunk") -> None:
     import torch.distributed as dist
 
     os.environ.setdefault("GLOO_SOCKET_IFNAME", "lo")  # ranks talk over loopback only
     torch.set_num_threads(1)
     dist.init_process_group("gloo", init_method=f"file://{store}", rank=rank, world_size=world)
     try:
-        ppo, data, gen = toy_run(mode)
+        ppo, data, gen = toy_run(mode, level)
         stats = ppo.update(data, train_step=0, generator=gen)
         torch.save({"weights": trained_weights(ppo), "stats": stats}, Path(out_dir) / f"rank{rank}.pt")
     finally:

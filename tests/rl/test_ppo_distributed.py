@@ -14,15 +14,15 @@ import torch.multiprocessing as mp
 from ddp_worker import rank_main, toy_run, trained_weights
 
 
-@pytest.mark.parametrize("mode", ["sde", "flow_noise"])
-def test_two_ddp_learners_take_the_single_learner_step(mode: str, tmp_path) -> None:  # noqa: ANN001
-    ppo, data, gen = toy_run(mode)
+@pytest.mark.parametrize("mode,level", [("sde", "chunk"), ("flow_noise", "chunk"), ("flow_noise", "dim")])
+def test_two_ddp_learners_take_the_single_learner_step(mode: str, level: str, tmp_path) -> None:  # noqa: ANN001
+    ppo, data, gen = toy_run(mode, level)
     before = trained_weights(ppo)
     single_stats = ppo.update(data, train_step=0, generator=gen)
     single = trained_weights(ppo)
     assert any(not torch.equal(before[k], single[k]) for k in single)  # the update moved something
 
-    mp.spawn(rank_main, args=(2, str(tmp_path / "store"), str(tmp_path), mode), nprocs=2, join=True)
+    mp.spawn(rank_main, args=(2, str(tmp_path / "store"), str(tmp_path), mode, level), nprocs=2, join=True)
     ranks = [torch.load(tmp_path / f"rank{r}.pt") for r in range(2)]
     for r in ranks:
         for k, w in single.items():
