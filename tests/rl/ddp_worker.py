@@ -34,7 +34,7 @@ def toy_run(mode: str, level: str = "chunk") -> tuple[PPO, Transitions, torch.Ge
     reward = -((s.actions[:, :5] - 0.8) ** 2).mean(dim=(1, 2))
     buf = RolloutBuffer(BATCH)
     ones = torch.ones(BATCH, dtype=torch.bool)
-    buf.add(prefix, s.chain, s.stochastic, s.log_prob, values, reward, ones, ones, torch.zeros(BATCH))
+    buf.add(prefix, s.chain, s.stochastic, s.terms, values, reward, ones, ones, torch.zeros(BATCH))
     return ppo, buf.finish(0.99, 0.95), gen
 
 

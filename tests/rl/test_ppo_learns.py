@@ -38,7 +38,7 @@ def test_ppo_moves_chunks_towards_the_reward(mode: str, level: str) -> None:
         history.append(r.mean().item())
         buf = RolloutBuffer(64)
         ones = torch.ones(64, dtype=torch.bool)
-        buf.add(prefix, s.chain, s.stochastic, s.log_prob, values, r, ones, ones, torch.zeros(64))
+        buf.add(prefix, s.chain, s.stochastic, s.terms, values, r, ones, ones, torch.zeros(64))
         ppo.update(buf.finish(0.99, 0.95), train_step=it, generator=gen)
     assert sum(history[-3:]) / 3 > sum(history[:3]) / 3 + 0.1, history
 
@@ -65,7 +65,7 @@ def test_critic_warmup_trains_only_the_value_head_then_the_policy() -> None:
             values = value(prefix.pooled)
         buf = RolloutBuffer(32)
         ones = torch.ones(32, dtype=torch.bool)
-        buf.add(prefix, s.chain, s.stochastic, s.log_prob, values, -s.actions[:, :5].pow(2).mean(dim=(1, 2)), ones, ones,
+        buf.add(prefix, s.chain, s.stochastic, s.terms, values, -s.actions[:, :5].pow(2).mean(dim=(1, 2)), ones, ones,
                 torch.zeros(32))
         pol, noi, val = snapshot(policy), snapshot(noise), snapshot(value)
         stats = ppo.update(buf.finish(0.99, 0.95), train_step=it, generator=gen)

@@ -22,13 +22,13 @@ class Transitions:
     prefix: Any  # Prefix with batch T*N
     chain: torch.Tensor  # (T*N, K+1, H, A)
     stochastic: torch.Tensor  # (T*N, K) bool
-    log_prob: torch.Tensor  # (T*N,)
+    log_prob_terms: torch.Tensor  # (T*N, K, n_exec, A) the rollout's per-dimension chain log-densities
     values: torch.Tensor  # (T*N,)
     advantages: torch.Tensor  # (T*N,)
     returns: torch.Tensor  # (T*N,)
 
     def __len__(self) -> int:
-        return int(self.log_prob.shape[0])
+        return int(self.values.shape[0])
 
 
 class RolloutBuffer:
@@ -39,7 +39,7 @@ class RolloutBuffer:
         self._prefix: list[Any] = []
         self._chain: list[torch.Tensor] = []
         self._stochastic: list[torch.Tensor] = []
-        self._log_prob: list[torch.Tensor] = []
+        self._log_prob_terms: list[torch.Tensor] = []
         self._values: list[torch.Tensor] = []
         self._rewards: list[torch.Tensor] = []
         self._terminated: list[torch.Tensor] = []
@@ -54,7 +54,7 @@ class RolloutBuffer:
         prefix: Any,
         chain: torch.Tensor,  # (N, K+1, H, A)
         stochastic: torch.Tensor,  # (N, K)
-        log_prob: torch.Tensor,  # (N,)
+        log_prob_terms: torch.Tensor,  # (N, K, n_exec, A) ``ChainSample.terms``
         values: torch.Tensor,  # (N,)
         rewards: torch.Tensor,  # (N,) sum of the chunk's executed step rewards
         terminated: torch.Tensor,  # (N,) bool
@@ -68,7 +68,7 @@ class RolloutBuffer:
         self._prefix.append(prefix.detach())
         self._chain.append(chain)
         self._stochastic.append(stochastic)
-        self._log_prob.append(log_prob)
+        self._log_prob_terms.append(log_prob_terms)
         self._values.append(values)
         self._rewards.append(rewards)
         self._terminated.append(terminated)
@@ -83,7 +83,7 @@ class RolloutBuffer:
         out = cls(sum(b.num_envs for b in buffers))
         prefix_cls = type(buffers[0]._prefix[0])
         out._prefix = [prefix_cls.cat([b._prefix[t] for b in buffers]) for t in range(len(buffers[0]))]
-        for name in ("_chain", "_stochastic", "_log_prob", "_values", "_rewards", "_terminated", "_episode_end", "_next_values"):
+        for name in ("_chain", "_stochastic", "_log_prob_terms", "_values", "_rewards", "_terminated", "_episode_end", "_next_values"):
             setattr(out, name, [torch.cat([getattr(b, name)[t] for b in buffers]) for t in range(len(buffers[0]))])
         return out
 
@@ -103,7 +103,7 @@ class RolloutBuffer:
             prefix=prefix_cls.cat(self._prefix),
             chain=torch.cat(self._chain),
             stochastic=torch.cat(self._stochastic),
-            log_prob=torch.cat(self._log_prob),
+            log_prob_terms=torch.cat(self._log_prob_terms),
             values=torch.cat(self._values),
             advantages=adv.reshape(-1),
             returns=ret.reshape(-1),

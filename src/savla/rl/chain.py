@@ -40,22 +40,29 @@ class ChainSample:
 
     chain: torch.Tensor  # (B, K+1, H, A): x at t = 1, 1 - dt, ..., 0 (normalised action space)
     stochastic: torch.Tensor  # (B, K) bool: which steps drew noise
-    log_prob: torch.Tensor  # (B,) chunk log-prob over the executed actions
+    terms: torch.Tensor  # (B, K, n_exec, A) per-dimension log-densities of the executed actions (0 where deterministic)
     std: torch.Tensor  # (B, K, H, A) the std of every step (0 where deterministic)
 
     @property
     def actions(self) -> torch.Tensor:
         return self.chain[:, -1]  # (B, H, A) x_0
 
+    @property
+    def log_prob(self) -> torch.Tensor:
+        return self.terms.sum(dim=(1, 2, 3))  # (B,) the chunk log-prob
+
 
 @dataclass
 class ChainEval:
     """Re-scored chain: differentiable w.r.t. the expert and the noise head."""
 
-    log_prob: torch.Tensor  # (B,)
+    terms: torch.Tensor  # (B, K, n_exec, A) per-dimension log-densities (0 on deterministic steps)
     entropy: torch.Tensor  # (B,) Gaussian entropy of the stochastic steps' executed part
     std: torch.Tensor  # (B, K, H, A)
-    terms: torch.Tensor  # (B, K, n_exec, A) per-dimension log-densities (0 on deterministic steps); sum = log_prob
+
+    @property
+    def log_prob(self) -> torch.Tensor:
+        return self.terms.sum(dim=(1, 2, 3))  # (B,)
 
 
 def time_grid(num_steps: int) -> torch.Tensor:
@@ -104,17 +111,6 @@ def gaussian_log_prob_terms(
     return lp[:, :, :n_exec] * stochastic[..., None, None].float()
 
 
-def gaussian_log_prob(
-    x_next: torch.Tensor,  # (B, S, H, A)
-    mu: torch.Tensor,  # (B, S, H, A)
-    std: torch.Tensor,  # (B, S, H, A)
-    stochastic: torch.Tensor,  # (B, S) bool
-    n_exec: int,
-) -> torch.Tensor:
-    """Sum of N(mu, std^2) log-densities over stochastic steps and the first n_exec actions: (B,)."""
-    return gaussian_log_prob_terms(x_next, mu, std, stochastic, n_exec).sum(dim=(1, 2, 3))
-
-
 def gaussian_entropy(std: torch.Tensor, stochastic: torch.Tensor, n_exec: int) -> torch.Tensor:
     """Entropy of the stochastic steps' Gaussians over the executed actions: (B,)."""
     safe_std = torch.where(stochastic[..., None, None], std, torch.ones_like(std))
@@ -155,8 +151,8 @@ def sample_chain(
         mus.append(mu[:, 0])
         stds.append(std[:, 0])
     x_all, mu_all, std_all = torch.stack(chain, 1), torch.stack(mus, 1), torch.stack(stds, 1)  # (B, K+1|K, H, A)
-    log_prob = gaussian_log_prob(x_all[:, 1:], mu_all, std_all, mask, n_exec)  # all steps in one pass
-    return ChainSample(chain=x_all, stochastic=mask, log_prob=log_prob, std=std_all)
+    terms = gaussian_log_prob_terms(x_all[:, 1:], mu_all, std_all, mask, n_exec)  # all steps in one pass
+    return ChainSample(chain=x_all, stochastic=mask, terms=terms, std=std_all)
 
 
 def chain_log_prob(
@@ -178,5 +174,4 @@ def chain_log_prob(
     v, feats = policy.expert_velocity(prefix, x_t, t)  # (B, K, H, A), (B, K, H, D)
     mu, std = step_gaussians(noise, x_t, v, feats, t, dt, train_step, stochastic)
     terms = gaussian_log_prob_terms(chain[:, 1:], mu, std, stochastic, n_exec)
-    return ChainEval(log_prob=terms.sum(dim=(1, 2, 3)), entropy=gaussian_entropy(std, stochastic, n_exec), std=std,
-                     terms=terms)
+    return ChainEval(terms=terms, entropy=gaussian_entropy(std, stochastic, n_exec), std=std)

@@ -176,15 +176,17 @@ class PPOObjective(nn.Module):
         super().__init__()
         self.policy, self.noise, self.value, self.cfg, self.n_exec = policy, noise, value, cfg, n_exec
 
-    def forward(self, prefix: Any, chain: torch.Tensor, stochastic: torch.Tensor, old_log_prob: torch.Tensor,
+    def forward(self, prefix: Any, chain: torch.Tensor, stochastic: torch.Tensor, old_terms: torch.Tensor,
                 advantages: torch.Tensor, old_values: torch.Tensor, returns: torch.Tensor,
                 train_step: int) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """``old_log_prob``: (M,) chain log-probs for ``ratio_level=chunk``, else (M, K, n_exec, A) terms."""
+        """``old_terms``: the rollout's per-dimension chain log-densities (M, K, n_exec, A)."""
         ev = chain_log_prob(self.policy, self.noise, prefix, chain, stochastic, n_exec=self.n_exec, train_step=train_step)
         new_values = self.value(prefix.pooled)  # (M,)
         level = self.cfg.ratio_level
-        new_lp, mask = (ev.log_prob, None) if level == "chunk" else ratio_factors(ev.terms, stochastic, level)
-        old_lp = old_log_prob if level == "chunk" else ratio_factors(old_log_prob, stochastic, level)[0]
+        if level == "chunk":
+            new_lp, old_lp, mask = ev.log_prob, old_terms.sum(dim=(1, 2, 3)), None
+        else:
+            (new_lp, mask), (old_lp, _) = ratio_factors(ev.terms, stochastic, level), ratio_factors(old_terms, stochastic, level)
         loss, stats = ppo_loss(new_lp, old_lp, advantages, new_values, old_values, returns, ev.entropy,
                                self.cfg, normalize_advantages=False, mask=mask)
         stats["std_mean"] = ev.std[stochastic].mean().detach() if stochastic.any() else torch.tensor(0.0)
@@ -241,7 +243,6 @@ class PPO:
         sums: dict[str, float] = {}
         count, first_ratio_dev, stopped = 0, None, False
         critic_only = train_step < cfg.critic_warmup_iterations
-        old_log_prob = data.log_prob if cfg.ratio_level == "chunk" else self._rollout_terms(data, train_step, mb_size)
         for epoch in range(cfg.update_epochs):
             perm = torch.randperm(n, generator=generator)
             for start in range(0, n - mb_size + 1, mb_size):
@@ -250,7 +251,7 @@ class PPO:
                 mine = slice(self.rank, None, self.world)  # this learner's share of the minibatch
                 idx, adv = idx[mine], adv[mine]
                 loss, stats = self.objective(
-                    data.prefix.index(idx), data.chain[idx], data.stochastic[idx], old_log_prob[idx], adv,
+                    data.prefix.index(idx), data.chain[idx], data.stochastic[idx], data.log_prob_terms[idx], adv,
                     data.values[idx], data.returns[idx], train_step,
                 )
                 share = len(idx) * self.world / mb_size  # DDP averages over ranks: weight by rows held
@@ -282,19 +283,6 @@ class PPO:
         out["train/early_stop"] = float(stopped)
         out["train/critic_only"] = float(critic_only)
         return out
-
-    @torch.no_grad()
-    def _rollout_terms(self, data: Transitions, train_step: int, batch: int) -> torch.Tensor:
-        """Per-dimension log-densities of the stored chains under the rollout's parameters (the
-        update has not stepped yet), for factor-level ratios: (n, K, n_exec, A). The buffer keeps
-        only their sum, which these reproduce."""
-        out = []
-        for start in range(0, len(data), batch):
-            idx = torch.arange(start, min(start + batch, len(data)))
-            ev = chain_log_prob(self.policy, self.noise, data.prefix.index(idx), data.chain[idx], data.stochastic[idx],
-                                n_exec=self.n_exec, train_step=train_step)
-            out.append(ev.terms)
-        return torch.cat(out)
 
     def _combine(self, stats: dict[str, float], weight: float) -> dict[str, float]:
         """Monitors of the whole minibatch: row-weighted means (max for deviations) over the ranks,

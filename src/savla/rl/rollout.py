@@ -322,7 +322,7 @@ class RolloutCollector:
             self._reset(g, done)
         return {
             "prefix": d.prefix, "chain": d.chain.chain, "stochastic": d.chain.stochastic,
-            "log_prob": d.chain.log_prob, "values": d.values,
+            "log_prob_terms": d.chain.terms, "values": d.values,
             "rewards": torch.as_tensor(chunk_reward, dtype=torch.float32), "terminated": torch.as_tensor(term),
             "episode_end": torch.as_tensor(done | last), "bootstrap": bootstrap,
         }
@@ -376,7 +376,7 @@ class RolloutCollector:
             parts = [rows[(t, gi)] for gi in range(G)]
             cat = lambda key: torch.cat([p[key] for p in parts])  # noqa: E731
             prefix = parts[0]["prefix"] if G == 1 else type(parts[0]["prefix"]).cat([p["prefix"] for p in parts])
-            buffer.add(prefix, cat("chain"), cat("stochastic"), cat("log_prob"), cat("values"), cat("rewards"),
+            buffer.add(prefix, cat("chain"), cat("stochastic"), cat("log_prob_terms"), cat("values"), cat("rewards"),
                        cat("terminated"), cat("episode_end"), cat("bootstrap"))
         acc["running_success"] = np.concatenate([g.ep.success[g.ep.length > 0] for g in self.groups])
         acc["running_steps"] = int(sum(int(g.ep.length.sum()) for g in self.groups))
