@@ -46,3 +46,17 @@ def test_lambda_one_gives_discounted_returns() -> None:
 def test_normalize() -> None:
     x = normalize(torch.tensor([1.0, 2.0, 3.0, 10.0]))
     assert abs(x.mean().item()) < 1e-6 and abs(x.std().item() - 1) < 1e-5
+
+
+def test_group_relative_hand_worked() -> None:
+    from savla.rl.advantages import group_relative
+
+    # envs 0-2 started the same episode (group 5), env 3 played its start alone (group 7).
+    # env 0 ends at t=1 and plays a second episode (t=2, not scored); env 2 ends at t=0.
+    rewards = torch.tensor([[1.0, 0.0, 0.5, 2.0], [1.0, 0.0, 9.0, 1.0], [7.0, 1.0, 9.0, 1.0]])
+    episode_end = torch.tensor([[False, False, True, False], [True, False, False, False], [True, True, True, True]])
+    adv, first = group_relative(rewards, episode_end, torch.tensor([5, 5, 5, 7]))
+    # first-episode returns 2, 1, 0.5 (group 5) and 4: each minus the mean of the others in its group
+    assert first.tolist() == [[True, True, True, True], [True, True, False, True], [False, True, False, True]]
+    expected = torch.tensor([[1.25, -0.25, -1.0, 0.0], [1.25, -0.25, 0.0, 0.0], [0.0, -0.25, 0.0, 0.0]])
+    torch.testing.assert_close(adv, expected)

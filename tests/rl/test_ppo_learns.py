@@ -72,3 +72,33 @@ def test_critic_warmup_trains_only_the_value_head_then_the_policy() -> None:
         assert stats["train/critic_only"] == float(warm)
         assert changed(val, value)
         assert changed(pol, policy) != warm and changed(noi, noise) != warm
+
+
+def test_group_advantage_learns_without_a_critic() -> None:
+    """16 starts x 4 plays: the leave-one-out baseline alone points the chain towards the reward."""
+    torch.manual_seed(0)
+    policy = DoublePolicy()
+    noise = ExplorationNoise(NoiseConfig(mode="sde", sde_a=0.5), policy.cfg.dim, 7)
+    value = ValueHead(policy.cfg.dim, None)
+    ppo = PPO(policy, noise, value, PPOConfig(lr_policy=3e-3, num_minibatches=2, update_epochs=2, advantage="group",
+                                              ratio_level="dim"), n_exec=5)
+    gen = torch.Generator().manual_seed(0)
+    starts = torch.randn(16, policy.cfg.obs_dim, generator=gen)
+    obs, groups = starts.repeat_interleave(4, dim=0), torch.arange(16).repeat_interleave(4)
+    target = torch.full((5, 7), 0.8)
+    history = []
+    for it in range(15):
+        with torch.no_grad():
+            prefix = policy.encode_prefix(obs)
+            s = sample_chain(policy, noise, prefix, batch=64, n_exec=5, train_step=it, generator=gen)
+            values = value(prefix.pooled)
+        r = -((s.actions[:, :5] - target) ** 2).mean(dim=(1, 2))
+        history.append(r.mean().item())
+        buf = RolloutBuffer(64, group_ids=groups)
+        ones = torch.ones(64, dtype=torch.bool)
+        buf.add(prefix, s.chain, s.stochastic, s.terms, values, r, ones, ones, torch.zeros(64))
+        data = buf.finish(0.99, 0.95, advantage="group")
+        per_group = data.advantages.view(16, 4)
+        torch.testing.assert_close(per_group.sum(1), torch.zeros(16), atol=1e-5, rtol=0)  # centred within each start
+        ppo.update(data, train_step=it, generator=gen)
+    assert sum(history[-3:]) / 3 > sum(history[:3]) / 3 + 0.1, history

@@ -25,6 +25,7 @@ class Spec:
     family: str = "none"
     level: int = 0
     sample: int = 0
+    env_seed: int | None = None
 
 
 class ScriptedEnv(gym.Env):
@@ -58,16 +59,16 @@ def _vec(n: int) -> gym.vector.VectorEnv:
                                     autoreset_mode=gym.vector.AutoresetMode.DISABLED)
 
 
-def _collector(chunks: int = 4, mode: str = "sde", pipeline: bool = False):
+def _collector(chunks: int = 4, mode: str = "sde", pipeline: bool = False, n: int = 2, specs=None, **rollout):
     torch.manual_seed(0)
-    vec = [_vec(1), _vec(1)] if pipeline else _vec(2)
-    reward = [make_reward("sparse", 1), make_reward("sparse", 1)] if pipeline else make_reward("sparse", 2)
+    vec = [_vec(n // 2), _vec(n - n // 2)] if pipeline else _vec(n)
+    reward = [make_reward("sparse", n // 2), make_reward("sparse", n - n // 2)] if pipeline else make_reward("sparse", n)
     policy = DoubleVLA(DoubleConfig())
     noise = ExplorationNoise(NoiseConfig(mode=mode), policy.cfg.dim, 7)
     value = ValueHead(policy.cfg.dim)
     torch.nn.init.normal_(value.net[-1].weight)
-    cfg = RolloutConfig(num_envs=2, chunks_per_iter=chunks, asynchronous=False)
-    return RolloutCollector(vec, policy, noise, value, reward, [Spec("t")], cfg, seed=0, episode_steps=12)
+    cfg = RolloutConfig(num_envs=n, chunks_per_iter=chunks, asynchronous=False, pipeline=pipeline, **rollout)
+    return RolloutCollector(vec, policy, noise, value, reward, specs or [Spec("t")], cfg, seed=0, episode_steps=12)
 
 
 @pytest.mark.parametrize("pipeline", [False, True])
@@ -120,3 +121,58 @@ def test_partition_deals_whole_cells() -> None:
         assert len({(x.task, x.family) for x in pool}) <= 2  # 6 cells over 4 workers
     few = partition_specs(specs[:3], 2)  # one cell, two workers: both play it
     assert few[0] == few[1] == specs[:3]
+
+
+@pytest.mark.parametrize("pipeline", [False, True])
+def test_grouped_starts_rotate_through_the_pool_and_label_the_groups(pipeline: bool) -> None:
+    specs = [Spec("t", sample=0), Spec("t", sample=1), Spec("t", sample=2)]  # one cell: every worker's pool
+    col = _collector(chunks=3, n=4, specs=specs, pipeline=pipeline, grouped_starts=True)
+    try:
+        for it in range(4):
+            buf, _ = col.collect(it)
+            assert buf.group_ids.tolist() == [it % 3] * 4  # all four workers started entry it mod 3
+    finally:
+        col.close()
+    col = _collector(chunks=3, n=4, specs=specs, pipeline=pipeline)  # default: each worker draws its start
+    try:
+        drawn = {tuple(col.collect(it)[0].group_ids.tolist()) for it in range(4)}
+    finally:
+        col.close()
+    assert any(len(set(ids)) > 1 for ids in drawn)
+
+
+def test_pinned_start_replays_one_initial_state_and_start_success_counts_each_start_once() -> None:
+    # ScriptedEnv succeeds (at step 7) from even reset seeds and times out (step 12) from odd ones;
+    # the collector passes a new seed to every episode, a pinned spec overrides it.
+    col = _collector(chunks=3, n=4, specs=[Spec("t", env_seed=4)])
+    try:
+        _, stats = col.collect(0)
+    finally:
+        col.close()
+    assert stats["rollout/start_success_rate"] == 1.0
+    assert stats["rollout/episodes"] == 4  # second episodes (started at step 10) are cut by the rollout end
+    col = _collector(chunks=3, n=4)
+    try:
+        _, stats = col.collect(0)
+    finally:
+        col.close()
+    assert stats["rollout/start_success_rate"] == 0.5  # seeds 0..3: two even, two odd
+
+
+def test_group_advantage_scores_only_first_episodes() -> None:
+    col = _collector(chunks=4, n=4, mode="flow_noise", specs=[Spec("t", sample=0), Spec("t", sample=1)], grouped_starts=True)
+    try:
+        buf, _ = col.collect(0)
+    finally:
+        col.close()
+    raw = buf.raw()
+    gae_data = buf.finish(0.99, 0.95)
+    data = buf.finish(0.99, 0.95, advantage="group")
+    # even workers succeed at step 7 (chunk 1) and start a second episode; odd ones run 12 steps (chunk 2)
+    ends = raw["episode_end"].long()
+    first = ((ends.cumsum(0) - ends) == 0).reshape(-1)
+    assert len(data) == int(first.sum()) == 2 * 2 + 2 * 3
+    torch.testing.assert_close(data.values, gae_data.values[first])
+    torch.testing.assert_close(data.returns, gae_data.returns[first])
+    rows = data.advantages
+    assert rows.abs().sum() > 0 and abs(float(rows[:4].sum())) < 1e-5  # t=0: the four plays of one start, centred

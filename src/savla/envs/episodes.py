@@ -72,7 +72,8 @@ class EpisodeEnv(gym.Env):
         self._final = None
         opts = dict(options or {})
         opts.update(sample=int(self.current.sample), perturb=spec_perturb(self.current))
-        obs, info = self._env_for(self.current).reset(seed=seed, options=opts)
+        pinned = getattr(self.current, "env_seed", None)  # a spec may fix its whole initial state
+        obs, info = self._env_for(self.current).reset(seed=seed if pinned is None else int(pinned), options=opts)
         return obs, dict(info, episode_done=False, terminated=False, held=False)
 
     def step(self, action: np.ndarray):

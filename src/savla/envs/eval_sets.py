@@ -1,8 +1,11 @@
 """Deterministic evaluation sets: which (task, family, level, sample) episodes to run.
 
-An :class:`EpisodeSpec` names one episode completely; the env turns it into the same scene on any
-machine (``env.reset(**spec.reset_kwargs())``), so two evaluations of one set are comparable
-episode by episode and can be split across workers in any order.
+An :class:`EpisodeSpec` names an episode's task and perturbation sample; the reset seed decides the
+rest of the scene (object layout jitter, robot home jitter). An evaluation passes seeds by position
+(``seed + i``), so two evaluations of one set with one seed are comparable episode by episode. A spec
+with ``env_seed`` set pins the whole initial state: every play of it starts from the same scene,
+whatever seed the caller passes (the RL few-shot training subset, so that its training rollouts and
+its evaluation play the same starts).
 """
 
 from __future__ import annotations
@@ -25,6 +28,8 @@ class EpisodeSpec:
     family: str
     level: int
     sample: int
+    env_seed: int | None = None
+    """Reset seed that overrides the caller's (None: the caller's seed decides layout and robot jitter)."""
 
     @property
     def perturb(self) -> str | None:
@@ -32,8 +37,13 @@ class EpisodeSpec:
         return None if self.family == NONE_FAMILY else f"{self.family}:{self.level}"
 
     def reset_kwargs(self) -> dict:
-        """Arguments for ``env.reset``: the sample also seeds the per-episode layout jitter."""
-        return {"seed": self.sample, "options": {"sample": self.sample, "perturb": self.perturb}}
+        """Arguments for ``env.reset`` of a single env: ``env_seed`` (else the sample) seeds the layout jitter."""
+        seed = self.sample if self.env_seed is None else self.env_seed
+        return {"seed": seed, "options": {"sample": self.sample, "perturb": self.perturb}}
+
+    def pinned(self) -> EpisodeSpec:
+        """This episode with its whole initial state fixed (``env_seed`` = the sample unless set)."""
+        return self if self.env_seed is not None else dataclasses.replace(self, env_seed=self.sample)
 
 
 def make_eval_set(

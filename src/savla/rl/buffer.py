@@ -12,7 +12,7 @@ from typing import Any
 
 import torch
 
-from savla.rl.advantages import gae
+from savla.rl.advantages import gae, group_relative
 
 
 @dataclass
@@ -30,12 +30,21 @@ class Transitions:
     def __len__(self) -> int:
         return int(self.values.shape[0])
 
+    def select(self, idx: torch.Tensor) -> Transitions:
+        """The rows ``idx`` only."""
+        return Transitions(self.prefix.index(idx), self.chain[idx], self.stochastic[idx], self.log_prob_terms[idx],
+                           self.values[idx], self.advantages[idx], self.returns[idx])
+
 
 class RolloutBuffer:
     """Collects T chunk steps of N envs; :meth:`finish` computes GAE and flattens."""
 
-    def __init__(self, num_envs: int) -> None:
+    def __init__(self, num_envs: int, group_ids: torch.Tensor | None = None) -> None:
         self.num_envs = num_envs
+        self.group_ids = torch.arange(num_envs) if group_ids is None else torch.as_tensor(group_ids)
+        """(N,) the start of each env's first episode (``ppo.advantage=group``); default: all distinct."""
+        if self.group_ids.shape != (num_envs,):
+            raise ValueError(f"group_ids must have one entry per env ({num_envs})")
         self._prefix: list[Any] = []
         self._chain: list[torch.Tensor] = []
         self._stochastic: list[torch.Tensor] = []
@@ -80,15 +89,19 @@ class RolloutBuffer:
         """Rollouts of disjoint envs over the same chunk steps as one rollout of all their envs."""
         if not buffers or len({len(b) for b in buffers}) != 1:
             raise ValueError("need buffers of the same number of chunk steps")
-        out = cls(sum(b.num_envs for b in buffers))
+        out = cls(sum(b.num_envs for b in buffers), group_ids=torch.cat([b.group_ids for b in buffers]))
         prefix_cls = type(buffers[0]._prefix[0])
         out._prefix = [prefix_cls.cat([b._prefix[t] for b in buffers]) for t in range(len(buffers[0]))]
         for name in ("_chain", "_stochastic", "_log_prob_terms", "_values", "_rewards", "_terminated", "_episode_end", "_next_values"):
             setattr(out, name, [torch.cat([getattr(b, name)[t] for b in buffers]) for t in range(len(buffers[0]))])
         return out
 
-    def finish(self, gamma: float, gae_lambda: float) -> Transitions:
-        """GAE over the (T, N) grid, then flatten t-major."""
+    def finish(self, gamma: float, gae_lambda: float, advantage: str = "gae") -> Transitions:
+        """GAE over the (T, N) grid, then flatten t-major.
+
+        ``advantage="group"``: the policy's advantages are :func:`group_relative` instead and only
+        the rows of each env's first episode are kept; the value head still learns the GAE returns.
+        """
         if not self._chain:
             raise ValueError("empty rollout buffer")
         if not bool(self._episode_end[-1].all()):
@@ -99,7 +112,7 @@ class RolloutBuffer:
             stack(self._terminated), stack(self._episode_end), gamma, gae_lambda,
         )
         prefix_cls = type(self._prefix[0])
-        return Transitions(
+        data = Transitions(
             prefix=prefix_cls.cat(self._prefix),
             chain=torch.cat(self._chain),
             stochastic=torch.cat(self._stochastic),
@@ -108,6 +121,13 @@ class RolloutBuffer:
             advantages=adv.reshape(-1),
             returns=ret.reshape(-1),
         )
+        if advantage == "gae":
+            return data
+        if advantage != "group":
+            raise ValueError(f"unknown advantage {advantage!r}; use gae or group")
+        group_adv, first = group_relative(stack(self._rewards), stack(self._episode_end), self.group_ids)
+        data.advantages = group_adv.reshape(-1)
+        return data.select(torch.nonzero(first.reshape(-1)).squeeze(1))
 
     def raw(self) -> dict[str, torch.Tensor]:
         """The (T, N) reward/flag grids, for tests and logging."""

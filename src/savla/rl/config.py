@@ -64,5 +64,7 @@ class RLConfig:
             raise ValueError("torch_threads must be >= 0 (0 = torch default)")
         if self.checkpoint_every < 1 or self.keep_checkpoints < 1:
             raise ValueError("checkpoint_every and keep_checkpoints must be >= 1")
+        if self.ppo.advantage == "group" and not self.rollout.grouped_starts:
+            raise ValueError("ppo.advantage=group needs rollout.grouped_starts=true (the plays of one start form its group)")
         if self.noise.mode == "ode":
             raise ValueError("noise.mode ode explores nothing and has no log-prob; use sde, flow_noise or scan")

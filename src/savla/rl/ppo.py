@@ -80,6 +80,10 @@ class PPOConfig:
     Gaussian dimension). The chain sums K x n_exec x A log-densities (140 in the default policy),
     so a joint ratio leaves the clip range for a large share of decisions even at small updates
     and their signal is cut; finer levels clip each factor on its own."""
+    advantage: Literal["gae", "group"] = "gae"
+    """``gae``: chunk-level GAE on the value head. ``group``: return of each worker's first episode
+    minus the mean of the other plays of the same start in the iteration (leave-one-out, every chunk
+    of the episode gets it; needs ``rollout.grouped_starts``); the value head still trains, as a monitor."""
     critic_warmup_iterations: int = 0
     """Train only the value head for this many first iterations: a fresh critic's advantages are
     noise, and PPO steps on them move a pretrained expert away from its demos for nothing."""
@@ -100,6 +104,8 @@ class PPOConfig:
             raise ValueError("target_kl must be positive (or null)")
         if self.ratio_level not in ("chunk", "step", "dim"):
             raise ValueError(f"ppo.ratio_level must be chunk, step or dim, got {self.ratio_level!r}")
+        if self.advantage not in ("gae", "group"):
+            raise ValueError(f"ppo.advantage must be gae or group, got {self.advantage!r}")
         if self.critic_warmup_iterations < 0:
             raise ValueError("critic_warmup_iterations must be >= 0")
 
@@ -329,8 +335,8 @@ def train_iteration(collector: Any, ppo: PPO, iteration: int, generator: torch.G
     """One PPO iteration: rollout -> advantages -> update. ``iteration`` is SCAN's training step k."""
     # ---- rollout: chunk-level transitions from the vector env, prefix features cached
     buffer, rollout_stats = collector.collect(iteration)
-    # ---- advantages: chunk-level GAE (truncation bootstrapped, termination not)
-    data = buffer.finish(ppo.cfg.gamma, ppo.cfg.gae_lambda)
+    # ---- advantages: chunk-level GAE (truncation bootstrapped, termination not), or group-relative
+    data = buffer.finish(ppo.cfg.gamma, ppo.cfg.gae_lambda, ppo.cfg.advantage)
     # ---- loss + update: minibatches over the cached prefixes
     train_stats = ppo.update(data, train_step=iteration, generator=generator)
     return {**rollout_stats, **train_stats, "train/advantage_mean": float(data.advantages.mean()),

@@ -48,6 +48,13 @@ class RolloutConfig:
     """Few-shot training set: this many samples per (task, perturbation) cell."""
     subset_seed: int = 12345
     """Seed of the training subset (kept apart from evaluation sets' seeds)."""
+    pin_starts: bool = True
+    """Each training episode is one fixed initial state (layout and robot jitter pinned by its
+    sample), replayed by every play and by the few-shot evaluation; False: every play draws a fresh
+    layout around the episode's perturbation (the subset fixes only the perturbation samples)."""
+    grouped_starts: bool = False
+    """At the start of every iteration, workers with the same episode pool start the same episode
+    (entry ``iteration mod pool size``): their plays form the groups of ``ppo.advantage=group``."""
     num_envs: int = 4
     """Parallel env workers (one chain sampled per worker per chunk)."""
     chunks_per_iter: int = 0
@@ -153,6 +160,8 @@ class _Group:
     offset: int  # index of the group's first worker in the buffer's env axis
     obs: dict[str, Any] = field(default_factory=dict)
     ep: EpisodeStats = field(default_factory=lambda: EpisodeStats.zeros(0))
+    first_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # training-episode index each worker started the iteration with
+    episodes_done: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # episodes each worker finished this iteration
     pending: Any = None  # actions sent, not yet waited for (sync vector envs)
 
     @property
@@ -216,6 +225,7 @@ class RolloutCollector:
             offset += int(v.num_envs)
         self.policy, self.noise, self.value = policy, noise, value
         self.specs = list(specs)
+        self.spec_index = {spec: i for i, spec in reversed(list(enumerate(self.specs)))}  # first position of each episode
         self.worker_specs = [list(p) for p in worker_specs] if worker_specs is not None else partition_specs(self.specs, offset)
         if len(self.worker_specs) != offset or not all(self.worker_specs):
             raise ValueError(f"need a non-empty episode pool for each of the {offset} workers")
@@ -243,14 +253,23 @@ class RolloutCollector:
             g.vec.close()
 
     # ------------------------------------------------------------------ env plumbing
-    def _reset(self, g: _Group, mask: np.ndarray | None) -> None:
-        """Start the next training episodes on the group's workers in ``mask`` (all when None)."""
+    def _reset(self, g: _Group, mask: np.ndarray | None, iteration: int = 0) -> None:
+        """Start the next training episodes on the group's workers in ``mask`` (all when None).
+
+        With ``grouped_starts`` the iteration's first episodes are not drawn: every worker starts
+        entry ``iteration mod len(pool)`` of its pool, so workers sharing a pool start the same one.
+        """
         which = np.arange(g.n) if mask is None else np.flatnonzero(mask)
         pending: list[Any] = [None] * g.n
         seeds: list[int | None] = [None] * g.n
         for w in which:
             pool = self.worker_specs[g.offset + w]
-            pending[w] = pool[int(self.rng.integers(len(pool)))]
+            if mask is None and self.cfg.grouped_starts:
+                pending[w] = pool[iteration % len(pool)]
+            else:
+                pending[w] = pool[int(self.rng.integers(len(pool)))]
+            if mask is None:
+                g.first_ids[w] = self.spec_index.setdefault(pending[w], len(self.spec_index))
             seeds[w] = self.seed * 1_000_003 + self.episodes_started
             self.episodes_started += 1
         g.vec.set_attr("pending", pending)
@@ -317,6 +336,9 @@ class RolloutCollector:
         acc["dropped"] += int(dropped.sum())
         for w in np.flatnonzero(done & ~dropped):
             acc["finished"].append((float(g.ep.ret[w]), int(g.ep.length[w]), bool(g.ep.success[w])))
+            if g.episodes_done[w] == 0:  # the iteration's first episode: one per worker, whatever its length
+                acc["first_finished"].append(bool(g.ep.success[w]))
+        g.episodes_done += done
         g.ep.clear(done)
         if done.any() and not last:
             self._reset(g, done)
@@ -349,11 +371,13 @@ class RolloutCollector:
     def _collect(self, iteration: int) -> tuple[RolloutBuffer, dict[str, Any], float]:
         self.policy.eval()
         acc: dict[str, Any] = {"phase": dict.fromkeys(PHASES, 0.0), "success_reward": 0.0, "stds": [], "dropped": 0,
-                               "finished": [], "t_wait": 0.0, "t_policy": 0.0}
+                               "finished": [], "first_finished": [], "t_wait": 0.0, "t_policy": 0.0}
         start = time.perf_counter()
         for g in self.groups:
             g.ep = EpisodeStats.zeros(g.n)
-            self._reset(g, None)
+            g.first_ids = np.zeros(g.n, dtype=np.int64)
+            g.episodes_done = np.zeros(g.n, dtype=np.int64)
+            self._reset(g, None, iteration)
         rows: dict[tuple[int, int], dict[str, Any]] = {}
         inflight: deque[tuple[int, int, _Decision]] = deque()
         G = len(self.groups)
@@ -371,7 +395,7 @@ class RolloutCollector:
             gj, tj, dj = inflight.popleft()
             rows[(tj, gj)] = self._finish(self.groups[gj], dj, tj == self.chunks - 1, acc)
 
-        buffer = RolloutBuffer(self.num_envs)
+        buffer = RolloutBuffer(self.num_envs, group_ids=torch.as_tensor(np.concatenate([g.first_ids for g in self.groups])))
         for t in range(self.chunks):
             parts = [rows[(t, gi)] for gi in range(G)]
             cat = lambda key: torch.cat([p[key] for p in parts])  # noqa: E731
@@ -389,6 +413,7 @@ def merge_tallies(accs: Sequence[dict[str, Any]]) -> dict[str, Any]:
         "phase": {name: float(sum(a["phase"][name] for a in accs)) for name in PHASES},
         "stds": [s for a in accs for s in a["stds"]],
         "finished": [f for a in accs for f in a["finished"]],
+        "first_finished": [f for a in accs for f in a.get("first_finished", [])],
         "running_success": np.concatenate([a["running_success"] for a in accs]) if accs else np.zeros(0, bool),
     }
     for key in ("success_reward", "dropped", "running_steps"):
@@ -408,6 +433,9 @@ def rollout_stats(acc: dict[str, Any], noise: ExplorationNoise, num_steps: int, 
         "rollout/success_rate": float(np.mean([f[2] for f in finished])) if finished else float("nan"),
         "rollout/return_mean": float(np.mean([f[0] for f in finished])) if finished else float("nan"),
         "rollout/length_mean": float(np.mean([f[1] for f in finished])) if finished else float("nan"),
+        # every worker's first episode of the iteration: one per start, unlike success_rate, where
+        # workers that finish early play (and count) more episodes
+        "rollout/start_success_rate": float(np.mean(acc["first_finished"])) if acc.get("first_finished") else float("nan"),
         # episodes still running at the rollout end count towards "any success seen"
         "rollout/success_any": float(np.mean([f[2] for f in finished] + list(running))) if finished or len(running) else 0.0,
         "reward/success_total": acc["success_reward"],

@@ -39,7 +39,8 @@ def training_specs(cfg: RolloutConfig) -> list[Any]:
 
     if cfg.suite != "tabletop":  # LIBERO: perturbed episodes are LIBERO-PLUS tasks
         cells = [("none", 0) if c in ("none", "") else parse_perturb(c) for c in cfg.perturb]
-        return episode_specs(cfg.suite, list(cfg.tasks), cells, cfg.train_subset, cfg.subset_seed)
+        specs = episode_specs(cfg.suite, list(cfg.tasks), cells, cfg.train_subset, cfg.subset_seed)
+        return [s.pinned() for s in specs] if cfg.pin_starts else specs
     tasks = list(cfg.tasks) or list_tasks()
     unknown = sorted(set(tasks) - set(list_tasks()))
     if unknown:
@@ -53,7 +54,7 @@ def training_specs(cfg: RolloutConfig) -> list[Any]:
             specs += make_eval_set(tasks, [family], [level], cfg.train_subset, cfg.subset_seed)
     if not specs:
         raise SavlaError("the training set is empty; set rollout.perturb to at least one cell (e.g. [none])")
-    return specs
+    return [s.pinned() for s in specs] if cfg.pin_starts else specs
 
 
 def episode_steps(cfg: RolloutConfig, task: str) -> int:
@@ -70,6 +71,24 @@ def episode_steps(cfg: RolloutConfig, task: str) -> int:
     if not steps:
         raise SavlaError("the env has no step limit; set rollout.max_steps or rollout.chunks_per_iter")
     return int(steps)
+
+
+def check_groups(cfg: RolloutConfig, specs: list[Any], episode_steps: int, n_exec: int) -> None:
+    """``ppo.advantage=group`` scores whole first episodes of starts played by >= 2 workers: say
+    which setting to change when the rollout cannot give that."""
+    from collections import Counter
+
+    from savla.rl.rollout import partition_specs
+
+    chunks = cfg.chunks_per_iter or math.ceil(episode_steps / n_exec)
+    if chunks * n_exec < episode_steps:
+        raise SavlaError(f"ppo.advantage=group scores whole episodes: rollout.chunks_per_iter={cfg.chunks_per_iter} covers "
+                         f"{chunks * n_exec} of {episode_steps} steps; set it to 0 (one full episode)")
+    shared = Counter(tuple(p) for p in partition_specs(specs, cfg.num_envs))
+    if min(shared.values()) < 2:
+        cells = len({(s.task, s.family, s.level) for s in specs})
+        raise SavlaError(f"ppo.advantage=group needs >= 2 workers per training cell ({cells} cells, rollout.num_envs="
+                         f"{cfg.num_envs}); set rollout.num_envs to a multiple of {cells}, at least {2 * cells}")
 
 
 @dataclass
@@ -153,6 +172,8 @@ def train_rl(cfg: RLConfig, init: str | Path | None, out: str | Path, resume: bo
             raise SavlaError(f"rollout.image_size={cfg.rollout.image_size} but the policy was trained at {policy.cfg.image_size}")
         prepare_run_dir(out, cfg)
     steps = episode_steps(cfg.rollout, specs[0].task) if not cfg.rollout.chunks_per_iter else cfg.rollout.chunks_per_iter * int(policy.cfg.n_exec)
+    if cfg.ppo.advantage == "group":
+        check_groups(cfg.rollout, specs, steps, int(policy.cfg.n_exec))
     parts = build(cfg, policy, specs, steps)
     if restored is not None:
         heads, state = restored
