@@ -30,3 +30,14 @@ def test_interrupted_stage_runs_again(tmp_path):
     _, result, reused = run_stage(tmp_path, "s", {"x": 1}, lambda folder: {"ok": True})
     assert result == {"ok": True} and not reused
     assert config_hash({"x": 1}) == config_hash({"x": 1})
+
+
+def test_evaluation_key_tells_a_pinned_start_from_a_drawn_one():
+    from savla.envs.eval_sets import EpisodeSpec
+    from savla.experiments.pipeline import specs_key
+
+    drawn = [EpisodeSpec("left-cube-plate", "camera", 3, 7), EpisodeSpec("left-cube-plate", "none", 0, 8)]
+    pinned = [s.pinned() for s in drawn]
+    assert specs_key(drawn) == specs_key(list(reversed(drawn)))
+    assert specs_key(pinned) != specs_key(drawn)
+    assert specs_key(pinned) != specs_key([EpisodeSpec("left-cube-plate", "camera", 3, 7, env_seed=1), pinned[1]])

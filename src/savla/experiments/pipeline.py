@@ -161,6 +161,15 @@ def _eval_cfg(cfg: ExperimentConfig, checkpoint: str, seed: int, perturb: str, v
     )
 
 
+def specs_key(specs: list[Any]) -> str:
+    """Cache key of a list of episodes: what each one plays, its pinned start included."""
+    def one(s: Any) -> tuple[Any, ...]:
+        pinned = getattr(s, "env_seed", None)
+        return (s.task, s.family, s.level, s.sample) + (() if pinned is None else (int(pinned),))
+
+    return config_hash(sorted(one(s) for s in specs))
+
+
 def evaluate_checkpoint(
     cfg: ExperimentConfig,
     stages: Stages,
@@ -177,10 +186,9 @@ def evaluate_checkpoint(
     from savla.eval.runner import run_evaluation
 
     ev_cfg = _eval_cfg(cfg, checkpoint, seed, perturb, videos)
-    key = lambda items: config_hash(sorted((s.task, s.family, s.level, s.sample) for s in items))
     payload = {
         "eval": config_lib.to_dict(ev_cfg), "policy": checkpoint_id(checkpoint),
-        "exclude": key(exclude), "specs": key(specs) if specs is not None else None,
+        "exclude": specs_key(exclude), "specs": specs_key(specs) if specs is not None else None,
     }
 
     def run(d: Path) -> dict[str, Any]:
