@@ -26,7 +26,8 @@ scales:
                    ppo.ratio_level=dim, ppo.lr_policy=5e-6, ppo.critic_warmup_iterations=3, ppo.target_kl=0.05]
     curve_every: 10
     few_shot_eval: true
-    eval: {perturb: "camera:1-5,robot_init:1-5", curve_perturb: "camera:3,robot_init:3", samples_per_cell: 1, epochs: 1, num_envs: 2, max_steps: 100, videos: 1}
+    # every checkpoint plays each of the 48 training starts 3 times (its own flow noise each time)
+    eval: {perturb: "camera:1-5,robot_init:1-5", curve_perturb: "camera:3,robot_init:3", samples_per_cell: 1, epochs: 1, num_envs: 2, max_steps: 100, videos: 1, few_shot_repeats: 3}
   full:
     seeds: [0, 1]
     tasks: []
@@ -36,4 +37,4 @@ scales:
     rl_overrides: [iterations=100, rollout.num_envs=64, rollout.max_steps=240]
     curve_every: 10
     few_shot_eval: true
-    eval: {perturb: "camera:1-5,robot_init:1-5", curve_perturb: "camera:3,robot_init:3,layout:3", samples_per_cell: 1, epochs: 5, num_envs: 80, max_steps: 240, videos: 4}
+    eval: {perturb: "camera:1-5,robot_init:1-5", curve_perturb: "camera:3,robot_init:3,layout:3", samples_per_cell: 1, epochs: 5, num_envs: 80, max_steps: 240, videos: 4, few_shot_repeats: 3}

@@ -114,3 +114,27 @@ def test_keyframe_strip_has_eight_frames(tmp_path):
     assert strip.shape == (8, 8 * 8 + 7 * 2, 3)
     assert strip[0, 0, 0] == 0 and strip[0, -1, 0] == 29  # first and last frame
     assert write_video(frames, tmp_path / "v.gif").stat().st_size > 0
+
+
+@pytest.mark.parametrize("threads", [1, 0])
+def test_run_evaluation_pins_the_policy_thread_count(tmp_path, threads):
+    """Closed-loop outcomes follow float summation order, so the count is fixed, not inherited."""
+    import torch
+
+    seen = []
+
+    class Counting(_StillPolicy):
+        def act(self, obs):
+            seen.append(torch.get_num_threads())
+            return super().act(obs)
+
+    cfg = EvalConfig(tasks=["left-cube-plate"], perturb="camera:1", samples_per_cell=1, num_envs=1, image_size=16,
+                     max_steps=2, videos=0, out_dir=str(tmp_path), torch_threads=threads)
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        run_evaluation(cfg, policy=Counting())
+        assert seen and set(seen) == {1 if threads else 2}
+        assert torch.get_num_threads() == 2  # restored afterwards
+    finally:
+        torch.set_num_threads(before)

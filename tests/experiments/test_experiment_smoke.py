@@ -27,7 +27,7 @@ TINY = [
         'rollout.train_subset=1, "rollout.perturb=[camera:3]", rollout.asynchronous=false, ppo.update_epochs=1, ppo.num_minibatches=2]'
     ),
     "run.curve_every=2",
-    'run.eval={perturb: "camera:1,camera:3", curve_perturb: "camera:3", samples_per_cell: 2, num_envs: 1, max_steps: 8, videos: 1}',
+    'run.eval={perturb: "camera:1,camera:3", curve_perturb: "camera:3", samples_per_cell: 2, num_envs: 1, max_steps: 8, videos: 1, few_shot_repeats: 2}',
 ]
 
 
@@ -75,6 +75,8 @@ def test_experiment_runs_reuses_and_reports(tiny_policy: Path, tmp_path: Path) -
             eps = {(r["task"], r["family"], r["level"], r["sample"]) for r in res["zero_shot"]}
             assert eps and not eps & train
             assert {(r["task"], r["family"], r["level"], r["sample"]) for r in res["few_shot"]} == train
+            assert len(res["few_shot"]) == 2 * len(train)  # few_shot_repeats: every start played twice
+            assert all(p["few_shot"]["episodes"] == 2 * len(train) for p in res["eval_curve"])
             assert seen.setdefault(seed, eps) == eps
 
     second = _savla(*args)

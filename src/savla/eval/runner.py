@@ -20,6 +20,7 @@ import numpy as np
 from savla.errors import SavlaError
 from savla.eval.media import keyframe_strip, write_video
 from savla.eval.ray_eval import EngineConfig, episodes_runner
+from savla.utils.threads import torch_threads
 from savla.eval.summary import breakdown_table, ci_text, family_table, summarize
 from savla.utils.atomic import atomic_write_text
 
@@ -43,6 +44,7 @@ class EvalConfig:
     fast_render: bool = False  # LIBERO suites only: MSAA and reflections off (use the demos' setting)
     videos: int = 2  # episodes per seed saved as video + keyframe strip, spread over the set
     noise: str = "ode"  # evaluation is deterministic
+    torch_threads: int = 1  # policy threads while evaluating: outcomes depend on float summation order, so pinned (0 = the process's count)
     eval_offset: int = 1000  # evaluation sets are drawn from seed + eval_offset, apart from training subsets
     out_dir: str = "runs/eval"
     engine: EngineConfig = field(default_factory=EngineConfig)  # local, or episodes fanned out over Ray workers (docs/scale_out.md)
@@ -58,6 +60,8 @@ class EvalConfig:
             raise ValueError("num_envs must be >= 1")
         if not self.seeds:
             raise ValueError("seeds must name at least one seed")
+        if self.torch_threads < 0:
+            raise ValueError("torch_threads must be >= 0 (0 = the process's count)")
         if self.fast_render and self.suite == "tabletop":
             raise ValueError("fast_render applies to the LIBERO suites only")
         parse_perturb_cells(self.perturb)
@@ -168,17 +172,18 @@ def run_evaluation(
         epochs = build_eval_epochs(cfg, seed, exclude) if specs is None else [list(specs)]
         seed_specs = [s for epoch in epochs for s in epoch]
         epoch_of = [e for e, epoch in enumerate(epochs) for _ in epoch]
-        torch.manual_seed(seed)  # the flow's initial noise: a seed replays its evaluation exactly
+        torch.manual_seed(seed)  # the flow's initial noise: with the pinned thread count a seed replays its evaluation exactly
         picked = video_episodes(len(seed_specs), cfg.videos)
-        records = episodes_runner(cfg.engine, policy)(
-            lambda obs: policy.act(obs),
-            seed_specs,
-            n_exec=policy.cfg.n_exec,
-            num_envs=cfg.num_envs,
-            seed=seed * 100_003,
-            record_episodes=picked,
-            env_kwargs=env_kwargs,
-        )
+        with torch_threads(cfg.torch_threads):
+            records = episodes_runner(cfg.engine, policy)(
+                lambda obs: policy.act(obs),
+                seed_specs,
+                n_exec=policy.cfg.n_exec,
+                num_envs=cfg.num_envs,
+                seed=seed * 100_003,
+                record_episodes=picked,
+                env_kwargs=env_kwargs,
+            )
         for i in picked:
             rec = records[i]
             if rec.frames:

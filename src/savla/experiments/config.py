@@ -57,10 +57,14 @@ class EvalSizes:
     """Episodes per seed saved as a video and an 8-keyframe strip."""
     curve_perturb: str = ""
     """Zero-shot cells of the intermediate checkpoints' evaluations (empty = ``perturb``)."""
+    few_shot_repeats: int = 1
+    """Plays of every RL training-subset episode in a few-shot evaluation, each with its own flow
+    noise (a pinned start is the same scene each time): one play per start gives a 0/1 outcome
+    that a last-bit change can flip, repeats estimate each start's success rate."""
 
     def __post_init__(self) -> None:
-        if self.samples_per_cell < 1 or self.epochs < 1 or self.num_envs < 1:
-            raise ValueError("eval samples_per_cell, epochs and num_envs must be >= 1")
+        if self.samples_per_cell < 1 or self.epochs < 1 or self.num_envs < 1 or self.few_shot_repeats < 1:
+            raise ValueError("eval samples_per_cell, epochs, num_envs and few_shot_repeats must be >= 1")
         if self.videos < 0:
             raise ValueError("eval videos must be >= 0")
 

@@ -240,7 +240,7 @@ def run_arm_seed(
         out["rl_run"] = str(rl_dir / "run")
         out["train_curve"] = train_curve(rl_dir / "run")
         if cfg.run.curve_every:
-            train_set = training_specs(rl_cfg.rollout)
+            train_set = training_specs(rl_cfg.rollout) * ev.few_shot_repeats
             points = [(0, init), *_rl_checkpoints(rl_dir / "run")]
             curve_perturb = ev.curve_perturb or ev.perturb
             out["eval_curve"] = []
@@ -256,7 +256,7 @@ def run_arm_seed(
     if cfg.run.few_shot_eval and arm.rl_preset:
         # the same payload as the curve's last point (its cells only name the table's families): reused
         few = evaluate_checkpoint(cfg, stages, final, seed, exclude=[], perturb=(ev.curve_perturb or ev.perturb) if cfg.run.curve_every else ev.perturb,
-                                  specs=training_specs(rl_config(cfg, arm, seed).rollout), label="eval_final")
+                                  specs=training_specs(rl_config(cfg, arm, seed).rollout) * ev.few_shot_repeats, label="eval_final")
         out["few_shot"] = few["records"]
     return out
 

@@ -16,8 +16,7 @@ import math
 import os
 import time
 from collections import deque
-from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -28,6 +27,7 @@ from savla.models.noise import ExplorationNoise
 from savla.models.value import ValueHead
 from savla.rl.buffer import RolloutBuffer
 from savla.rl.chain import StochasticSteps, sample_chain, time_grid
+from savla.utils.threads import torch_threads
 
 log = logging.getLogger(__name__)
 
@@ -94,17 +94,6 @@ class RolloutConfig:
             raise ValueError("policy_threads must be >= 0 (0 = auto)")
         if self.fast_render and self.suite == "tabletop":
             raise ValueError("fast_render applies to the LIBERO suites only")
-
-
-@contextmanager
-def torch_threads(n: int) -> Iterator[None]:
-    """Run the block with ``n`` intra-op torch threads, then restore the previous count."""
-    prev = torch.get_num_threads()
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(prev)
 
 
 def take_obs(obs: dict[str, Any], idx: Sequence[int]) -> dict[str, Any]:
