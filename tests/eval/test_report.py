@@ -100,3 +100,13 @@ def test_runs_with_the_same_folder_name_get_distinct_rows(tmp_path):
     a, b = _rl_dir(tmp_path / "x" / "run", [0.5]), _rl_dir(tmp_path / "y" / "run", [1.0])
     text = build_report([a, b], tmp_path / "out").read_text()
     assert "| x/run | 1 | 50.0 | 1.000 |" in text and "| y/run | 1 | 100.0 | 2.000 |" in text
+
+
+def test_rollout_curve_prefers_the_per_start_success():
+    from savla.eval.report import _train_points
+
+    new = {"train_curve": [{"step": 0, "rollout/success_rate": 0.5, "rollout/start_success_rate": 0.25},
+                           {"step": 1, "rollout/success_rate": 0.6, "rollout/start_success_rate": 0.5}]}
+    old = {"train_curve": [{"step": 0, "rollout/success_rate": 0.5}, {"step": 1, "rollout/success_rate": 0.6}]}
+    assert _train_points(new) == [(0, 0.25), (1, 0.5)]
+    assert _train_points(old) == [(0, 0.5), (1, 0.6)]

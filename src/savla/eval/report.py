@@ -37,6 +37,7 @@ log = logging.getLogger(__name__)
 
 RESULTS_FILE = "results.json"
 TRAIN_KEY = "rollout/success_rate"
+START_KEY = "rollout/start_success_rate"  # one episode per worker and iteration: each start weighs the same
 
 
 def classify(run_dir: str | Path) -> str:
@@ -76,8 +77,11 @@ def band(per_seed: Sequence[Sequence[tuple[int, float]]]) -> tuple[list[float], 
 
 
 def _train_points(seed_result: Mapping[str, Any]) -> list[tuple[int, float]]:
-    return [(int(r["step"]), float(r[TRAIN_KEY])) for r in seed_result.get("train_curve", [])
-            if r.get(TRAIN_KEY) is not None and not math.isnan(float(r[TRAIN_KEY]))]
+    """Rollout success per iteration: of every worker's first episode where the run logged it (runs
+    before that metric: of every episode that ended, which counts quick successes more often)."""
+    rows = seed_result.get("train_curve", [])
+    key = START_KEY if rows and all(r.get(START_KEY) is not None for r in rows) else TRAIN_KEY
+    return [(int(r["step"]), float(r[key])) for r in rows if r.get(key) is not None and not math.isnan(float(r[key]))]
 
 
 def _eval_points(seed_result: Mapping[str, Any], which: str) -> list[tuple[int, float]]:
@@ -178,7 +182,7 @@ def build_experiment_report(run_dir: str | Path) -> Path:
             lines.append(f"| {name} | {_mean_pm(f)} | {f['episodes']} | {_mean_pm(z)} | {z['episodes']} |")
         lines.append("")
     panels: dict[str, dict[str, Any]] = {}
-    for key, title in (("train", "RL rollouts (training episodes)"), ("few_shot", "few-shot eval (training subset)"),
+    for key, title in (("train", "RL rollouts (training starts, with noise)"), ("few_shot", "few-shot eval (training subset)"),
                        ("zero_shot", "zero-shot eval (held-out)")):
         series = {a["name"]: a["curves"][key] for a in summ["arms"] if key in a["curves"]}
         if series:

@@ -214,7 +214,7 @@ def train_curve(run_dir: Path) -> list[dict[str, Any]]:
     """The RL run's per-iteration rollout metrics (success rate, return) from metrics.jsonl."""
     from savla.utils.run_dir import read_metrics
 
-    keep = ("rollout/success_rate", "rollout/return_mean", "rollout/episodes")
+    keep = ("rollout/success_rate", "rollout/start_success_rate", "rollout/return_mean", "rollout/episodes")
     return [{"step": r["step"], **{k: r[k] for k in keep if k in r}} for r in read_metrics(run_dir)]
 
 
