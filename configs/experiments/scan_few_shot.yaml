@@ -17,7 +17,7 @@ scales:
     demo_episodes: 120
     spatial_preset: configs/spatial/quick.yaml
     sft_overrides: [steps=800, batch_size=32, warmup_steps=100, val_every=0, ckpt_every=400, final_eval_episodes=0]
-    # every iteration plays the whole 48-episode subset (48 envs); one ratio per Gaussian dimension
+    # 48 envs, 3 per training cell (each draws one of its cell's 3 starts per episode); one ratio per Gaussian dimension
     # (the chunk ratio of 140 dims clipped a third of each update away); low exploration noise, so
     # the training rollouts stay close to the policy that is evaluated; value head first; an update
     # stops once it moves the chain distribution by approx-KL 0.05; SCAN's floor over K = 80.
