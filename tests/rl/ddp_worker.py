@@ -55,5 +55,6 @@ def rank_main(rank: int, world: int, store: str, out_dir: str, mode: str, level:
         ppo, data, gen = toy_run(mode, level)
         stats = ppo.update(data, train_step=0, generator=gen)
         torch.save({"weights": trained_weights(ppo), "stats": stats}, Path(out_dir) / f"rank{rank}.pt")
+        dist.barrier()  # no rank tears gloo down while the other still talks (that aborts the process)
     finally:
         dist.destroy_process_group()
