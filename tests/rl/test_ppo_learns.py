@@ -13,6 +13,21 @@ from savla.rl.chain import sample_chain
 from savla.rl.ppo import PPO, PPOConfig
 
 
+def _one_step_rollout(policy, noise, value, obs, it, gen, target, group_ids=None):  # noqa: ANN001, ANN202
+    """One-chunk episodes from ``obs``, rewarded by closeness of the executed actions to ``target``:
+    the filled buffer and the rewards."""
+    with torch.no_grad():
+        prefix = policy.encode_prefix(obs)
+        s = sample_chain(policy, noise, prefix, batch=len(obs), n_exec=5, train_step=it, generator=gen)
+        values = value(prefix.pooled)
+    r = -((s.actions[:, :5] - target) ** 2).mean(dim=(1, 2))  # (B,)
+    buf = RolloutBuffer(len(obs), group_ids=group_ids)
+    ones = torch.ones(len(obs), dtype=torch.bool)
+    buf.add(prefix, s.chain, s.stochastic, s.terms, values, r, ones, ones, torch.zeros(len(obs)))
+    return buf, r
+
+
+
 @pytest.mark.parametrize("mode,level", [("sde", "chunk"), ("flow_noise", "chunk"), ("scan", "step"), ("sde", "dim")])
 def test_ppo_moves_chunks_towards_the_reward(mode: str, level: str) -> None:
     torch.manual_seed(0)
@@ -24,21 +39,10 @@ def test_ppo_moves_chunks_towards_the_reward(mode: str, level: str) -> None:
     gen = torch.Generator().manual_seed(0)
     obs = torch.randn(64, policy.cfg.obs_dim, generator=gen)
     target = torch.full((5, 7), 0.8)
-
-    def reward_of(actions: torch.Tensor) -> torch.Tensor:
-        return -((actions[:, :5] - target) ** 2).mean(dim=(1, 2))  # (B,)
-
     history = []
     for it in range(15):
-        with torch.no_grad():
-            prefix = policy.encode_prefix(obs)
-            s = sample_chain(policy, noise, prefix, batch=64, n_exec=5, train_step=it, generator=gen)
-            values = value(prefix.pooled)
-        r = reward_of(s.actions)
+        buf, r = _one_step_rollout(policy, noise, value, obs, it, gen, target)
         history.append(r.mean().item())
-        buf = RolloutBuffer(64)
-        ones = torch.ones(64, dtype=torch.bool)
-        buf.add(prefix, s.chain, s.stochastic, s.terms, values, r, ones, ones, torch.zeros(64))
         ppo.update(buf.finish(0.99, 0.95), train_step=it, generator=gen)
     assert sum(history[-3:]) / 3 > sum(history[:3]) / 3 + 0.1, history
 
@@ -59,14 +63,7 @@ def test_critic_warmup_trains_only_the_value_head_then_the_policy() -> None:
         return any(not torch.equal(a, b) for a, b in zip(before, snapshot(module)))
 
     for it, warm in [(0, True), (1, True), (2, False)]:
-        with torch.no_grad():
-            prefix = policy.encode_prefix(obs)
-            s = sample_chain(policy, noise, prefix, batch=32, n_exec=5, train_step=it, generator=gen)
-            values = value(prefix.pooled)
-        buf = RolloutBuffer(32)
-        ones = torch.ones(32, dtype=torch.bool)
-        buf.add(prefix, s.chain, s.stochastic, s.terms, values, -s.actions[:, :5].pow(2).mean(dim=(1, 2)), ones, ones,
-                torch.zeros(32))
+        buf, _ = _one_step_rollout(policy, noise, value, obs, it, gen, 0.0)
         pol, noi, val = snapshot(policy), snapshot(noise), snapshot(value)
         stats = ppo.update(buf.finish(0.99, 0.95), train_step=it, generator=gen)
         assert stats["train/critic_only"] == float(warm)
@@ -88,15 +85,8 @@ def test_group_advantage_learns_without_a_critic() -> None:
     target = torch.full((5, 7), 0.8)
     history = []
     for it in range(15):
-        with torch.no_grad():
-            prefix = policy.encode_prefix(obs)
-            s = sample_chain(policy, noise, prefix, batch=64, n_exec=5, train_step=it, generator=gen)
-            values = value(prefix.pooled)
-        r = -((s.actions[:, :5] - target) ** 2).mean(dim=(1, 2))
+        buf, r = _one_step_rollout(policy, noise, value, obs, it, gen, target, group_ids=groups)
         history.append(r.mean().item())
-        buf = RolloutBuffer(64, group_ids=groups)
-        ones = torch.ones(64, dtype=torch.bool)
-        buf.add(prefix, s.chain, s.stochastic, s.terms, values, r, ones, ones, torch.zeros(64))
         data = buf.finish(0.99, 0.95, advantage="group")
         per_group = data.advantages.view(16, 4)
         torch.testing.assert_close(per_group.sum(1), torch.zeros(16), atol=1e-5, rtol=0)  # centred within each start

@@ -97,3 +97,18 @@ def test_bench_rollout_prints_rates(tiny_policy: Path) -> None:
     for key in ("bare_env_steps_per_s", "rollout_env_steps_per_s", "ratio"):
         assert row[key] > 0
     assert row["ratio"] == pytest.approx(row["rollout_env_steps_per_s"] / row["bare_env_steps_per_s"], rel=1e-2)
+
+
+def test_group_advantage_with_a_rollout_shorter_than_an_episode_fails_before_writing(tiny_policy: Path, tmp_path: Path) -> None:
+    from savla.errors import SavlaError
+    from savla.rl.config import RLConfig
+    from savla.rl.ppo import PPOConfig
+    from savla.rl.rollout import RolloutConfig
+    from savla.rl.trainer import train_rl
+
+    cfg = RLConfig(ppo=PPOConfig(advantage="group"),
+                   rollout=RolloutConfig(tasks=["left-cube-plate"], perturb=["none"], num_envs=6, grouped_starts=True,
+                                         chunks_per_iter=2, max_steps=100))
+    with pytest.raises(SavlaError, match="covers 10 of 100 steps"):
+        train_rl(cfg, tiny_policy, tmp_path / "run")
+    assert not (tmp_path / "run" / "config.yaml").exists()

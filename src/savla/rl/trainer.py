@@ -33,14 +33,19 @@ log = logging.getLogger(__name__)
 
 
 def training_specs(cfg: RolloutConfig) -> list[Any]:
-    """The few-shot training set: ``train_subset`` samples per (task, perturbation) cell."""
+    """The few-shot training set: ``train_subset`` samples per (task, perturbation) cell, each one
+    fixed start when ``pin_starts``."""
+    specs = _drawn_training_specs(cfg)
+    return [s.pinned() for s in specs] if cfg.pin_starts else specs
+
+
+def _drawn_training_specs(cfg: RolloutConfig) -> list[Any]:
     from savla.envs import episode_specs, list_tasks, parse_perturb
     from savla.envs.eval_sets import make_eval_set
 
     if cfg.suite != "tabletop":  # LIBERO: perturbed episodes are LIBERO-PLUS tasks
         cells = [("none", 0) if c in ("none", "") else parse_perturb(c) for c in cfg.perturb]
-        specs = episode_specs(cfg.suite, list(cfg.tasks), cells, cfg.train_subset, cfg.subset_seed)
-        return [s.pinned() for s in specs] if cfg.pin_starts else specs
+        return episode_specs(cfg.suite, list(cfg.tasks), cells, cfg.train_subset, cfg.subset_seed)
     tasks = list(cfg.tasks) or list_tasks()
     unknown = sorted(set(tasks) - set(list_tasks()))
     if unknown:
@@ -54,7 +59,7 @@ def training_specs(cfg: RolloutConfig) -> list[Any]:
             specs += make_eval_set(tasks, [family], [level], cfg.train_subset, cfg.subset_seed)
     if not specs:
         raise SavlaError("the training set is empty; set rollout.perturb to at least one cell (e.g. [none])")
-    return [s.pinned() for s in specs] if cfg.pin_starts else specs
+    return specs
 
 
 def episode_steps(cfg: RolloutConfig, task: str) -> int:
@@ -170,10 +175,11 @@ def train_rl(cfg: RLConfig, init: str | Path | None, out: str | Path, resume: bo
         policy = load_policy(init, device=cfg.device)
         if policy.cfg.image_size != cfg.rollout.image_size:
             raise SavlaError(f"rollout.image_size={cfg.rollout.image_size} but the policy was trained at {policy.cfg.image_size}")
+    if cfg.ppo.advantage == "group":  # against the episode's own length, not the rollout's
+        check_groups(cfg.rollout, specs, episode_steps(cfg.rollout, specs[0].task), int(policy.cfg.n_exec))
+    if not resume:
         prepare_run_dir(out, cfg)
     steps = episode_steps(cfg.rollout, specs[0].task) if not cfg.rollout.chunks_per_iter else cfg.rollout.chunks_per_iter * int(policy.cfg.n_exec)
-    if cfg.ppo.advantage == "group":
-        check_groups(cfg.rollout, specs, steps, int(policy.cfg.n_exec))
     parts = build(cfg, policy, specs, steps)
     if restored is not None:
         heads, state = restored
