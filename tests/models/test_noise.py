@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from savla.models.noise import ExplorationNoise, NoiseConfig, ScanSchedule, sigma_shape
+from savla.models.noise import ExplorationNoise, NoiseConfig, ScanSchedule, sigma_shape, softplus_beta
 
 H, A, D = 8, 7, 16
 
@@ -128,3 +128,26 @@ def test_config_validation() -> None:
         NoiseConfig(mode="bogus")  # type: ignore[arg-type]
     with pytest.raises(ValueError):
         NoiseConfig(std_min=0.2, std_max=0.1)
+
+
+def test_scan_std_follows_its_learned_part_above_the_floor() -> None:
+    """With the default sharpness the softplus adds at most log(2)/beta < 0.01 to max(floor,
+    learned), and the std moves one-for-one with the learned part where that lies above the floor:
+    the policy can shrink its own noise down to the floor (at beta = 10 it added up to 0.07)."""
+    cfg = NoiseConfig(mode="scan", scan_alpha0=0.2, scan_alpha1=0.0, scan_steps=80, std_min=0.02, std_max=0.3)
+    noise = ExplorationNoise(cfg, D, A)
+    torch.nn.init.normal_(noise.head.net[-1].weight, std=3.0)
+    x, v, feats, t = _inputs()
+    dt = 0.25
+    _, std = noise.step(x, v, feats, t, dt, train_step=0)
+    learned = noise.head(feats).detach().requires_grad_(True)
+    floor = noise.floor_value(t, dt, 0)[..., None, None].expand_as(std)
+    again = floor + softplus_beta(learned - floor, cfg.scan_beta)  # the same std as a function of the learned part
+    torch.testing.assert_close(again, std)
+    top = torch.maximum(floor, learned)
+    assert (std >= top - 1e-6).all()
+    assert (std - top).max() <= math.log(2) / cfg.scan_beta + 1e-6 < 0.01
+    above = learned > floor + 0.05
+    assert above.sum() > 10
+    (grad,) = torch.autograd.grad(again[above].sum(), learned)
+    assert grad[above].min() > 0.99  # d std / d learned ~ 1 where the learned part rules

@@ -24,7 +24,7 @@ def _setup(mode: str, seed: int = 0):
 
 
 @pytest.mark.parametrize("mode", MODES)
-@pytest.mark.parametrize("steps", ["all", "one"])
+@pytest.mark.parametrize("steps", ["all", "one", "last"])
 def test_log_prob_is_sum_of_normal_log_probs(mode: str, steps: str) -> None:
     policy, noise, prefix = _setup(mode)
     g = torch.Generator().manual_seed(1)
@@ -46,12 +46,14 @@ def test_log_prob_is_sum_of_normal_log_probs(mode: str, steps: str) -> None:
     torch.testing.assert_close(s.log_prob, expected, rtol=1e-5, atol=1e-4)
     if steps == "one":
         assert (s.stochastic.sum(1) == 1).all()
+    elif steps == "last":
+        assert s.stochastic[:, -1].all() and not s.stochastic[:, :-1].any()
     else:
         assert s.stochastic.all()
 
 
 @pytest.mark.parametrize("mode", MODES)
-@pytest.mark.parametrize("steps", ["all", "one"])
+@pytest.mark.parametrize("steps", ["all", "one", "last"])
 def test_rescoring_in_one_call_matches_rollout(mode: str, steps: str) -> None:
     policy, noise, prefix = _setup(mode)
     s = sample_chain(policy, noise, prefix, batch=6, n_exec=5, train_step=7, stochastic_steps=steps,
@@ -116,3 +118,23 @@ def test_log_prob_terms_sum_to_the_chain_log_prob() -> None:
     dims, dmask = ratio_factors(ev.terms, s.stochastic, "dim")
     assert dims.shape == (6, policy.cfg.num_steps * 5 * policy.cfg.action_dim)
     assert int(dmask.sum()) == 6 * 5 * policy.cfg.action_dim  # one stochastic step per chunk
+
+
+@pytest.mark.parametrize("mode", ["flow_noise", "scan"])
+def test_last_step_noise_is_centred_on_the_deterministic_action(mode: str) -> None:
+    """With only the last step stochastic, the chain up to x_dt is the ODE's and the executed
+    action's mean is the ODE action from the same x_1: a deterministic evaluation plays the mean
+    of the policy that PPO trains."""
+    policy, noise, prefix = _setup(mode)
+    s = sample_chain(policy, noise, prefix, batch=6, n_exec=5, train_step=3, stochastic_steps="last",
+                     generator=torch.Generator().manual_seed(4))
+    ode = ExplorationNoise(NoiseConfig(mode="ode"), policy.cfg.dim, policy.cfg.action_dim)
+    d = sample_chain(policy, ode, prefix, batch=6, n_exec=5, train_step=3, generator=torch.Generator().manual_seed(4))
+    torch.testing.assert_close(s.chain[:, :-1], d.chain[:, :-1])  # same x_1 and ODE steps up to x_dt
+    K = policy.cfg.num_steps
+    with torch.no_grad():
+        v, feats = policy.expert_velocity(prefix, s.chain[:, K - 1 : K], time_grid(K)[-1].expand(6, 1))
+        mu, std = noise.step(s.chain[:, K - 1 : K], v, feats, time_grid(K)[-1].expand(6, 1), 1 / K, 3)
+    torch.testing.assert_close(mu[:, 0], d.actions)  # the noisy step's mean is the ODE action
+    assert (s.actions - d.actions).abs().max() > 1e-3  # and the executed action does draw noise
+    assert (std > 0).all()

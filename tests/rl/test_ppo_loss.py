@@ -76,3 +76,30 @@ def test_one_factor_per_decision_equals_the_chunk_ratio() -> None:
     chunk, _ = ppo_loss(lp, z, adv, z, z, z, z, cfg)
     factored, _ = ppo_loss(lp[:, None], z[:, None], adv, z, z, z, z, cfg)
     assert factored.item() == pytest.approx(chunk.item(), rel=1e-6)
+
+
+@pytest.mark.parametrize("level", ["chunk", "step", "dim"])
+def test_entropy_bonus_is_on_the_scale_of_the_ratio_factor(level: str) -> None:
+    """The policy loss is a mean over the decision's ratio factors at ``step``/``dim``: the entropy
+    is too, else the bonus weighs K * n_exec * A times more against it than at ``chunk``."""
+    from double import DoublePolicy
+
+    from savla.models.noise import ExplorationNoise, NoiseConfig
+    from savla.models.value import ValueHead, ValueHeadConfig
+    from savla.rl.chain import chain_log_prob, sample_chain
+    from savla.rl.ppo import PPOObjective
+
+    torch.manual_seed(0)
+    policy = DoublePolicy()
+    noise = ExplorationNoise(NoiseConfig(mode="flow_noise"), policy.cfg.dim, policy.cfg.action_dim)
+    value = ValueHead(policy.cfg.dim, ValueHeadConfig())
+    prefix = policy.encode_prefix(torch.randn(6, policy.cfg.obs_dim))
+    s = sample_chain(policy, noise, prefix, batch=6, n_exec=5, train_step=0, stochastic_steps="all",
+                     generator=torch.Generator().manual_seed(3))
+    chunk_entropy = chain_log_prob(policy, noise, prefix, s.chain, s.stochastic, n_exec=5, train_step=0).entropy  # (6,)
+    objective = PPOObjective(policy, noise, value, PPOConfig(ratio_level=level), n_exec=5)
+    zeros = torch.zeros(6)
+    _, stats = objective(prefix, s.chain, s.stochastic, s.terms, zeros, zeros, zeros, 0)
+    K = policy.cfg.num_steps
+    factors = {"chunk": 1, "step": K, "dim": K * 5 * policy.cfg.action_dim}[level]  # every step stochastic
+    torch.testing.assert_close(stats["entropy"], chunk_entropy.mean() / factors)

@@ -53,8 +53,11 @@ class NoiseConfig:
     """SCAN floor scale at and after ``scan_steps``."""
     scan_steps: int = 80
     """Training steps ``K`` over which the SCAN floor scale moves from alpha0 to alpha1."""
-    scan_beta: float = 10.0
-    """Sharpness of the softplus that keeps SCAN's std above the floor."""
+    scan_beta: float = 100.0
+    """Sharpness of the softplus that keeps SCAN's std above the floor. The softplus adds up to
+    log(2) / beta on top of max(floor, learned): at beta = 10 that is 0.07, as large as the learned
+    std itself, and the head could barely move its own noise; at 100 it is 0.007, so the std follows
+    the learned part wherever that lies above the floor."""
 
     def __post_init__(self) -> None:
         if self.mode not in ("ode", "sde", "flow_noise", "scan"):

@@ -15,8 +15,10 @@ class DenseRewardConfig:
 
     lambda_: float = 0.3
     """Weight of the shaping term: a phase completed from start to end earns ``lambda_`` in total."""
-    clip: float | None = None
-    """Clip each step's shaping reward to ``[-clip, clip]``; None keeps it unclipped."""
+    clip: float | None = 0.1
+    """Clip each step's shaping reward to ``[-clip, clip]`` (0.1, as the method's code does: one
+    jump of a distance, e.g. when the object slips, cannot outweigh a phase's progress); None keeps
+    it unclipped."""
     success_bonus: float = 1.0
     """Sparse reward added on the first step the task succeeds (once per episode)."""
 

@@ -7,8 +7,12 @@ chunk (its first ``n_exec`` actions). The rollout stores the whole chain (all x_
 were stochastic; the update re-evaluates all K steps in ONE ``expert_velocity`` call (S = K chunk
 queries per observation), so re-scoring costs one expert pass, not K.
 
-``stochastic_steps``: ``all`` (joint log-prob of every step) or ``one`` (a random step per chunk
-is stochastic, the rest follow the ODE exactly; the chosen step is stored in the mask).
+``stochastic_steps``: ``all`` (joint log-prob of every step), ``one`` (a random step per chunk
+is stochastic, the rest follow the ODE exactly; the chosen step is stored in the mask) or ``last``
+(only the final step x_dt -> x_0 is stochastic). With ``last`` and the plain-Euler means of
+``flow_noise`` / ``scan``, the executed action is Gaussian around exactly the action the
+deterministic (ODE) policy takes from the same x_1, so what PPO improves (the noisy policy's mean)
+is what a deterministic evaluation plays.
 """
 
 from __future__ import annotations
@@ -21,7 +25,7 @@ import torch
 
 from savla.models.noise import ExplorationNoise
 
-StochasticSteps = Literal["all", "one"]
+StochasticSteps = Literal["all", "one", "last"]
 
 
 class ChainPolicy(Protocol):
@@ -71,9 +75,13 @@ def time_grid(num_steps: int) -> torch.Tensor:
 
 
 def stochastic_mask(batch: int, num_steps: int, mode: StochasticSteps, generator: torch.Generator | None) -> torch.Tensor:
-    """(B, K) bool: all True, or exactly one True per row at a uniformly drawn step."""
+    """(B, K) bool: all True, exactly one True per row at a uniformly drawn step, or the last step."""
     if mode == "all":
         return torch.ones(batch, num_steps, dtype=torch.bool)
+    if mode == "last":
+        mask = torch.zeros(batch, num_steps, dtype=torch.bool)
+        mask[:, -1] = True
+        return mask
     k = torch.randint(num_steps, (batch,), generator=generator)  # (B,)
     return torch.nn.functional.one_hot(k, num_steps).bool()  # (B, K)
 

@@ -57,7 +57,10 @@ class PPOConfig:
     vf_coef: float = 0.5
     """Weight of the value loss."""
     ent_coef: float = 0.0
-    """Entropy bonus weight (only moves learned noise heads; sde's entropy is a constant)."""
+    """Entropy bonus weight (only moves learned noise heads; sde's entropy is a constant). The
+    entropy is on the scale of the ratio's factor: per decision for ``chunk``, per denoising step
+    for ``step``, per Gaussian dimension for ``dim``, so the bonus weighs the same against the
+    policy loss at every ``ratio_level``."""
     norm_adv: bool = True
     """Normalise advantages per minibatch."""
     lr_policy: float = 1e-5
@@ -193,7 +196,10 @@ class PPOObjective(nn.Module):
             new_lp, old_lp, mask = ev.log_prob, old_terms.sum(dim=(1, 2, 3)), None
         else:
             (new_lp, mask), (old_lp, _) = ratio_factors(ev.terms, stochastic, level), ratio_factors(old_terms, stochastic, level)
-        loss, stats = ppo_loss(new_lp, old_lp, advantages, new_values, old_values, returns, ev.entropy,
+        entropy = ev.entropy  # (M,) summed over the decision's Gaussian dimensions: the chunk ratio's scale
+        if mask is not None:  # factored ratios average the policy loss over factors: the entropy too
+            entropy = entropy / mask.float().sum(-1).clamp(min=1.0)
+        loss, stats = ppo_loss(new_lp, old_lp, advantages, new_values, old_values, returns, entropy,
                                self.cfg, normalize_advantages=False, mask=mask)
         stats["std_mean"] = ev.std[stochastic].mean().detach() if stochastic.any() else torch.tensor(0.0)
         return loss, stats

@@ -75,7 +75,8 @@ class RolloutConfig:
     (the workers idle while the policy decides), 1 with it (the other group's workers hold the cores).
     The trainer's own setting (``torch_threads``) is restored afterwards, for the update."""
     stochastic_steps: StochasticSteps = "all"
-    """all: every denoising step draws noise (joint log-prob); one: a random step per chunk."""
+    """all: every denoising step draws noise (joint log-prob); one: a random step per chunk; last: only
+    the final step, so the executed action is Gaussian around the deterministic policy's action."""
 
     def __post_init__(self) -> None:
         if self.train_subset < 1:
@@ -88,8 +89,8 @@ class RolloutConfig:
             raise ValueError("max_steps must be positive (or null)")
         if self.image_size <= 0:
             raise ValueError("image_size must be positive")
-        if self.stochastic_steps not in ("all", "one"):
-            raise ValueError("stochastic_steps must be all or one")
+        if self.stochastic_steps not in ("all", "one", "last"):
+            raise ValueError(f"rollout.stochastic_steps must be all, one or last, got {self.stochastic_steps!r}")
         if self.policy_threads < 0:
             raise ValueError("policy_threads must be >= 0 (0 = auto)")
         if self.fast_render and self.suite == "tabletop":
