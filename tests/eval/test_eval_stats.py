@@ -82,3 +82,23 @@ def test_evaluation_episodes_never_include_the_rl_training_subset():
     clash = build_eval_specs(cfg, 0)[:2]
     kept = build_eval_specs(cfg, 0, exclude=clash + [EpisodeSpec("left-cube-plate", "camera", 9, 1)])
     assert len(kept) == 2 * 11 * 3 - 2 and not set(clash) & set(kept)
+
+
+
+def test_paired_comparison_counts_discordant_pairs_and_tests_them() -> None:
+    from savla.eval.stats import paired_comparison
+
+    def rec(i: int, ok: bool) -> dict:
+        return {"task": "t", "family": "none", "level": 0, "sample": i, "success": ok}
+
+    before = [rec(i, i < 2) for i in range(12)]  # 2 of 12
+    after = [rec(i, i != 0) for i in range(12)]  # 11 of 12: 10 better, 1 worse
+    cmp = paired_comparison(before, after)
+    assert (cmp.before.successes, cmp.after.successes, cmp.better, cmp.worse) == (2, 11, 10, 1)
+    assert abs(cmp.p_value - 2 * 12 / 2**11) < 1e-12  # two-sided exact: 2 * P(X <= 1 | n=11, 1/2)
+    same = paired_comparison(before, before)
+    assert same.p_value == 1.0 and same.better == same.worse == 0
+    import pytest
+
+    with pytest.raises(ValueError, match="differs"):
+        paired_comparison(before, [rec(i + 1, True) for i in range(12)])

@@ -56,7 +56,13 @@ def test_experiment_runs_reuses_and_reports(tiny_policy: Path, tmp_path: Path) -
     first = _savla(*args)
     summary = json.loads(first.stdout.strip().splitlines()[-1])
     assert summary["report"] == str(out / "report.md")
-    assert summary["episodes"] == {"SDE + sparse": 8, "SDE + dense": 8}  # 2 cells x 2 samples x 2 seeds
+    assert summary["zero_shot_episodes"] == {"SDE + sparse": 8, "SDE + dense": 8}  # 2 cells x 2 samples x 2 seeds
+    # the first RL arm's few-shot before/after, paired on the same episodes (1 start x 2 plays x 2 seeds)
+    assert summary["episodes"] == 4 and 0.0 <= summary["p_value"] <= 1.0
+    assert {"success_before", "success_after"} <= set(summary)
+    for arm in ("SDE + sparse", "SDE + dense"):
+        zs = summary["before_after"][arm]["zero_shot"]
+        assert zs["episodes"] == 8 and zs["better"] + zs["worse"] <= 8 and len(zs["ci95_after"]) == 2
     report = (out / "report.md").read_text()
     assert "| SDE + sparse |" in report and "Few-shot" in report and "![curves](curves.png)" in report
     assert (out / "curves.png").stat().st_size > 0 and list(out.glob("media/*/*.mp4")) and list(out.glob("media/*/*.png"))

@@ -176,3 +176,19 @@ def test_group_advantage_scores_only_first_episodes() -> None:
     torch.testing.assert_close(data.returns, gae_data.returns[first])
     rows = data.advantages
     assert rows.abs().sum() > 0 and abs(float(rows[:4].sum())) < 1e-5  # t=0: the four plays of one start, centred
+
+
+def test_monitors_give_success_per_training_cell_and_std_per_denoising_step() -> None:
+    # two cells with opposite outcomes: pinned even seed (succeeds) vs pinned odd seed (times out)
+    specs = [Spec("t", env_seed=4), Spec("u", family="camera", level=3, env_seed=5)]
+    col = _collector(chunks=3, n=4, specs=specs, mode="flow_noise", stochastic_steps="last")
+    try:
+        _, stats = col.collect(0)
+    finally:
+        col.close()
+    assert stats["rollout/start_success/t/none"] == 1.0
+    assert stats["rollout/start_success/u/camera:3"] == 0.0
+    K = DoubleConfig().num_steps
+    assert f"noise/std_step{K - 1}" in stats and stats[f"noise/std_step{K - 1}"] > 0
+    assert not any(f"noise/std_step{k}" in stats for k in range(K - 1))  # only the last step drew noise
+    assert stats[f"noise/std_step{K - 1}"] == pytest.approx(stats["noise/std_mean"], rel=1e-5)

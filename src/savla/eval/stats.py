@@ -80,3 +80,42 @@ def over_seeds(per_seed: dict[int, dict[Any, Rate]]) -> dict[Any, dict[str, Any]
         lo, hi = wilson_interval(succ, n)
         out[g] = {"mean": m, "std": s, "seeds": len(vals), "episodes": n, "ci95": [lo, hi]}
     return out
+
+
+@dataclass(frozen=True)
+class PairedComparison:
+    """Two policies played on the same episodes: both rates and an exact sign test on the pairs
+    whose outcome differs (McNemar's exact test), the evidence for "after beats before"."""
+
+    before: Rate
+    after: Rate
+    better: int  # episodes failed before and solved after
+    worse: int  # episodes solved before and failed after
+    p_value: float  # two-sided exact binomial test of better vs worse at 1/2
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"success_before": self.before.mean, "success_after": self.after.mean, "episodes": self.after.n,
+                "ci95_before": list(self.before.ci95), "ci95_after": list(self.after.ci95),
+                "better": self.better, "worse": self.worse, "p_value": self.p_value}
+
+
+EPISODE_IDENTITY = ("task", "family", "level", "sample")
+
+
+def paired_comparison(before: Sequence[dict[str, Any]], after: Sequence[dict[str, Any]]) -> PairedComparison:
+    """Compare episode records of the same evaluation set, position by position (an evaluation
+    returns its records in episode order); a mismatch of episode identity is an error, not a pair."""
+    from scipy.stats import binomtest
+
+    if len(before) != len(after):
+        raise ValueError(f"paired comparison needs the same episodes: {len(before)} before, {len(after)} after")
+    for i, (b, a) in enumerate(zip(before, after)):
+        if any(b.get(k) != a.get(k) for k in EPISODE_IDENTITY):
+            raise ValueError(f"episode {i} differs between the two evaluations ({[b.get(k) for k in EPISODE_IDENTITY]} "
+                             f"vs {[a.get(k) for k in EPISODE_IDENTITY]})")
+    sb = [bool(r["success"]) for r in before]
+    sa = [bool(r["success"]) for r in after]
+    better = sum(a and not b for a, b in zip(sa, sb))
+    worse = sum(b and not a for a, b in zip(sa, sb))
+    p = binomtest(better, better + worse, 0.5).pvalue if better + worse else 1.0
+    return PairedComparison(Rate(sum(sb), len(sb)), Rate(sum(sa), len(sa)), better, worse, float(p))

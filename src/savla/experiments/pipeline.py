@@ -253,11 +253,37 @@ def run_arm_seed(
                 out["eval_curve"].append(point)
     res = evaluate_checkpoint(cfg, stages, final, seed, exclude=exclude, perturb=ev.perturb, videos=ev.videos, label="eval_final")
     out.update(checkpoint=final, zero_shot_dir=res["dir"], zero_shot=res["records"])
+    if arm.rl_preset:  # the SFT policy on the very same episodes: the pairs of the before/after test
+        out["zero_shot_before"] = evaluate_checkpoint(cfg, stages, init, seed, exclude=exclude, perturb=ev.perturb,
+                                                      label="eval_final")["records"]
     if cfg.run.few_shot_eval and arm.rl_preset:
         # the same payload as the curve's last point (its cells only name the table's families): reused
         few = evaluate_checkpoint(cfg, stages, final, seed, exclude=[], perturb=(ev.curve_perturb or ev.perturb) if cfg.run.curve_every else ev.perturb,
                                   specs=training_specs(rl_config(cfg, arm, seed).rollout) * ev.few_shot_repeats, label="eval_final")
         out["few_shot"] = few["records"]
+        out["few_shot_before"] = evaluate_checkpoint(
+            cfg, stages, init, seed, exclude=[], perturb=(ev.curve_perturb or ev.perturb) if cfg.run.curve_every else ev.perturb,
+            specs=training_specs(rl_config(cfg, arm, seed).rollout) * ev.few_shot_repeats, label="eval_final")["records"]
+    return out
+
+
+def before_after(arms: list[dict[str, Any]]) -> dict[str, Any]:
+    """Per RL arm, SFT vs RL on the same episodes (pooled over seeds): rates, 95% intervals, the
+    paired sign test; zero-shot (held-out episodes) and, where evaluated, few-shot (training starts)."""
+    from savla.eval.stats import paired_comparison
+
+    out: dict[str, Any] = {}
+    for arm in arms:
+        if not arm["rl_preset"]:
+            continue
+        seeds = list(arm["seeds"].values())
+        entry: dict[str, Any] = {}
+        for which in ("zero_shot", "few_shot"):
+            if all(f"{which}_before" in r for r in seeds):
+                before = [rec for r in seeds for rec in r[f"{which}_before"]]
+                after = [rec for r in seeds for rec in r[which]]
+                entry[which] = paired_comparison(before, after).to_dict()
+        out[arm["name"]] = entry
     return out
 
 
@@ -308,11 +334,18 @@ def run_experiment(cfg: ExperimentConfig, command: str = "") -> dict[str, Any]:
         "machine": {"start": start_machine, "end": machine()}, "timings": stages.timings, "computed_s": stages.computed,
         "wall_s": round(time.time() - t0, 1),
     }
+    results["before_after"] = before_after(arms)
     atomic_write_text(folder / RESULTS_FILE, json.dumps(results, indent=1, default=str))
     report = build_experiment_report(folder)
     summary = json.loads((folder / "report.json").read_text())
-    return {
+    closing: dict[str, Any] = {
         "experiment": cfg.name, "scale": cfg.scale, "wall_s": results["wall_s"], "report": str(report),
         "success": {a["name"]: a["zero_shot"]["success_rate"] for a in summary["arms"]},
-        "episodes": {a["name"]: a["zero_shot"]["episodes"] for a in summary["arms"]},
+        "zero_shot_episodes": {a["name"]: a["zero_shot"]["episodes"] for a in summary["arms"]},
     }
+    if results["before_after"]:  # the first RL arm's paired result up front: few-shot where measured, else zero-shot
+        first = next(iter(results["before_after"].values()))
+        main = first.get("few_shot") or first.get("zero_shot") or {}
+        closing.update({k: main[k] for k in ("success_before", "success_after", "episodes", "p_value") if k in main})
+        closing["before_after"] = results["before_after"]
+    return closing

@@ -269,6 +269,14 @@ class RolloutCollector:
             g.obs, info = g.vec.reset(seed=seeds, options={"reset_mask": np.asarray(mask, dtype=bool)})
         g.reward.reset(info["geometry"], mask)
 
+    def _cell_of(self, spec_id: int) -> str:
+        """The training cell of episode ``spec_id``: ``task/none`` or ``task/family:level``."""
+        if spec_id >= len(self.specs):
+            return "unknown"
+        spec = self.specs[spec_id]
+        family, level = getattr(spec, "family", "none"), getattr(spec, "level", 0)
+        return f"{spec.task}/{family}" if family in ("none", "") else f"{spec.task}/{family}:{level}"
+
     def _encode(self, obs: dict[str, Any]) -> Any:
         return self.policy.encode_prefix(self.policy.preprocess(obs)).detach()
 
@@ -318,6 +326,9 @@ class RolloutCollector:
         g.ep.ret += chunk_reward
         if d.chain.stochastic.any():
             acc["stds"].append(d.chain.std[:, :, :n_exec][d.chain.stochastic].flatten())
+            executed_std = d.chain.std[:, :, :n_exec].float()  # (n, K, n_exec, A), 0 on deterministic steps
+            per_step_count = d.chain.stochastic.float().sum(0) * executed_std[0, 0].numel()  # (K,)
+            acc["step_std"].append((executed_std.sum(dim=(0, 2, 3)), per_step_count))
 
         # truncation (time limit) and the rollout end bootstrap with V(final obs); termination does not
         cut = trunc | (last & ~term)
@@ -327,7 +338,7 @@ class RolloutCollector:
         for w in np.flatnonzero(done & ~dropped):
             acc["finished"].append((float(g.ep.ret[w]), int(g.ep.length[w]), bool(g.ep.success[w])))
             if g.episodes_done[w] == 0:  # the iteration's first episode: one per worker, whatever its length
-                acc["first_finished"].append(bool(g.ep.success[w]))
+                acc["first_finished"].append((self._cell_of(int(g.first_ids[w])), bool(g.ep.success[w])))
         g.episodes_done += done
         g.ep.clear(done)
         if done.any() and not last:
@@ -360,7 +371,7 @@ class RolloutCollector:
     @torch.no_grad()
     def _collect(self, iteration: int) -> tuple[RolloutBuffer, dict[str, Any], float]:
         self.policy.eval()
-        acc: dict[str, Any] = {"phase": dict.fromkeys(PHASES, 0.0), "success_reward": 0.0, "stds": [], "dropped": 0,
+        acc: dict[str, Any] = {"phase": dict.fromkeys(PHASES, 0.0), "success_reward": 0.0, "stds": [], "step_std": [], "dropped": 0,
                                "finished": [], "first_finished": [], "t_wait": 0.0, "t_policy": 0.0}
         start = time.perf_counter()
         for g in self.groups:
@@ -402,6 +413,7 @@ def merge_tallies(accs: Sequence[dict[str, Any]]) -> dict[str, Any]:
     out: dict[str, Any] = {
         "phase": {name: float(sum(a["phase"][name] for a in accs)) for name in PHASES},
         "stds": [s for a in accs for s in a["stds"]],
+        "step_std": [s for a in accs for s in a.get("step_std", [])],
         "finished": [f for a in accs for f in a["finished"]],
         "first_finished": [f for a in accs for f in a.get("first_finished", [])],
         "running_success": np.concatenate([a["running_success"] for a in accs]) if accs else np.zeros(0, bool),
@@ -425,13 +437,24 @@ def rollout_stats(acc: dict[str, Any], noise: ExplorationNoise, num_steps: int, 
         "rollout/length_mean": float(np.mean([f[1] for f in finished])) if finished else float("nan"),
         # every worker's first episode of the iteration: one per start, unlike success_rate, where
         # workers that finish early play (and count) more episodes
-        "rollout/start_success_rate": float(np.mean(acc["first_finished"])) if acc.get("first_finished") else float("nan"),
+        "rollout/start_success_rate": float(np.mean([ok for _, ok in acc["first_finished"]])) if acc.get("first_finished") else float("nan"),
         # episodes still running at the rollout end count towards "any success seen"
         "rollout/success_any": float(np.mean([f[2] for f in finished] + list(running))) if finished or len(running) else 0.0,
         "reward/success_total": acc["success_reward"],
     }
     for name, v in acc["phase"].items():
         out[f"reward/phase_{name}_total"] = v
+    by_cell: dict[str, list[bool]] = {}
+    for cell, ok in acc.get("first_finished", []):
+        by_cell.setdefault(cell, []).append(ok)
+    for cell, oks in sorted(by_cell.items()):  # first episodes per training cell: which cells RL lifts
+        out[f"rollout/start_success/{cell}"] = float(np.mean(oks))
+    if acc.get("step_std"):
+        sums = torch.stack([a for a, _ in acc["step_std"]]).sum(0)  # (K,)
+        counts = torch.stack([c for _, c in acc["step_std"]]).sum(0)  # (K,)
+        for k in range(len(sums)):
+            if counts[k] > 0:  # the executed part's mean std at denoising step k (t = 1 - k / K)
+                out[f"noise/std_step{k}"] = float(sums[k] / counts[k])
     if acc["stds"]:
         s = torch.cat(acc["stds"])
         out.update({"noise/std_mean": float(s.mean()), "noise/std_min": float(s.min()), "noise/std_max": float(s.max())})

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from savla import config as config_lib
 from savla.errors import LearnerLost, SavlaError
@@ -196,6 +197,7 @@ def train_rl(cfg: RLConfig, init: str | Path | None, out: str | Path, resume: bo
     if ckpt_path is not None:
         metrics = json.loads((ckpt_path / "state.json").read_text()).get("metrics", {})
     recoveries = 0
+    bar = tqdm(total=cfg.iterations, initial=start, desc="rl", unit="it", mininterval=10)
     try:
         it = start
         while it < cfg.iterations:
@@ -213,6 +215,9 @@ def train_rl(cfg: RLConfig, init: str | Path | None, out: str | Path, resume: bo
             logger.log(it, metrics)
             log.info("iter %d success %.3f return %.3f kl %.4f", it, metrics.get("rollout/success_rate", math.nan),
                      metrics.get("rollout/return_mean", math.nan), metrics.get("train/approx_kl", math.nan))
+            bar.update(1)
+            bar.set_postfix(success=f"{metrics.get('rollout/start_success_rate', math.nan):.2f}",
+                            ret=f"{metrics.get('rollout/return_mean', math.nan):.2f}", refresh=False)
             it += 1
             if it % cfg.checkpoint_every == 0 or it == cfg.iterations:
                 ckpt_path = save_rl_checkpoint(
@@ -220,6 +225,7 @@ def train_rl(cfg: RLConfig, init: str | Path | None, out: str | Path, resume: bo
                     _trainer_state(parts), _public(metrics), cfg.keep_checkpoints,
                 )
     finally:
+        bar.close()
         logger.close()
         parts.collector.close()
         if hasattr(parts.ppo, "close"):

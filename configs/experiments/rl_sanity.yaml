@@ -1,0 +1,33 @@
+# RL where success exists: from an SFT policy that solves some unperturbed starts, SA-VLA RL (fused
+# policy, SCAN, dense reward) on pinned unperturbed starts. Success on those starts (few-shot, 3 plays
+# each) and on held-out unperturbed starts (zero-shot), before and after RL, paired per episode.
+title: "RL sanity: SA-VLA RL where the SFT policy already succeeds sometimes"
+description: >
+  SA-VLA RL (fused policy, SCAN exploration on the last denoising step, dense phase reward) from an
+  under-trained fused SFT policy, on 12 pinned unperturbed starts per task. Few-shot: the training
+  starts, 3 plays each; zero-shot: disjoint unperturbed starts of the same tasks.
+table_families: [none]
+arms:
+  - {name: "SA-VLA (SCAN + dense + fusion)", policy: fused, rl_preset: configs/rl/scan_dense.yaml}
+scales:
+  quick:
+    seeds: [0]
+    tasks: [left-cube-plate, right-cube-tray, between-cube-plate, can-left-plate]
+    demo_episodes: 120
+    spatial_preset: configs/spatial/quick.yaml
+    sft_overrides: [steps=1500, batch_size=32, warmup_steps=100, val_every=0, ckpt_every=500, final_eval_episodes=0]
+    rl_overrides: [iterations=20, rollout.num_envs=48, rollout.max_steps=100, "rollout.perturb=[none]", rollout.train_subset=12,
+                   noise.scan_steps=20]
+    curve_every: 10
+    few_shot_eval: true
+    eval: {perturb: "none", curve_perturb: "none", samples_per_cell: 12, epochs: 1, num_envs: 8, max_steps: 100, videos: 1, few_shot_repeats: 3}
+  full:
+    seeds: [0, 1, 2]
+    tasks: []
+    demo_episodes: 600
+    spatial_preset: configs/spatial/default.yaml
+    sft_overrides: [steps=1500]
+    rl_overrides: [iterations=100, rollout.num_envs=64, rollout.max_steps=240, "rollout.perturb=[none]", rollout.train_subset=8]
+    curve_every: 10
+    few_shot_eval: true
+    eval: {perturb: "none", curve_perturb: "none", samples_per_cell: 8, epochs: 1, num_envs: 16, max_steps: 240, videos: 4, few_shot_repeats: 3}
