@@ -138,3 +138,32 @@ def test_last_step_noise_is_centred_on_the_deterministic_action(mode: str) -> No
     torch.testing.assert_close(mu[:, 0], d.actions)  # the noisy step's mean is the ODE action
     assert (s.actions - d.actions).abs().max() > 1e-3  # and the executed action does draw noise
     assert (std > 0).all()
+
+
+@pytest.mark.parametrize("steps", ["one", "last"])
+def test_single_step_rescoring_equals_the_all_steps_pass_and_its_gradient(steps: str) -> None:
+    """One stochastic step per row is re-scored with one expert query per row; values and the
+    gradient match evaluating all K steps and masking."""
+    from savla.rl.chain import gaussian_entropy, gaussian_log_prob_terms, step_gaussians
+
+    policy, noise, prefix = _setup("scan")
+    prefix = prefix.detach()  # the update's cached prefix: gradients reach the expert and the noise head only
+    s = sample_chain(policy, noise, prefix, batch=6, n_exec=5, train_step=3, stochastic_steps=steps,
+                     generator=torch.Generator().manual_seed(5))
+    ev = chain_log_prob(policy, noise, prefix, s.chain, s.stochastic, n_exec=5, train_step=3)
+    K = policy.cfg.num_steps
+    x_t, t = s.chain[:, :-1], time_grid(K).expand(6, K)
+    v, feats = policy.expert_velocity(prefix, x_t, t)
+    mu, std = step_gaussians(noise, x_t, v, feats, t, 1 / K, 3, s.stochastic)
+    terms = gaussian_log_prob_terms(s.chain[:, 1:], mu, std, s.stochastic, 5)
+    torch.testing.assert_close(ev.terms, terms, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(ev.std, std)
+    torch.testing.assert_close(ev.entropy, gaussian_entropy(std, s.stochastic, 5))
+    params = [p for p in list(policy.parameters()) + list(noise.parameters()) if p.requires_grad]
+    g_fast = torch.autograd.grad(ev.log_prob.sum(), params, allow_unused=True)
+    g_full = torch.autograd.grad(terms.sum(), params, allow_unused=True)
+    for a, b in zip(g_fast, g_full):
+        if a is None or b is None:
+            assert a is None and b is None or (a if a is not None else b).abs().max() == 0
+        else:
+            torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)

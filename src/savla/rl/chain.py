@@ -173,13 +173,47 @@ def chain_log_prob(
     n_exec: int,
     train_step: int,
 ) -> ChainEval:
-    """Re-score stored chains with the current parameters, all K steps in one expert call."""
+    """Re-score stored chains with the current parameters in one expert call.
+
+    Deterministic steps carry no log-density, so only stochastic ones are re-evaluated: all K
+    queries per observation when several steps drew noise, else the one stochastic step of each
+    row (``one`` / ``last``: a K-times smaller expert pass). Outputs keep the (B, K, ...) layout,
+    zeros on the steps that were not evaluated.
+    """
     B, K1 = chain.shape[:2]
     K = K1 - 1
     dt = 1.0 / K
+    if bool((stochastic.sum(1) == 1).all()):
+        return _rescore_single_step(policy, noise, prefix, chain, stochastic, n_exec=n_exec, train_step=train_step)
     x_t = chain[:, :-1]  # (B, K, H, A)
     t = time_grid(K).expand(B, K)  # (B, K)
     v, feats = policy.expert_velocity(prefix, x_t, t)  # (B, K, H, A), (B, K, H, D)
     mu, std = step_gaussians(noise, x_t, v, feats, t, dt, train_step, stochastic)
     terms = gaussian_log_prob_terms(chain[:, 1:], mu, std, stochastic, n_exec)
     return ChainEval(terms=terms, entropy=gaussian_entropy(std, stochastic, n_exec), std=std)
+
+
+def _rescore_single_step(
+    policy: ChainPolicy,
+    noise: ExplorationNoise,
+    prefix: Any,
+    chain: torch.Tensor,  # (B, K+1, H, A)
+    stochastic: torch.Tensor,  # (B, K) bool, exactly one True per row
+    *,
+    n_exec: int,
+    train_step: int,
+) -> ChainEval:
+    """Re-score chains with one stochastic step per row: one expert query per observation."""
+    B, K1, H, A = chain.shape
+    K = K1 - 1
+    k = stochastic.float().argmax(dim=1)  # (B,) the stochastic step of each row
+    rows = torch.arange(B, device=chain.device)
+    x_t = chain[rows, k][:, None]  # (B, 1, H, A)
+    x_next = chain[rows, k + 1][:, None]  # (B, 1, H, A)
+    t = time_grid(K).to(chain.device)[k][:, None]  # (B, 1)
+    v, feats = policy.expert_velocity(prefix, x_t, t)  # (B, 1, H, A), (B, 1, H, D)
+    one = torch.ones(B, 1, dtype=torch.bool, device=chain.device)
+    mu, std1 = step_gaussians(noise, x_t, v, feats, t, 1.0 / K, train_step, one)
+    terms1 = gaussian_log_prob_terms(x_next, mu, std1, one, n_exec)  # (B, 1, n_exec, A)
+    place = stochastic[:, :, None, None].to(terms1.dtype)  # (B, K, 1, 1) one-hot over steps
+    return ChainEval(terms=terms1 * place, entropy=gaussian_entropy(std1, one, n_exec), std=std1 * place)
