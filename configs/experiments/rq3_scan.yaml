@@ -11,6 +11,18 @@ arms:
   - {name: "flow_noise + dense", policy: fused, rl_preset: configs/rl/flow_noise_dense.yaml}
   - {name: "SCAN + dense", policy: fused, rl_preset: configs/rl/scan_dense.yaml}
 scales:
+  smoke:   # end to end (demos, spatial encoder, SFT, RL, evaluation) in a few minutes: the wiring, not results
+    seeds: [0]
+    tasks: [left-cube-plate]
+    demo_episodes: 4
+    spatial_preset: configs/spatial/quick.yaml
+    spatial_overrides: [steps=2, data.train_samples=8, data.test_samples=4, batch_size=4, ckpt_every=1]
+    sft_overrides: [steps=4, batch_size=4, warmup_steps=1, val_every=0, ckpt_every=2, final_eval_episodes=0]
+    rl_overrides: [iterations=2, rollout.num_envs=2, rollout.chunks_per_iter=2, rollout.max_steps=10, rollout.train_subset=1,
+                   "rollout.perturb=[camera:3]", ppo.update_epochs=1, ppo.num_minibatches=2, ppo.critic_warmup_iterations=0]
+    curve_every: 2
+    few_shot_eval: true
+    eval: {perturb: "camera:1", curve_perturb: "camera:1", samples_per_cell: 2, epochs: 1, num_envs: 1, max_steps: 10, videos: 1, few_shot_repeats: 2}
   quick:
     seeds: [0, 1]
     tasks: [left-cube-plate, right-cube-tray, between-cube-plate, can-left-plate]

@@ -8,7 +8,8 @@ from savla.errors import SavlaError
 from savla.experiments.config import SCALES, load_experiment
 
 ROOT = Path(__file__).resolve().parents[2]
-NAMES = ["rq1_fusion_zero_shot", "rq2_reward_density", "rq3_scan", "ablation", "noise_comparison", "scan_few_shot"]
+NAMES = ["rq1_fusion_zero_shot", "rq2_reward_density", "rq3_scan", "ablation", "noise_comparison", "scan_few_shot", "rl_sanity"]
+METHOD_TABLES = [n for n in NAMES if n != "rl_sanity"]  # their full scale is the method's protocol
 
 
 def _path(name: str) -> str:
@@ -17,7 +18,7 @@ def _path(name: str) -> str:
 
 @pytest.mark.parametrize("name", NAMES)
 @pytest.mark.parametrize("scale", SCALES)
-def test_every_experiment_resolves_at_both_scales(name, scale):
+def test_every_experiment_resolves_at_every_scale(name, scale):
     from savla.experiments.pipeline import rl_config
 
     cfg = load_experiment(_path(name), scale)
@@ -25,7 +26,7 @@ def test_every_experiment_resolves_at_both_scales(name, scale):
     for arm in cfg.arms:  # every arm's RL config resolves too (presets exist, overrides are known keys)
         rl = rl_config(cfg, arm, cfg.run.seeds[0])
         assert rl.seed == cfg.run.seeds[0]
-    if scale == "full":  # the method's protocol
+    if scale == "full" and name in METHOD_TABLES:  # the method's protocol
         ev = cfg.run.eval
         assert (ev.num_envs, ev.epochs, ev.max_steps, len(cfg.run.seeds)) == (80, 5, 240, 2)
         rl_arm = next((a for a in cfg.arms if a.rl_preset), None)

@@ -18,7 +18,7 @@ from savla import config as config_lib
 from savla.errors import SavlaError
 
 EXPERIMENTS_DIR = Path("configs/experiments")
-SCALES = ("quick", "full")  # every committed experiment defines both
+SCALES = ("smoke", "quick", "full")  # every committed experiment defines all three
 
 
 @dataclass
