@@ -230,3 +230,30 @@ def test_policy_with_fusion_runs_on_vggt_tokens(folder: Path) -> None:
     assert not any(k.startswith("spatial.") for k in policy.saved_state_dict())
     grid, glob = policy.spatial_tokens(batch["images"])
     assert grid.shape == (2, 2, 16, 64) and glob.shape == (2, 2, 3, 64)
+
+
+def test_fused_vggt_policy_checkpoint_carries_small_weights_and_references_large_ones(
+        tmp_path: Path, folder: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from savla.models.checkpoint import load_policy, save_policy
+    from savla.models.spatial import source
+
+    torch.manual_seed(0)
+    policy = FlowMatchingPolicy(tiny_config(fusion="on", spatial_checkpoint=str(folder))).eval()
+    obs, noise = fake_obs(2), torch.randn(2, 8, 7)
+    expected = policy.act(obs, noise=noise)
+    save_policy(policy, tmp_path / "small")
+    assert sorted(p.name for p in (tmp_path / "small" / "spatial").iterdir()) == ["model.safetensors", "vggt.json"]
+    monkeypatch.setattr(source, "EMBED_MAX_BYTES", 0)
+    save_policy(policy, tmp_path / "large")
+    assert not (tmp_path / "large" / "spatial").exists()
+
+    small = load_policy(tmp_path / "small")
+    assert isinstance(small.spatial, VGGTSpatialEncoder)
+    torch.testing.assert_close(torch.from_numpy(small.act(obs, noise=noise)), torch.from_numpy(expected), rtol=0, atol=0)
+    torch.testing.assert_close(torch.from_numpy(load_policy(tmp_path / "large").act(obs, noise=noise)),
+                               torch.from_numpy(expected), rtol=0, atol=0)
+    write_folder(folder, full_checkpoint(random_aggregator(seed=1)))  # other weights under the same path
+    torch.testing.assert_close(torch.from_numpy(load_policy(tmp_path / "small").act(obs, noise=noise)),
+                               torch.from_numpy(expected), rtol=0, atol=0)
+    with pytest.raises(SavlaError, match=r"model\.pt' does not match the hash"):
+        load_policy(tmp_path / "large")

@@ -4,7 +4,8 @@ Pickling an ``nn.Module`` sends every tensor through ``torch.load`` on the recei
 all pretrained encoder weights with it (minutes on a loaded 2-core machine). A package holds
 only the config, the normalisation statistics and the weights a checkpoint saves, as numpy
 arrays that Ray's object store hands over without copying; the actor builds the policy from
-its config (pretrained encoders come from the installed packages, as in ``load_policy``) and
+its config (pretrained encoders come from the installed packages, as in ``load_policy``; a fused
+policy's spatial encoder from the files it was loaded from, checked against their hashes) and
 loads them strictly.
 """
 
@@ -26,14 +27,18 @@ def _torch(state: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
 
 def pack_policy(policy: Any) -> dict[str, Any]:
     """Everything needed to rebuild ``policy`` elsewhere."""
-    return {"cfg": policy.cfg, "stats": policy.norm_stats, "weights": _numpy(policy.saved_state_dict())}
+    return {"cfg": policy.cfg, "stats": policy.norm_stats, "weights": _numpy(policy.saved_state_dict()),
+            "spatial": getattr(policy, "spatial_source", None)}
 
 
 def unpack_policy(pack: dict[str, Any], device: str = "cpu") -> Any:
     from savla.models.checkpoint import load_weights_strict
     from savla.models.policy import FlowMatchingPolicy
+    from savla.models.spatial.source import load_verified
 
-    policy = FlowMatchingPolicy(pack["cfg"], pack["stats"])
+    source = pack.get("spatial")
+    encoder = load_verified(source, "policy sent by the learner") if source is not None else None
+    policy = FlowMatchingPolicy(pack["cfg"], pack["stats"], encoder, source)
     load_weights_strict(policy, _torch(pack["weights"]), "sent by the learner")
     return policy.to(device).eval()
 

@@ -5,11 +5,17 @@ Layout::
     DIR/config.json          {"format": ..., "policy": PolicyConfig as a dict}
     DIR/model.safetensors    every weight except the frozen pretrained encoders
     DIR/norm_stats.json      action / proprio statistics (savla.data.stats)
+    DIR/spatial/             fusion on: the frozen spatial encoder's own checkpoint folder
     DIR/<extra files>        e.g. the SFT trainer's resume state
 
-Frozen pretrained backbones (EfficientNet-Lite0, MiniLM) are re-loaded from their packages, and the
-spatial encoder from the ``spatial_checkpoint`` path recorded in the config. Anything missing,
-corrupt or mismatched is a one-line :class:`SavlaError`.
+Frozen pretrained backbones (EfficientNet-Lite0, MiniLM) are re-loaded from their packages. A fused
+policy's spatial encoder travels in ``DIR/spatial/``, or, when its weights are too large to copy
+into every checkpoint (real VGGT weights), is named by absolute path; either way ``config.json``
+records the SHA-256 of its files and loading checks them (:mod:`savla.models.spatial.source`), so
+a copied folder loads the same policy anywhere and a retrained encoder cannot slip in. Folders
+from before this (only ``policy.spatial_checkpoint``, often relative) still load, from that path
+and with a warning; saving such a policy again makes it self-contained. Anything missing, corrupt
+or mismatched is a one-line :class:`SavlaError`.
 """
 
 from __future__ import annotations
@@ -17,6 +23,7 @@ from __future__ import annotations
 import json
 import logging
 from pathlib import Path
+from typing import Any
 
 import torch
 from safetensors import SafetensorError
@@ -26,6 +33,7 @@ from savla.config import from_dict, to_dict
 from savla.data.stats import NormStats
 from savla.errors import SavlaError
 from savla.models.policy import FlowMatchingPolicy, PolicyConfig
+from savla.models.spatial.source import SpatialSource, load_record, load_verified, save_record
 from savla.utils.atomic import atomic_dir
 from savla.utils.weights import check_state_dict
 
@@ -33,14 +41,18 @@ log = logging.getLogger(__name__)
 
 FORMAT = "savla-policy-v1"
 CONFIG_FILE, WEIGHTS_FILE, STATS_FILE = "config.json", "model.safetensors", "norm_stats.json"
+_WARNED: set[str] = set()  # legacy fused checkpoints already warned about (once per folder and process)
 
 
 def save_policy(policy: FlowMatchingPolicy, path: str | Path, extra_files: dict[str, bytes] | None = None) -> Path:
     """Write the checkpoint folder ``path`` atomically (replacing an older version); returns ``path``."""
     path = Path(path)
     state = {k: v.detach().cpu().contiguous() for k, v in policy.saved_state_dict().items()}
+    meta: dict[str, Any] = {"format": FORMAT, "policy": to_dict(policy.cfg)}
     with atomic_dir(path) as tmp:
-        (tmp / CONFIG_FILE).write_text(json.dumps({"format": FORMAT, "policy": to_dict(policy.cfg)}, indent=1))
+        if policy.spatial is not None:
+            meta["spatial"] = save_record(policy.spatial, policy.spatial_source, tmp)
+        (tmp / CONFIG_FILE).write_text(json.dumps(meta, indent=1))
         save_file(state, str(tmp / WEIGHTS_FILE))
         policy.norm_stats.save(tmp / STATS_FILE)
         for name, data in (extra_files or {}).items():
@@ -50,7 +62,10 @@ def save_policy(policy: FlowMatchingPolicy, path: str | Path, extra_files: dict[
 
 def read_policy_config(path: str | Path) -> PolicyConfig:
     """The :class:`PolicyConfig` stored in a checkpoint folder."""
-    path = Path(path)
+    return from_dict(PolicyConfig, _read_meta(Path(path))["policy"], prefix="policy.")
+
+
+def _read_meta(path: Path) -> dict[str, Any]:
     if not path.is_dir():
         raise SavlaError(f"policy checkpoint '{path}' does not exist (expected a folder with {CONFIG_FILE})")
     cfg_file = path / CONFIG_FILE
@@ -62,13 +77,14 @@ def read_policy_config(path: str | Path) -> PolicyConfig:
         raise SavlaError(f"policy checkpoint '{path}' has a corrupt {CONFIG_FILE}; re-save or retrain it") from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT or not isinstance(meta.get("policy"), dict):
         raise SavlaError(f"policy checkpoint '{path}' is not in format {FORMAT}; re-save it with this version of savla")
-    return from_dict(PolicyConfig, meta["policy"], prefix="policy.")
+    return meta
 
 
 def load_policy(path: str | Path, device: str | torch.device = "cpu") -> FlowMatchingPolicy:
     """Re-build a policy from its folder; every saved weight must match exactly (strict)."""
     path = Path(path)
-    cfg = read_policy_config(path)
+    meta = _read_meta(path)
+    cfg = from_dict(PolicyConfig, meta["policy"], prefix="policy.")
     stats = NormStats.load(path / STATS_FILE)
     weights = path / WEIGHTS_FILE
     if not weights.is_file():
@@ -77,9 +93,29 @@ def load_policy(path: str | Path, device: str | torch.device = "cpu") -> FlowMat
         state = load_file(str(weights))
     except (SafetensorError, OSError, ValueError) as exc:
         raise SavlaError(f"policy checkpoint '{path}' has a corrupt {WEIGHTS_FILE} ({exc}); re-save or retrain it") from None
-    policy = FlowMatchingPolicy(cfg, stats)
+    policy = FlowMatchingPolicy(cfg, stats, *_spatial_of(cfg, meta, path))
     load_weights_strict(policy, state, str(path))
     return policy.to(device).eval()
+
+
+def _spatial_of(cfg: PolicyConfig, meta: dict[str, Any], path: Path) -> tuple[Any, SpatialSource | None]:
+    """(encoder, source) of a fused checkpoint, hash-checked; (None, None) lets the policy load
+    ``cfg.spatial_checkpoint`` itself (fusion off, or a folder saved before encoders travelled)."""
+    if cfg.fusion != "on":
+        return None, None
+    if "spatial" not in meta:
+        if not Path(str(cfg.spatial_checkpoint)).exists():
+            raise SavlaError(f"policy checkpoint '{path}' predates checkpoints that carry their spatial encoder, and its "
+                             f"encoder '{cfg.spatial_checkpoint}' is not there (a relative path counts from the working "
+                             "directory); run from the folder it was trained in, or load and save it there once")
+        if str(path.resolve()) not in _WARNED:
+            _WARNED.add(str(path.resolve()))
+            log.warning("policy checkpoint '%s' only names its spatial encoder (%s) and holds no hash of it: it is read "
+                        "from that path as it is now; save the policy again to make the checkpoint self-contained",
+                        path, cfg.spatial_checkpoint)
+        return None, None
+    source = load_record(meta["spatial"], path)
+    return load_verified(source, f"policy checkpoint '{path}'"), source
 
 
 def load_weights_strict(policy: FlowMatchingPolicy, state: dict[str, torch.Tensor], where: str) -> None:

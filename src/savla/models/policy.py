@@ -37,7 +37,8 @@ from savla.models.vision import make_backbone, to_float_images
 
 log = logging.getLogger(__name__)
 
-# Submodules re-built from their own packages/checkpoints, never stored in model.safetensors.
+# Submodules never stored in model.safetensors: MiniLM comes from its package, the spatial encoder
+# from its own folder (inside the policy checkpoint, see savla.models.spatial.source).
 PRETRAINED_PREFIXES = ("language.", "spatial.")
 
 
@@ -138,7 +139,15 @@ def _shared_minilm(max_tokens: int) -> MiniLMEncoder:
 class FlowMatchingPolicy(nn.Module):
     """Flow-matching VLA: ``encode_prefix`` once per observation, ``expert_velocity`` per chunk/step."""
 
-    def __init__(self, cfg: PolicyConfig, norm_stats: NormStats | None = None, spatial_encoder: nn.Module | None = None) -> None:
+    def __init__(
+        self,
+        cfg: PolicyConfig,
+        norm_stats: NormStats | None = None,
+        spatial_encoder: nn.Module | None = None,
+        spatial_source: Any | None = None,
+    ) -> None:
+        """``spatial_encoder`` (fusion on): use this encoder instead of loading ``cfg.spatial_checkpoint``;
+        ``spatial_source`` (a :class:`~savla.models.spatial.source.SpatialSource`) says which files it came from."""
         super().__init__()
         self.cfg = cfg
         self.set_norm_stats(norm_stats or identity_stats(cfg.action_dim, cfg.proprio_dim))
@@ -159,12 +168,16 @@ class FlowMatchingPolicy(nn.Module):
         self.type_embed = nn.Parameter(torch.randn(4, d) * 0.02)  # visual, global spatial, language, proprio
 
         self.spatial: nn.Module | None = None
+        self.spatial_source = spatial_source  # where the encoder's weights are on disk, with their hashes
         self.fusion: SpatialTokenFusion | None = None
         if cfg.fusion == "on":
-            self.spatial = spatial_encoder if spatial_encoder is not None else _load_spatial(cfg.spatial_checkpoint)
+            if spatial_encoder is None:
+                spatial_encoder, self.spatial_source = _load_spatial(cfg.spatial_checkpoint)
+            self.spatial = spatial_encoder
             self.spatial.requires_grad_(False)
             self.spatial.eval()
-            probe = self._spatial_tokens(torch.zeros(1, v, 3, cfg.image_size, cfg.image_size))
+            where = next(self.spatial.parameters()).device
+            probe = self._spatial_tokens(torch.zeros(1, v, 3, cfg.image_size, cfg.image_size, device=where))
             self.spatial_hw: tuple[int, int] = tuple(probe.grid_hw)  # type: ignore[assignment]
             self.fusion = SpatialTokenFusion(d, probe.grid.shape[-1], cfg.fusion_heads, max_views=v, mlp_ratio=cfg.mlp_ratio)
 
@@ -357,9 +370,12 @@ class FlowMatchingPolicy(nn.Module):
         return a.clamp(-1.0, 1.0).cpu().numpy()
 
 
-def _load_spatial(path: str | None) -> nn.Module:
+def _load_spatial(path: str | None) -> tuple[nn.Module, Any]:
+    """The frozen encoder at ``path`` and its :class:`~savla.models.spatial.source.SpatialSource`."""
     if not path:
         raise SavlaError("fusion on needs policy.spatial_checkpoint=PATH (a folder written by `savla train spatial`)")
     from savla.models.spatial import load_spatial_encoder
+    from savla.models.spatial.source import describe
 
-    return load_spatial_encoder(path)
+    source = describe(path)  # hashed before loading: the record names the bytes the weights came from
+    return load_spatial_encoder(source.path), source

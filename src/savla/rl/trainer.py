@@ -233,6 +233,7 @@ def rewind(parts: RLParts, ckpt: Path, device: str, logger: MetricsLogger) -> in
     returns the iteration to play next. Iterations replay as an uninterrupted run plays them."""
     policy, heads, state, done = load_rl_checkpoint(ckpt, device=device)
     parts.policy.load_state_dict(policy.state_dict())
+    parts.policy.spatial_source = policy.spatial_source  # restarted actors read the encoder from a checkpoint that exists
     load_head(parts.noise, heads, "noise")
     load_head(parts.value, heads, "value")
     if hasattr(parts.ppo, "restart"):
