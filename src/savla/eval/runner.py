@@ -23,6 +23,7 @@ from savla.eval.ray_eval import EngineConfig, episodes_runner
 from savla.utils.threads import torch_threads
 from savla.eval.summary import breakdown_table, ci_text, family_table, summarize
 from savla.utils.atomic import atomic_write_text
+from savla.utils.device import check_device, resolve_device
 
 log = logging.getLogger(__name__)
 
@@ -45,6 +46,7 @@ class EvalConfig:
     videos: int = 2  # episodes per seed saved as video + keyframe strip, spread over the set
     noise: str = "ode"  # evaluation is deterministic
     torch_threads: int = 1  # policy threads while evaluating: outcomes depend on float summation order, so pinned (0 = the process's count)
+    device: str = "auto"  # where the policy runs: auto (CUDA when available) | cpu | cuda | cuda:N
     eval_offset: int = 1000  # evaluation sets are drawn from seed + eval_offset, apart from training subsets
     out_dir: str = "runs/eval"
     engine: EngineConfig = field(default_factory=EngineConfig)  # local, or episodes fanned out over Ray workers (docs/scale_out.md)
@@ -64,6 +66,7 @@ class EvalConfig:
             raise ValueError("torch_threads must be >= 0 (0 = the process's count)")
         if self.fast_render and self.suite == "tabletop":
             raise ValueError("fast_render applies to the LIBERO suites only")
+        check_device(self.device)
         parse_perturb_cells(self.perturb)
 
 
@@ -155,7 +158,7 @@ def run_evaluation(
     if policy is None:
         from savla.models.checkpoint import load_policy
 
-        policy = load_policy(cfg.checkpoint)
+        policy = load_policy(cfg.checkpoint, device=resolve_device(cfg.device))
     import torch
 
     cells = parse_perturb_cells(cfg.perturb) if specs is None else [(str(getattr(s, "family", "none")), 0) for s in specs]

@@ -44,7 +44,7 @@ class SpatialTokenFusion(nn.Module):
     def memory(self, grid: Tensor, grid_hw: tuple[int, int]) -> Tensor:
         """Spatial grid tokens (B, V, N_s, D_s) -> keys/values source (B, V*N_s, D)."""
         b, v, n, _ = grid.shape
-        pos = sincos_2d(grid_hw[0], grid_hw[1], self.dim).to(grid.device)  # (N_s, D)
+        pos = sincos_2d(grid_hw[0], grid_hw[1], self.dim, device=grid.device)  # (N_s, D)
         if pos.shape[0] != n:
             raise ValueError(f"spatial grid has {n} tokens but grid_hw {grid_hw} gives {pos.shape[0]}")
         m = self.grid_proj(grid.detach()) + pos[None, None] + self.view_embed[:v][None, :, None]  # (B, V, N_s, D)

@@ -104,8 +104,9 @@ class MiniLMEncoder(nn.Module):
 
     @torch.no_grad()
     def _embed_one(self, text: str) -> Tensor:
-        ids = torch.tensor(self.tokenizer.encode(text).ids, dtype=torch.long)[None]  # (1, L)
-        pos = torch.arange(ids.shape[1])[None]  # (1, L)
+        device = self.embeddings["word_embeddings"].weight.device  # the encoder moves with its policy
+        ids = torch.tensor(self.tokenizer.encode(text).ids, dtype=torch.long, device=device)[None]  # (1, L)
+        pos = torch.arange(ids.shape[1], device=device)[None]  # (1, L)
         emb = self.embeddings
         x = emb["word_embeddings"](ids) + emb["position_embeddings"](pos) + emb["token_type_embeddings"](torch.zeros_like(ids))
         x = emb["LayerNorm"](x)  # (1, L, 384)

@@ -76,9 +76,9 @@ class SelfAttentionBlock(nn.Module):
         return x + self.mlp(self.norm2(x))
 
 
-def sincos_1d(n: int, dim: int) -> Tensor:
+def sincos_1d(n: int, dim: int, device: torch.device | str | None = None) -> Tensor:
     """Fixed sin-cos embedding (n, dim) of integer positions 0..n-1."""
-    return sincos_of(torch.arange(n, dtype=torch.float32), dim)
+    return sincos_of(torch.arange(n, dtype=torch.float32, device=device), dim)
 
 
 def sincos_of(pos: Tensor, dim: int, max_period: float = 10000.0) -> Tensor:
@@ -89,7 +89,8 @@ def sincos_of(pos: Tensor, dim: int, max_period: float = 10000.0) -> Tensor:
     return torch.cat([torch.sin(ang), torch.cos(ang)], dim=-1)
 
 
-def sincos_2d(gh: int, gw: int, dim: int) -> Tensor:
+def sincos_2d(gh: int, gw: int, dim: int, device: torch.device | str | None = None) -> Tensor:
     """Fixed 2D sin-cos embedding (gh*gw, dim), row-major: half the channels encode y, half x."""
-    ys, xs = torch.meshgrid(torch.arange(gh, dtype=torch.float32), torch.arange(gw, dtype=torch.float32), indexing="ij")
+    ys, xs = torch.meshgrid(torch.arange(gh, dtype=torch.float32, device=device),
+                            torch.arange(gw, dtype=torch.float32, device=device), indexing="ij")
     return torch.cat([sincos_of(ys.flatten(), dim // 2), sincos_of(xs.flatten(), dim - dim // 2)], dim=-1)

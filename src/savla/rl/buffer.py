@@ -30,6 +30,13 @@ class Transitions:
     def __len__(self) -> int:
         return int(self.values.shape[0])
 
+    def to(self, device: torch.device | str) -> Transitions:
+        """Every row on ``device``: the rollout keeps values and rewards on the CPU, the update
+        scores them beside the model."""
+        return Transitions(self.prefix.to(device), self.chain.to(device), self.stochastic.to(device),
+                           self.log_prob_terms.to(device), self.values.to(device), self.advantages.to(device),
+                           self.returns.to(device))
+
     def select(self, idx: torch.Tensor) -> Transitions:
         """The rows ``idx`` only."""
         return Transitions(self.prefix.index(idx), self.chain[idx], self.stochastic[idx], self.log_prob_terms[idx],
@@ -41,7 +48,7 @@ class RolloutBuffer:
 
     def __init__(self, num_envs: int, group_ids: torch.Tensor | None = None) -> None:
         self.num_envs = num_envs
-        self.group_ids = torch.arange(num_envs) if group_ids is None else torch.as_tensor(group_ids)
+        self.group_ids = torch.arange(num_envs, device="cpu") if group_ids is None else torch.as_tensor(group_ids)
         """(N,) the start of each env's first episode (``ppo.advantage=group``); default: all distinct."""
         if self.group_ids.shape != (num_envs,):
             raise ValueError(f"group_ids must have one entry per env ({num_envs})")

@@ -20,6 +20,7 @@ from typing import Any, Literal, Protocol
 import torch
 
 from savla.models.noise import ExplorationNoise
+from savla.utils.device import randint_on, randn_on
 
 StochasticSteps = Literal["all", "one"]
 
@@ -65,16 +66,20 @@ class ChainEval:
         return self.terms.sum(dim=(1, 2, 3))  # (B,)
 
 
-def time_grid(num_steps: int) -> torch.Tensor:
+def time_grid(num_steps: int, device: torch.device | str | None = None) -> torch.Tensor:
     """t_k = 1 - k / K for k = 0..K-1: the time of the input of step k."""
-    return 1.0 - torch.arange(num_steps, dtype=torch.float32) / num_steps  # (K,)
+    return 1.0 - torch.arange(num_steps, dtype=torch.float32, device=device) / num_steps  # (K,)
 
 
-def stochastic_mask(batch: int, num_steps: int, mode: StochasticSteps, generator: torch.Generator | None) -> torch.Tensor:
-    """(B, K) bool: all True, or exactly one True per row at a uniformly drawn step."""
+def stochastic_mask(
+    batch: int, num_steps: int, mode: StochasticSteps, generator: torch.Generator | None, device: torch.device | str | None = None
+) -> torch.Tensor:
+    """(B, K) bool on ``device``: all True, or exactly one True per row at a uniformly drawn step
+    (drawn on the generator's device, see :func:`savla.utils.device.randn_on`)."""
+    device = device if device is not None else torch.device("cpu")
     if mode == "all":
-        return torch.ones(batch, num_steps, dtype=torch.bool)
-    k = torch.randint(num_steps, (batch,), generator=generator)  # (B,)
+        return torch.ones(batch, num_steps, dtype=torch.bool, device=device)
+    k = randint_on(num_steps, (batch,), device, generator)  # (B,)
     return torch.nn.functional.one_hot(k, num_steps).bool()  # (B, K)
 
 
@@ -130,22 +135,27 @@ def sample_chain(
     stochastic_steps: StochasticSteps = "all",
     generator: torch.Generator | None = None,
 ) -> ChainSample:
-    """Run the K steps one at a time (each needs the previous x), recording the whole chain."""
+    """Run the K steps one at a time (each needs the previous x), recording the whole chain.
+
+    The chain lives on the prefix's device; its noise comes from ``generator`` on the generator's
+    device (so a seeded CPU generator gives the same chain noise whatever device the model is on).
+    """
     cfg = policy.cfg
     K, H, A = cfg.num_steps, cfg.horizon, cfg.action_dim
     dt = 1.0 / K
-    grid = time_grid(K)  # (K,)
-    mask = stochastic_mask(batch, K, stochastic_steps, generator)  # (B, K)
+    device = prefix.pooled.device
+    grid = time_grid(K, device)  # (K,)
+    mask = stochastic_mask(batch, K, stochastic_steps, generator, device)  # (B, K)
     if noise.cfg.mode == "ode":
         mask = torch.zeros_like(mask)
     kv = policy.prefix_kv(prefix)  # prefix keys/values once for all K steps
-    x = torch.randn(batch, H, A, generator=generator)  # (B, H, A) x_1
+    x = randn_on((batch, H, A), device, generator)  # (B, H, A) x_1
     chain, mus, stds = [x], [], []
     for k in range(K):
         t = grid[k].expand(batch, 1)  # (B, 1)
         v, feats = policy.expert_velocity(prefix, x[:, None], t, kv=kv)  # (B, 1, H, A), (B, 1, H, D)
         mu, std = step_gaussians(noise, x[:, None], v, feats, t, dt, train_step, mask[:, k : k + 1])
-        eps = torch.randn(batch, 1, H, A, generator=generator)
+        eps = randn_on((batch, 1, H, A), device, generator)  # (B, 1, H, A)
         x = (mu + std * eps)[:, 0]  # (B, H, A); equals mu exactly where deterministic
         chain.append(x)
         mus.append(mu[:, 0])
@@ -170,7 +180,7 @@ def chain_log_prob(
     K = K1 - 1
     dt = 1.0 / K
     x_t = chain[:, :-1]  # (B, K, H, A)
-    t = time_grid(K).expand(B, K)  # (B, K)
+    t = time_grid(K, chain.device).expand(B, K)  # (B, K)
     v, feats = policy.expert_velocity(prefix, x_t, t)  # (B, K, H, A), (B, K, H, D)
     mu, std = step_gaussians(noise, x_t, v, feats, t, dt, train_step, stochastic)
     terms = gaussian_log_prob_terms(chain[:, 1:], mu, std, stochastic, n_exec)

@@ -15,6 +15,7 @@ from savla.rewards.config import DenseRewardConfig
 from savla.engines.config import EngineConfig
 from savla.rl.ppo import PPOConfig
 from savla.rl.rollout import RolloutConfig
+from savla.utils.device import check_device
 
 
 @dataclass
@@ -43,8 +44,10 @@ class RLConfig:
     """Write a resumable checkpoint every this many iterations (and after the last)."""
     keep_checkpoints: int = 2
     """How many of the newest checkpoints to keep on disk."""
-    device: str = "cpu"
-    """Torch device of the policy and heads."""
+    device: str = "auto"
+    """Torch device of the policy, heads and PPO update: auto (CUDA when available), cpu, cuda or
+    cuda:N. The update runs in float32 on every device: PPO's ratio compares log-probs of the
+    rollout and of the update, and bf16 rounding would move it off 1 before any step."""
     torch_threads: int = 1
     """Intra-op threads of the learner process; env workers run on the other cores (0 = torch default)."""
     tensorboard: bool = True
@@ -60,6 +63,7 @@ class RLConfig:
     def __post_init__(self) -> None:
         if self.iterations < 1:
             raise ValueError("iterations must be >= 1")
+        check_device(self.device)
         if self.torch_threads < 0:
             raise ValueError("torch_threads must be >= 0 (0 = torch default)")
         if self.checkpoint_every < 1 or self.keep_checkpoints < 1:

@@ -241,6 +241,7 @@ class PPO:
     def update(self, data: Transitions, train_step: int, generator: torch.Generator) -> dict[str, float]:
         """Several epochs of shuffled minibatches; returns mean monitors (and the first ratio)."""
         cfg = self.cfg
+        data = data.to(self.policy_params[0].device)  # advantages and returns come from the CPU side of the rollout
         n = len(data)
         mb_size = max(1, n // cfg.num_minibatches)
         if mb_size < self.world:
@@ -250,7 +251,7 @@ class PPO:
         count, first_ratio_dev, stopped = 0, None, False
         critic_only = train_step < cfg.critic_warmup_iterations
         for epoch in range(cfg.update_epochs):
-            perm = torch.randperm(n, generator=generator)
+            perm = torch.randperm(n, generator=generator, device=generator.device)
             for start in range(0, n - mb_size + 1, mb_size):
                 idx = perm[start : start + mb_size]
                 adv = normalize(data.advantages[idx]) if cfg.norm_adv else data.advantages[idx]

@@ -273,7 +273,7 @@ class RolloutCollector:
 
     def _values_of(self, obs: dict[str, Any], idx: np.ndarray, n: int) -> torch.Tensor:
         """(n,) V of the observations of workers ``idx`` (0 elsewhere)."""
-        out = torch.zeros(n)
+        out = torch.zeros(n, device="cpu")  # values, rewards and flags of the rollout are kept on the CPU
         if len(idx):
             out[torch.as_tensor(idx)] = self.value(self._encode(take_obs(obs, idx)).pooled).float().cpu()
         return out

@@ -8,6 +8,7 @@ episodes, see :mod:`savla.rl.rollout`).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -27,6 +28,7 @@ from savla.rl.checkpoint import latest_checkpoint, load_head, load_rl_checkpoint
 from savla.rl.config import RLConfig
 from savla.rl.ppo import train_iteration
 from savla.rl.rollout import RolloutCollector, RolloutConfig
+from savla.utils.device import resolve_device
 from savla.utils.run_dir import MetricsLogger, prepare_run_dir
 
 log = logging.getLogger(__name__)
@@ -157,6 +159,7 @@ def train_rl(cfg: RLConfig, init: str | Path | None, out: str | Path, resume: bo
     """Run (or resume) RL fine-tuning into ``out``; returns final metrics and the checkpoint path."""
     out = Path(out)
     ckpt_root = out / "checkpoints"
+    saved_cfg, cfg = cfg, dataclasses.replace(cfg, device=str(resolve_device(cfg.device)))  # the run folder keeps `auto`
     specs = training_specs(cfg.rollout)  # bad tasks / cells fail before anything is written
     start = 0
     restored: tuple[dict[str, torch.Tensor], dict[str, Any]] | None = None
@@ -178,7 +181,7 @@ def train_rl(cfg: RLConfig, init: str | Path | None, out: str | Path, resume: bo
     if cfg.ppo.advantage == "group":  # against the episode's own length, not the rollout's
         check_groups(cfg.rollout, specs, episode_steps(cfg.rollout, specs[0].task), int(policy.cfg.n_exec))
     if not resume:
-        prepare_run_dir(out, cfg)
+        prepare_run_dir(out, saved_cfg)
     steps = episode_steps(cfg.rollout, specs[0].task) if not cfg.rollout.chunks_per_iter else cfg.rollout.chunks_per_iter * int(policy.cfg.n_exec)
     parts = build(cfg, policy, specs, steps)
     if restored is not None:

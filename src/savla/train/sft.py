@@ -32,6 +32,7 @@ from savla.models.checkpoint import STATS_FILE, WEIGHTS_FILE, load_policy, load_
 from savla.models.policy import FlowMatchingPolicy, PolicyConfig
 from savla.train.sft_eval import evaluate_success
 from savla.utils.atomic import atomic_write_bytes
+from savla.utils.device import autocast, check_device, resolve_device, to_device
 from savla.utils.run_dir import MetricsLogger, prepare_run_dir
 
 log = logging.getLogger(__name__)
@@ -66,7 +67,8 @@ class SFTConfig:
     ckpt_every: int = 2000  # steps between resumable checkpoints (RUN/checkpoints/last)
     init_checkpoint: str | None = None  # start from this policy's weights and norm stats (e.g. add fusion to a trained policy)
     seed: int = 0
-    device: str = "cpu"
+    device: str = "auto"  # auto (CUDA when available) | cpu | cuda | cuda:N
+    bf16: bool = False  # bfloat16 autocast of the loss's forward pass on CUDA (CPU runs stay float32)
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size", "log_every", "ckpt_every"):
@@ -81,6 +83,7 @@ class SFTConfig:
             raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
         if self.lr <= 0 or not 0.0 <= self.min_lr_ratio <= 1.0:
             raise ValueError("lr must be > 0 and min_lr_ratio in [0, 1]")
+        check_device(self.device)
 
 
 # ----------------------------------------------------------------------------- data
@@ -143,11 +146,11 @@ class DemoBatches:
         for start in tqdm(range(0, len(self.ds), chunk), desc=f"caching {group} features", mininterval=30):
             images = self._images(range(start, min(start + chunk, len(self.ds))))  # (b, V, 3, H, W)
             if group == "vision":
-                parts.setdefault("vision_feats", []).append(policy.backbone_features(images).half())
-            else:
+                parts.setdefault("vision_feats", []).append(policy.backbone_features(images).half().cpu())
+            else:  # the tables stay in host memory; batches go to the device pinned
                 grid, glob = policy.spatial_tokens(images)
-                parts.setdefault("spatial_grid", []).append(grid.half())
-                parts.setdefault("spatial_glob", []).append(glob.half())
+                parts.setdefault("spatial_grid", []).append(grid.half().cpu())
+                parts.setdefault("spatial_glob", []).append(glob.half().cpu())
         tables = {k: torch.cat(v) for k, v in parts.items()}
         mb = sum(v.numel() * v.element_size() for v in tables.values()) / 2**20
         log.info("computed %s features of %d frames (%.0f MiB) in %.0f s", group, len(self.ds), mb, time.perf_counter() - t0)
@@ -321,7 +324,8 @@ def run_sft(
     warn_stale_demos(data_paths)
     dataset = ChunkDataset(data_paths, horizon=cfg.policy.horizon, image_size=cfg.policy.image_size, tasks=cfg.tasks or None)
     stats = NormStats.load(Path(cfg.init_checkpoint) / STATS_FILE) if cfg.init_checkpoint else dataset.compute_stats()
-    policy = FlowMatchingPolicy(cfg.policy, stats).to(cfg.device)
+    device = resolve_device(cfg.device)
+    policy = FlowMatchingPolicy(cfg.policy, stats).to(device)
     if cfg.init_checkpoint and not resume:
         new = init_from_checkpoint(policy, cfg.init_checkpoint)
         log.info("initialised from %s; %d new tensors keep their fresh init", cfg.init_checkpoint, len(new))
@@ -352,7 +356,8 @@ def run_sft(
     try:
         while step < cfg.steps:
             # ---- one optimiser step
-            loss, _ = policy.loss(data.sample(cfg.batch_size, gen))
+            with autocast(device, cfg.bf16):
+                loss, _ = policy.loss(to_device(data.sample(cfg.batch_size, gen), device))
             opt.zero_grad(set_to_none=True)
             loss.backward()
             gnorm = torch.nn.utils.clip_grad_norm_(params.values(), cfg.grad_clip if cfg.grad_clip > 0 else float("inf"))
@@ -396,7 +401,7 @@ def run_sft(
         summary["val_loss"] = val
         metrics.log(step, {"val/loss": val})
     if cfg.final_eval_episodes > 0:
-        res = evaluate_success(load_policy(final, cfg.device), eval_tasks, cfg.final_eval_episodes, max_steps=cfg.eval_max_steps)
+        res = evaluate_success(load_policy(final, device), eval_tasks, cfg.final_eval_episodes, max_steps=cfg.eval_max_steps)
         summary.update(success_rate=res.success_rate, eval_episodes=res.episodes, per_task=res.to_dict()["per_task"])
         metrics.log(step, {"eval/success_rate": res.success_rate, "eval/episodes": res.episodes})
     if ema is not None:
@@ -449,6 +454,6 @@ def _restore(path: Path, policy, opt, sched, ema, gen) -> int:  # noqa: ANN001
     if ema is not None:
         if state["ema"] is None:
             raise SavlaError("cannot resume: the checkpoint was trained without EMA; set ema_decay=0")
-        ema.shadow = {k: v.clone() for k, v in state["ema"].items()}
+        ema.shadow = {k: v.to(ema.shadow[k].device, copy=True) for k, v in state["ema"].items()}
     _set_rng_state(state["rng"], gen)
     return int(state["step"])

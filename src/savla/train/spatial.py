@@ -41,6 +41,7 @@ from savla.models.spatial import (
 )
 from savla.models.spatial.geometry import pointmap_in_first_view, relative_pose, rotation_angle
 from savla.utils.atomic import atomic_dir, atomic_write_bytes, atomic_write_text
+from savla.utils.device import autocast, check_device, resolve_device, to_device
 from savla.utils.run_dir import MetricsLogger, prepare_run_dir
 
 log = logging.getLogger(__name__)
@@ -163,6 +164,11 @@ class SpatialPretrainConfig:
     """Batch size of evaluation."""
     num_threads: int = 1
     """torch CPU threads (0 = leave torch's default)."""
+    device: str = "auto"
+    """Where the model trains and is evaluated: auto (CUDA when available), cpu, cuda or cuda:N.
+    Targets are computed on the CPU (float64 geometry) and sent over pinned."""
+    bf16: bool = False
+    """bfloat16 autocast of the training forward pass on CUDA (CPU runs and evaluation stay float32)."""
     seed: int = 0
     """Seed of initialisation and batch sampling."""
     tensorboard: bool = True
@@ -183,6 +189,7 @@ class SpatialPretrainConfig:
             raise ValueError("log_every and ckpt_every must be >= 1, eval_every >= 0")
         if self.num_threads < 0:
             raise ValueError("num_threads must be >= 0")
+        check_device(self.device)
         if self.encoder.max_views < len(VIEW_KEYS):
             raise ValueError(f"encoder.max_views must be >= {len(VIEW_KEYS)} (agentview + wrist)")
 
@@ -393,8 +400,10 @@ def load_or_generate(cfg: SpatialDataConfig, progress: bool = True) -> dict[str,
 # ==================================================================================== targets
 
 
-def make_batch(data: SpatialDataset, idx: np.ndarray, max_depth: float) -> tuple[torch.Tensor, SpatialTargets]:
-    """Images in [0, 1] and the geometric targets of the samples ``idx``."""
+def make_batch(
+    data: SpatialDataset, idx: np.ndarray, max_depth: float, device: torch.device | None = None
+) -> tuple[torch.Tensor, SpatialTargets]:
+    """Images in [0, 1] and the geometric targets of the samples ``idx`` (built on the CPU, then on ``device``)."""
     images = torch.from_numpy(data.images[idx]).permute(0, 1, 4, 2, 3).float() / 255.0  # (B, V, 3, H, W)
     depth = torch.from_numpy(data.depth[idx])  # (B, V, H, W)
     k = torch.from_numpy(data.K[idx]).double()  # (B, V, 3, 3)
@@ -404,7 +413,10 @@ def make_batch(data: SpatialDataset, idx: np.ndarray, max_depth: float) -> tuple
     points = pointmap_in_first_view(depth.double(), k, t).float()  # (B, V, H, W, 3)
     rel = relative_pose(t[:, :1], t).float()  # (B, V, 4, 4)
     tgt = SpatialTargets(depth=depth, valid=valid, points=points, rel_rot=rel[..., :3, :3], rel_trans=rel[..., :3, 3])
-    return images, tgt
+    if device is None or device.type == "cpu":
+        return images, tgt
+    moved = to_device({"images": images, **{f.name: getattr(tgt, f.name) for f in dataclasses.fields(tgt)}}, device)
+    return moved.pop("images"), SpatialTargets(**moved)
 
 
 def mean_depth_map(data: SpatialDataset, max_depth: float) -> np.ndarray:
@@ -447,27 +459,29 @@ def evaluate(model: SpatialPretrainModel, data: SpatialDataset, base: Baselines,
     all valid pixels), point-map error, and view 2's relative pose error beside the mean-pose baseline."""
     was_training = model.training
     model.eval()
+    device = next(model.parameters()).device
     v = len(VIEW_KEYS)
     err, err_base, count = np.zeros(v), np.zeros(v), np.zeros(v)
     sums = dict.fromkeys(("point_err_m", "rot_err_deg", "trans_err_m", "rot_err_deg_baseline", "trans_err_m_baseline"), 0.0)
-    depth_base = torch.from_numpy(base.depth)  # (V, H, W)
+    depth_base = torch.from_numpy(base.depth).to(device)  # (V, H, W)
+    rot_base, trans_base = base.rel_rot.to(device), base.rel_trans.to(device)
     for start in range(0, len(data), cfg.eval_batch_size):
         idx = np.arange(start, min(start + cfg.eval_batch_size, len(data)))
-        images, tgt = make_batch(data, idx, cfg.data.max_depth)
+        images, tgt = make_batch(data, idx, cfg.data.max_depth, device)
         pred = model(images)
         m = tgt.valid.double()  # (B, V, H, W)
         rel = (torch.exp(pred.log_depth) - tgt.depth).abs() / tgt.depth  # (B, V, H, W)
         rel_base = (depth_base - tgt.depth).abs() / tgt.depth
-        err += (rel * m).sum((0, 2, 3)).numpy()
-        err_base += (rel_base * m).sum((0, 2, 3)).numpy()
-        count += m.sum((0, 2, 3)).numpy()
+        err += (rel * m).sum((0, 2, 3)).cpu().numpy()
+        err_base += (rel_base * m).sum((0, 2, 3)).cpu().numpy()
+        count += m.sum((0, 2, 3)).cpu().numpy()
         pts = ((pred.points - tgt.points).norm(dim=-1) * m).sum((1, 2, 3)) / m.sum((1, 2, 3)).clamp_min(1.0)  # (B,)
         rot_true, trans_true = tgt.rel_rot[:, 1:], tgt.rel_trans[:, 1:]  # views 2.. in view 1's frame
         sums["point_err_m"] += float(pts.sum())
         sums["rot_err_deg"] += float(torch.rad2deg(rotation_angle(pred.rel_rot[:, 1:], rot_true)).sum())
         sums["trans_err_m"] += float((pred.rel_trans[:, 1:] - trans_true).norm(dim=-1).sum())
-        sums["rot_err_deg_baseline"] += float(torch.rad2deg(rotation_angle(base.rel_rot.expand_as(rot_true), rot_true)).sum())
-        sums["trans_err_m_baseline"] += float((base.rel_trans - trans_true).norm(dim=-1).sum())
+        sums["rot_err_deg_baseline"] += float(torch.rad2deg(rotation_angle(rot_base.expand_as(rot_true), rot_true)).sum())
+        sums["trans_err_m_baseline"] += float((trans_base - trans_true).norm(dim=-1).sum())
     model.train(was_training)
     out = {"abs_rel": float(err.sum() / count.sum()), "abs_rel_baseline": float(err_base.sum() / count.sum())}
     out["ratio"] = out["abs_rel"] / max(out["abs_rel_baseline"], 1e-12)
@@ -492,7 +506,7 @@ def evaluate_run(cfg: SpatialPretrainConfig, out: str | Path, progress: bool = T
     if cfg.num_threads:
         torch.set_num_threads(cfg.num_threads)
     ckpt = Path(out) / "checkpoint"
-    model = load_spatial_pretrain_model(ckpt)
+    model = load_spatial_pretrain_model(ckpt).to(resolve_device(cfg.device))
     data = load_or_generate(cfg.data, progress=progress)
     result = evaluate_splits(model, data, fit_baselines(data["train"], cfg.data.max_depth), cfg)
     result["checkpoint"] = str(ckpt)
@@ -561,6 +575,7 @@ def pretrain(
     """
     if cfg.num_threads:
         torch.set_num_threads(cfg.num_threads)
+    device = resolve_device(cfg.device)  # before hours of rendering
     out = Path(out)
     resume_dir = out / "resume"
     if resume and not resume_dir.is_dir():
@@ -579,7 +594,7 @@ def pretrain(
         start = int(state["step"])
     else:
         model = SpatialPretrainModel(cfg.encoder, cfg.heads)
-    model.train()
+    model.to(device).train()
     opt = torch.optim.AdamW(_param_groups(model, cfg.weight_decay), lr=cfg.lr, betas=(0.9, 0.95))
     if resume:
         opt.load_state_dict(state["optimizer"])
@@ -597,8 +612,9 @@ def pretrain(
             lr = lr_at(step, cfg)
             for group in opt.param_groups:
                 group["lr"] = lr
-            images, tgt = make_batch(train, _batch_indices(cfg, step, len(train)), cfg.data.max_depth)
-            loss, parts = spatial_losses(model(images), tgt, w_points=cfg.w_points, w_pose=cfg.w_pose)
+            images, tgt = make_batch(train, _batch_indices(cfg, step, len(train)), cfg.data.max_depth, device)
+            with autocast(device, cfg.bf16):
+                loss, parts = spatial_losses(model(images), tgt, w_points=cfg.w_points, w_pose=cfg.w_pose)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)

@@ -1,0 +1,91 @@
+"""Where tensors live: the ``device: auto|cpu|cuda|cuda:N`` setting of every training and evaluation config.
+
+Configs store the setting as text (so a run folder replays on another machine) and check its form
+in ``__post_init__``; :func:`resolve_device` turns it into a ``torch.device`` when the run starts,
+so ``auto`` means "CUDA when this machine has it". Random draws that must replay exactly
+(chain noise, minibatch order) come from seeded generators that stay on the CPU:
+:func:`randn_on` draws on the generator's device and moves the result, so a run's noise
+stream is the same on every device and CPU results are what they were before device support.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import re
+from collections.abc import Iterator, Mapping
+from typing import Any
+
+import torch
+
+from savla.errors import SavlaError
+
+DEVICE_CHOICES = "auto, cpu, cuda or cuda:N"
+_PATTERN = re.compile(r"auto|cpu|cuda(:\d+)?")
+
+
+def check_device(spec: str) -> str:
+    """``spec`` if it names a device savla can resolve; a ValueError naming the choices otherwise."""
+    if not isinstance(spec, str) or not _PATTERN.fullmatch(spec):
+        raise ValueError(f"device must be {DEVICE_CHOICES}, got {spec!r}")
+    return spec
+
+
+def resolve_device(spec: str | torch.device) -> torch.device:
+    """``auto`` -> ``cuda`` when available, else ``cpu``; an explicit CUDA device must exist."""
+    if isinstance(spec, torch.device):
+        return spec
+    try:
+        check_device(spec)
+    except ValueError as exc:
+        raise SavlaError(str(exc)) from None
+    if spec == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device = torch.device(spec)
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            raise SavlaError(f"device={spec} but this machine has no usable CUDA GPU; set device=cpu (or auto)")
+        if device.index is not None and device.index >= torch.cuda.device_count():
+            raise SavlaError(f"device={spec} but only {torch.cuda.device_count()} CUDA device(s) exist; pick cuda:0..")
+    return device
+
+
+def randn_on(
+    shape: tuple[int, ...], device: torch.device | str, generator: torch.Generator | None = None, dtype: torch.dtype = torch.float32
+) -> torch.Tensor:
+    """N(0, 1) of ``shape`` on ``device``, drawn from ``generator`` on the generator's own device.
+
+    A CPU generator cannot sample on CUDA; drawing on the CPU and moving keeps the stream (and so
+    exact resume and replay) independent of where the model runs.
+    """
+    if generator is None:
+        return torch.randn(shape, dtype=dtype, device=device)
+    return torch.randn(shape, generator=generator, dtype=dtype, device=generator.device).to(device)
+
+
+def randint_on(high: int, shape: tuple[int, ...], device: torch.device | str, generator: torch.Generator | None = None) -> torch.Tensor:
+    """Uniform integers in [0, high) on ``device``, drawn as :func:`randn_on` draws."""
+    if generator is None:
+        return torch.randint(high, shape, device=device)
+    return torch.randint(high, shape, generator=generator, device=generator.device).to(device)
+
+
+def to_device(batch: Mapping[str, Any], device: torch.device) -> dict[str, Any]:
+    """Tensors of ``batch`` on ``device`` (other values as they are); host -> CUDA copies go
+    through pinned memory without blocking, so the copy overlaps the previous step's kernels."""
+    cuda = device.type == "cuda"
+    out: dict[str, Any] = {}
+    for k, v in batch.items():
+        if isinstance(v, torch.Tensor) and v.device != device:
+            v = v.pin_memory().to(device, non_blocking=True) if cuda and v.device.type == "cpu" else v.to(device)
+        out[k] = v
+    return out
+
+
+@contextlib.contextmanager
+def autocast(device: torch.device, bf16: bool) -> Iterator[None]:
+    """bfloat16 autocast of the forward passes inside, on CUDA only (CPU runs stay in float32)."""
+    if bf16 and device.type == "cuda":
+        with torch.autocast("cuda", dtype=torch.bfloat16):
+            yield
+    else:
+        yield
