@@ -71,10 +71,9 @@ def test_a_real_policy_rollout_decision_and_update_create_every_tensor_on_a_devi
     assert any((a != b).any() for a, b in zip(before, params))
 
 
-def test_the_audit_sees_a_factory_without_a_device() -> None:
-    from savla.rl import chain
-
+def test_the_audit_records_factories_without_a_device_in_savla_code_only() -> None:
     with FactoryAudit() as audit:
-        chain.torch.randn(2, 3)  # called from this test module: not savla code, not recorded
-        exec(compile("torch.randn(2, 3)", "<savla>", "exec"), {"torch": torch, "__name__": "savla.rl.fake"})
+        torch.randn(2, 3)  # test code: not recorded
+        code = compile("torch.randn(2, 3)\ntorch.zeros(2, device='cpu')", "<savla>", "exec")
+        exec(code, {"torch": torch, "__name__": "savla.rl.fake"})  # as if a savla module called them
     assert audit.calls == ["savla.rl.fake:1 torch.randn"]
