@@ -158,3 +158,22 @@ def test_demos_from_another_env_version_are_flagged(tmp_path: Path) -> None:
         args["env_fingerprints"]["left-cube-plate"] = "0" * 16  # as if the scene had changed since
         f["data"].attrs[ATTR_ENV_ARGS] = json.dumps(args)
     assert stale_demo_tasks(out) == ["left-cube-plate"]
+
+
+def test_fused_resume_after_the_encoder_was_retrained_in_place_is_an_error(demo_file: Path, tmp_path: Path) -> None:
+    from savla.models.spatial import SpatialEncoder, SpatialEncoderConfig, save_spatial
+
+    def encoder(seed: int) -> SpatialEncoder:
+        torch.manual_seed(seed)
+        return SpatialEncoder(SpatialEncoderConfig(image_size=32, patch=8, dim=16, depth=1, heads=2, num_registers=1))
+
+    spatial = save_spatial(encoder(0), tmp_path / "spatial")
+    cfg = _cfg("steps=4", "ckpt_every=2", "val_every=0", "policy.fusion=on", f"policy.spatial_checkpoint={spatial}")
+    run_sft(cfg, [str(demo_file)], tmp_path / "run", stop_at=2)
+    assert (tmp_path / "run" / "checkpoints" / "last" / "spatial" / "model.safetensors").is_file()
+    save_spatial(encoder(1), spatial)
+    with pytest.raises(SavlaError, match="is not the one") as err:
+        run_sft(cfg, [str(demo_file)], tmp_path / "run", resume=True)
+    assert "\n" not in str(err.value)
+    save_spatial(encoder(0), spatial)  # the original back: the run goes on
+    assert run_sft(cfg, [str(demo_file)], tmp_path / "run", resume=True)["steps"] == 4

@@ -118,6 +118,20 @@ def _spatial_of(cfg: PolicyConfig, meta: dict[str, Any], path: Path) -> tuple[An
     return load_verified(source, f"policy checkpoint '{path}'"), source
 
 
+def check_same_spatial(policy: FlowMatchingPolicy, path: str | Path) -> None:
+    """Fail unless ``policy`` runs on the spatial encoder stored in checkpoint ``path`` (a resumed
+    run must not continue on an encoder retrained in place since it started)."""
+    path = Path(path)
+    meta = _read_meta(path)
+    if policy.spatial is None or "spatial" not in meta:
+        return
+    stored = load_verified(load_record(meta["spatial"], path), f"policy checkpoint '{path}'").state_dict()
+    own = policy.spatial.state_dict()
+    if stored.keys() != own.keys() or not all(torch.equal(stored[k], own[k].cpu()) for k in own):
+        raise SavlaError(f"the spatial encoder at policy.spatial_checkpoint={policy.cfg.spatial_checkpoint} is not the one "
+                         f"checkpoint '{path}' was trained on; restore it (a copy is in {path / 'spatial'}) or start a new run")
+
+
 def load_weights_strict(policy: FlowMatchingPolicy, state: dict[str, torch.Tensor], where: str) -> None:
     """Load ``state`` into every saved (non-pretrained) weight; missing, extra or mis-shaped keys fail."""
     check_state_dict(policy.saved_state_dict(), state, f"policy checkpoint '{where}'", "it was saved by another model")

@@ -20,7 +20,7 @@ import logging
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import torch
@@ -34,6 +34,9 @@ from savla.models.language import MINILM_DIM, MiniLMEncoder
 from savla.models.layers import SelfAttentionBlock
 from savla.models.normalize import Normalizer, identity_stats
 from savla.models.vision import make_backbone, to_float_images
+
+if TYPE_CHECKING:
+    from savla.models.spatial.source import SpatialSource
 
 log = logging.getLogger(__name__)
 
@@ -144,10 +147,10 @@ class FlowMatchingPolicy(nn.Module):
         cfg: PolicyConfig,
         norm_stats: NormStats | None = None,
         spatial_encoder: nn.Module | None = None,
-        spatial_source: Any | None = None,
+        spatial_source: SpatialSource | None = None,
     ) -> None:
         """``spatial_encoder`` (fusion on): use this encoder instead of loading ``cfg.spatial_checkpoint``;
-        ``spatial_source`` (a :class:`~savla.models.spatial.source.SpatialSource`) says which files it came from."""
+        ``spatial_source`` says which files it came from (kept so checkpoints and actors can find them)."""
         super().__init__()
         self.cfg = cfg
         self.set_norm_stats(norm_stats or identity_stats(cfg.action_dim, cfg.proprio_dim))
@@ -168,7 +171,7 @@ class FlowMatchingPolicy(nn.Module):
         self.type_embed = nn.Parameter(torch.randn(4, d) * 0.02)  # visual, global spatial, language, proprio
 
         self.spatial: nn.Module | None = None
-        self.spatial_source = spatial_source  # where the encoder's weights are on disk, with their hashes
+        self.spatial_source: SpatialSource | None = spatial_source  # the encoder's files on disk, with their hashes
         self.fusion: SpatialTokenFusion | None = None
         if cfg.fusion == "on":
             if spatial_encoder is None:
@@ -370,7 +373,7 @@ class FlowMatchingPolicy(nn.Module):
         return a.clamp(-1.0, 1.0).cpu().numpy()
 
 
-def _load_spatial(path: str | None) -> tuple[nn.Module, Any]:
+def _load_spatial(path: str | None) -> tuple[nn.Module, SpatialSource]:
     """The frozen encoder at ``path`` and its :class:`~savla.models.spatial.source.SpatialSource`."""
     if not path:
         raise SavlaError("fusion on needs policy.spatial_checkpoint=PATH (a folder written by `savla train spatial`)")

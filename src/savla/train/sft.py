@@ -28,7 +28,15 @@ from tqdm import tqdm
 from savla.data.dataset import ChunkDataset, collate
 from savla.errors import SavlaError
 from savla.data.stats import NormStats
-from savla.models.checkpoint import STATS_FILE, WEIGHTS_FILE, load_policy, load_weights_strict, read_policy_config, save_policy
+from savla.models.checkpoint import (
+    STATS_FILE,
+    WEIGHTS_FILE,
+    check_same_spatial,
+    load_policy,
+    load_weights_strict,
+    read_policy_config,
+    save_policy,
+)
 from savla.models.policy import FlowMatchingPolicy, PolicyConfig
 from savla.train.sft_eval import evaluate_success
 from savla.utils.atomic import atomic_write_bytes
@@ -316,6 +324,7 @@ def run_sft(
         raise SavlaError(f"cannot resume: '{last}' has no {TRAIN_STATE}; start without --resume")
     if not resume and (last / TRAIN_STATE).is_file():
         raise SavlaError(f"run folder '{out}' already holds a checkpoint; pass --resume or another --out")
+    device = resolve_device(cfg.device)  # a bad device fails before the run folder is written
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     random.seed(cfg.seed)
@@ -324,7 +333,6 @@ def run_sft(
     warn_stale_demos(data_paths)
     dataset = ChunkDataset(data_paths, horizon=cfg.policy.horizon, image_size=cfg.policy.image_size, tasks=cfg.tasks or None)
     stats = NormStats.load(Path(cfg.init_checkpoint) / STATS_FILE) if cfg.init_checkpoint else dataset.compute_stats()
-    device = resolve_device(cfg.device)
     policy = FlowMatchingPolicy(cfg.policy, stats).to(device)
     if cfg.init_checkpoint and not resume:
         new = init_from_checkpoint(policy, cfg.init_checkpoint)
@@ -449,6 +457,7 @@ def _restore(path: Path, policy, opt, sched, ema, gen) -> int:  # noqa: ANN001
     except (OSError, RuntimeError, EOFError) as exc:
         raise SavlaError(f"cannot resume: '{path / TRAIN_STATE}' is corrupt ({exc}); start a new run") from None
     load_weights_strict(policy, load_file(str(path / "model.safetensors")), str(path))
+    check_same_spatial(policy, path)
     opt.load_state_dict(state["optimizer"])
     sched.load_state_dict(state["scheduler"])
     if ema is not None:
