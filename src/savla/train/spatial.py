@@ -166,7 +166,7 @@ class SpatialPretrainConfig:
     """torch CPU threads (0 = leave torch's default)."""
     device: str = "auto"
     """Where the model trains and is evaluated: auto (CUDA when available), cpu, cuda or cuda:N.
-    Targets are computed on the CPU (float64 geometry) and sent over pinned."""
+    Targets are computed on the CPU (float64 geometry) and copied over through pinned memory."""
     bf16: bool = False
     """bfloat16 autocast of the training forward pass on CUDA (CPU runs and evaluation stay float32)."""
     seed: int = 0
