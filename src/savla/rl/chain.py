@@ -193,7 +193,7 @@ def chain_log_prob(
     B, K1 = chain.shape[:2]
     K = K1 - 1
     dt = 1.0 / K
-    if bool((stochastic.sum(1) == 1).all()):
+    if stochastic.device.type != "meta" and bool((stochastic.sum(1) == 1).all()):  # meta tensors hold no values to branch on
         return _rescore_single_step(policy, noise, prefix, chain, stochastic, n_exec=n_exec, train_step=train_step)
     x_t = chain[:, :-1]  # (B, K, H, A)
     t = time_grid(K, chain.device).expand(B, K)  # (B, K)
