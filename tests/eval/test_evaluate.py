@@ -12,7 +12,7 @@ SPECS = [
 ]
 
 
-def _still(obs):
+def _still(obs, episodes):
     n = len(obs["instruction"])
     return np.zeros((n, 4, 7), dtype=np.float32)
 
@@ -34,7 +34,7 @@ def test_expert_driven_evaluation_succeeds_and_is_independent_of_batching():
     def run(num_envs):
         holder = {}
 
-        def expert_act(obs):
+        def expert_act(obs, episodes):
             vec = holder["vec"]
             acts = [w.active_env.unwrapped.expert_action() for w in vec.envs]
             return np.asarray(acts, dtype=np.float32)[:, None, :]  # (N, 1, 7)
@@ -57,3 +57,16 @@ def test_expert_driven_evaluation_succeeds_and_is_independent_of_batching():
     one, two = run(1), run(2)
     assert all(r.success for r in one), [r.to_dict() for r in one]
     assert [r.to_dict() for r in one] == [r.to_dict() for r in two]
+
+
+def test_act_is_told_which_episode_each_worker_plays():
+    """The env seed of the episode per worker (None once a worker has nothing left to play)."""
+    seen = []
+
+    def act(obs, episodes):
+        seen.append(list(episodes))
+        return _still(obs, episodes)
+
+    evaluate(act, SPECS, n_exec=3, num_envs=2, seed=10, asynchronous=False, progress=False,
+             env_kwargs={"image_size": 16, "max_steps": 3})
+    assert seen == [[10, 11], [12, None]]  # two workers, three episodes of one chunk each

@@ -20,8 +20,10 @@ from savla.envs.episodes import make_episode_vector_env
 
 log = logging.getLogger(__name__)
 
-# (observations batched over envs, rng) -> env actions (num_envs, H, 7); a policy's ``act``.
-ChunkPolicy = Callable[[dict[str, Any]], np.ndarray]
+# (observations batched over envs, the env seed of the episode each env plays or None where idle)
+# -> env actions (num_envs, H, 7). The seeds let a sampling policy draw each episode's noise from
+# its own generator (savla.rl.explore), whatever episodes share the batch.
+ChunkPolicy = Callable[[dict[str, Any], list[int | None]], np.ndarray]
 
 
 @dataclass
@@ -78,7 +80,8 @@ def evaluate(
     try:
         obs, _ = vec.reset(seed=[seed + i for i in range(num_envs)])
         while any(e >= 0 for e in slot_episode):
-            chunk = np.asarray(act(obs))  # (num_envs, H, 7)
+            playing = [seed + e if e >= 0 else None for e in slot_episode]  # env seed = episode identity
+            chunk = np.asarray(act(obs, playing))  # (num_envs, H, 7)
             done = np.zeros(num_envs, dtype=bool)
             success = np.zeros(num_envs, dtype=bool)
             for j in range(n_exec):

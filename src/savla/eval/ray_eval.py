@@ -3,9 +3,11 @@
 Each actor runs the ordinary :func:`savla.eval.evaluate.evaluate` on its shard with a copy of
 the policy, so a shard plays its episodes exactly as a local evaluation would (episode ``i``
 still gets env seed ``seed + i``) and records come back in the order of ``specs``: tables and
-``eval.json`` do not change shape. The initial flow noise is drawn per actor (seeded by the
-shard), so which episodes share a batch, and hence the noise an episode sees, differ from a local
-run with another ``num_envs``, exactly as between two local runs with different ``num_envs``.
+``eval.json`` do not change shape. With ``noise=ode`` the initial flow noise is drawn per actor
+(seeded by the shard), so which episodes share a batch, and hence the noise an episode sees, differ
+from a local run with another ``num_envs``, exactly as between two local runs with different
+``num_envs``. With ``noise=policy`` every episode draws from its own generator (seeded by its env
+seed, which a shard keeps), so it sees the same noise as in a local run.
 Ray restarts a dead actor and retries its shard (episodes are deterministic, nothing is lost).
 Ray is imported only when ``engine.kind`` is ``ray``.
 """
@@ -20,9 +22,10 @@ from typing import Any
 from savla.engines.config import EngineConfig
 
 
-def episodes_runner(engine: EngineConfig, policy: Any) -> Callable[..., list[Any]]:
+def episodes_runner(engine: EngineConfig, policy: Any, exploration: Any | None = None) -> Callable[..., list[Any]]:
     """The function that plays an evaluation set with ``policy``: local :func:`evaluate` or the Ray
-    fan-out (which ignores the ``act`` it is given and runs ``policy.act`` in each worker)."""
+    fan-out (which ignores the ``act`` it is given and rebuilds it in each worker: ``policy.act``,
+    or the chain sampled with ``exploration``, a :class:`savla.rl.explore.Exploration`)."""
     from savla.eval.evaluate import evaluate
 
     if engine.kind == "local":
@@ -30,16 +33,21 @@ def episodes_runner(engine: EngineConfig, policy: Any) -> Callable[..., list[Any
     from savla.engines import require_ray
 
     require_ray()
-    return functools.partial(ray_evaluate, engine=engine, policy=policy)
+    return functools.partial(ray_evaluate, engine=engine, policy=policy, exploration=exploration)
 
 
 class EvalWorker:
     """A Ray actor that evaluates one shard of episodes."""
 
-    def __init__(self, policy_pack: dict[str, Any]) -> None:
+    def __init__(self, policy_pack: dict[str, Any], exploration: Any | None = None) -> None:
         from savla.engines.transfer import unpack_policy
 
         self.policy = unpack_policy(policy_pack)
+        self.act: Callable[..., Any] = lambda obs, episodes: self.policy.act(obs)
+        if exploration is not None:
+            from savla.rl.explore import ExplorationActor  # the chain sampler lives in rl
+
+            self.act = ExplorationActor(self.policy, exploration).act
 
     def run(self, specs: Sequence[Any], seed: int, frames: list[int], torch_seed: int, **kwargs: Any) -> list[Any]:
         import torch
@@ -47,7 +55,7 @@ class EvalWorker:
         from savla.eval.evaluate import evaluate
 
         torch.manual_seed(torch_seed)
-        return evaluate(lambda obs: self.policy.act(obs), specs, seed=seed, record_episodes=frames, asynchronous=False,
+        return evaluate(self.act, specs, seed=seed, record_episodes=frames, asynchronous=False,
                         progress=False, **kwargs)
 
 
@@ -57,6 +65,7 @@ def ray_evaluate(
     *,
     engine: EngineConfig,
     policy: Any,
+    exploration: Any | None = None,
     n_exec: int,
     num_envs: int = 2,
     seed: int = 0,
@@ -67,7 +76,8 @@ def ray_evaluate(
 ) -> list[Any]:
     """:func:`savla.eval.evaluate.evaluate` over ``engine.num_env_workers`` actors (``num_envs`` envs in all).
 
-    ``policy`` is rebuilt in every actor from its config and weights; ``act`` is not sent.
+    ``policy`` is rebuilt in every actor from its config and weights (with ``exploration``, its
+    sampled chain); ``act`` is not sent.
     """
     import ray
 
@@ -85,7 +95,7 @@ def ray_evaluate(
         policy_ref = ray.put(pack_policy(policy))  # one copy in the object store, read by every actor
         actor_cls = ray.remote(EvalWorker).options(num_cpus=engine.cpus_per_env_worker, max_restarts=engine.max_restarts,
                                                    max_task_retries=engine.max_restarts)
-        actors = [actor_cls.remote(policy_ref) for _ in shards]
+        actors = [actor_cls.remote(policy_ref, exploration) for _ in shards]
         refs = [
             a.run.remote(list(specs[lo:hi]), seed + lo, [i - lo for i in sorted(wanted) if lo <= i < hi], seed + lo,
                          n_exec=n_exec, num_envs=per_actor, env_kwargs=env_kwargs)

@@ -13,7 +13,7 @@ import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, get_args
 
 import numpy as np
 
@@ -25,6 +25,8 @@ from savla.eval.summary import breakdown_table, ci_text, family_table, summarize
 from savla.utils.atomic import atomic_write_text
 
 log = logging.getLogger(__name__)
+
+EvalNoise = Literal["ode", "policy"]
 
 
 @dataclass
@@ -43,7 +45,8 @@ class EvalConfig:
     max_steps: int | None = None  # episode step limit; None = the env default
     fast_render: bool = False  # LIBERO suites only: MSAA and reflections off (use the demos' setting)
     videos: int = 2  # episodes per seed saved as video + keyframe strip, spread over the set
-    noise: str = "ode"  # evaluation is deterministic
+    noise: EvalNoise = "ode"  # ode: the deterministic chain; policy: the chain sampled with the RL checkpoint's exploration noise (savla.rl.explore)
+    noise_run: str = ""  # noise=policy on a checkpoint without a noise head (SFT): the RL run whose starting noise to sample with
     torch_threads: int = 1  # policy threads while evaluating: outcomes depend on float summation order, so pinned (0 = the process's count)
     eval_offset: int = 1000  # evaluation sets are drawn from seed + eval_offset, apart from training subsets
     out_dir: str = "runs/eval"
@@ -64,6 +67,10 @@ class EvalConfig:
             raise ValueError("torch_threads must be >= 0 (0 = the process's count)")
         if self.fast_render and self.suite == "tabletop":
             raise ValueError("fast_render applies to the LIBERO suites only")
+        if self.noise not in get_args(EvalNoise):
+            raise ValueError(f"noise must be one of {list(get_args(EvalNoise))}, got {self.noise!r}")
+        if self.noise_run and self.noise != "policy":
+            raise ValueError("noise_run only applies with noise=policy")
         parse_perturb_cells(self.perturb)
 
 
@@ -158,6 +165,8 @@ def run_evaluation(
         policy = load_policy(cfg.checkpoint)
     import torch
 
+    act, exploration, noise_info = _actor(cfg, policy)
+
     cells = parse_perturb_cells(cfg.perturb) if specs is None else [(str(getattr(s, "family", "none")), 0) for s in specs]
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -175,8 +184,8 @@ def run_evaluation(
         torch.manual_seed(seed)  # the flow's initial noise: with the pinned thread count a seed replays its evaluation exactly
         picked = video_episodes(len(seed_specs), cfg.videos)
         with torch_threads(cfg.torch_threads):
-            records = episodes_runner(cfg.engine, policy)(
-                lambda obs: policy.act(obs),
+            records = episodes_runner(cfg.engine, policy, exploration)(
+                act,
                 seed_specs,
                 n_exec=policy.cfg.n_exec,
                 num_envs=cfg.num_envs,
@@ -193,12 +202,14 @@ def run_evaluation(
         records_by_seed[seed] = [dict(r.to_dict(), epoch=e) for r, e in zip(records, epoch_of, strict=True)]
     summary = summarize(records_by_seed)
     summary["wall_s"] = round(time.time() - t0, 1)
+    summary["noise"] = noise_info
     families = list(dict.fromkeys(f for f, _ in cells))
     heading = title or f"Evaluation of `{cfg.checkpoint or 'policy'}`"
     md = (
         f"# {heading}\n\n"
         f"{summary['episodes']} episodes over seeds {cfg.seeds} ({cfg.epochs} sampling epoch(s)); success % mean ± std over seeds; "
         f"overall 95% CI over episodes (Wilson) {ci_text(summary.get('ci95'))}%.\n\n"
+        f"Chain: {_noise_text(noise_info)}.\n\n"
         + family_table({"policy": summary}, families)
         + "\n## By family and level\n\n" + breakdown_table(summary, "levels")
         + "\n## By task\n\n" + breakdown_table(summary, "tasks")
@@ -206,6 +217,25 @@ def run_evaluation(
     atomic_write_text(out / "eval.md", md)
     atomic_write_text(out / "eval.json", json.dumps({"summary": summary, "episodes": records_by_seed}, indent=1, default=_json_default))
     return summary
+
+
+def _actor(cfg: EvalConfig, policy: Any) -> tuple[Any, Any, dict[str, Any]]:
+    """(act for :func:`evaluate`, the exploration Ray workers rebuild it from, its eval.json entry)."""
+    if cfg.noise == "ode":
+        return (lambda obs, episodes: policy.act(obs)), None, {"mode": "ode"}
+    if not cfg.checkpoint:
+        raise SavlaError("noise=policy needs checkpoint=DIR (its RL noise head and run config)")
+    from savla.rl.explore import ExplorationActor, read_exploration  # the chain sampler and RL checkpoints live in rl
+
+    exploration = read_exploration(cfg.checkpoint, policy, cfg.noise_run)
+    return ExplorationActor(policy, exploration).act, exploration, exploration.describe()
+
+
+def _noise_text(info: dict[str, Any]) -> str:
+    if info["mode"] == "ode":
+        return "deterministic ODE (`noise=ode`)"
+    return (f"sampled with the RL exploration noise (`noise=policy`): {info['noise']}, training step {info['train_step']}, "
+            f"{info['stochastic_steps']} step(s) stochastic, from {info['source']}; each episode's noise seeded by its env seed")
 
 
 def _json_default(o: Any) -> Any:
