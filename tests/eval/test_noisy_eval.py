@@ -112,7 +112,7 @@ def test_noisy_evaluation_replays_exactly_and_says_so(tmp_path):
 def test_noise_policy_on_an_sft_checkpoint_is_one_clear_error(tmp_path):
     policy = tiny_policy(seed=0)
     sft = save_policy(policy, tmp_path / "sft")
-    with pytest.raises(SavlaError, match="noise=policy needs an RL checkpoint.*use noise=ode"):
+    with pytest.raises(SavlaError, match="noise=policy needs an RL checkpoint.*evaluate it with noise=ode"):
         run_evaluation(_eval_cfg(sft, tmp_path / "out", noise="policy"))
 
 

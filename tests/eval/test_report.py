@@ -56,7 +56,8 @@ def _results(tmp_path):
         "name": name, "policy": "fused", "rl_preset": "x.yaml", "rl_overrides": [],
         "seeds": {str(s): {"zero_shot": zero(s), "few_shot": [_rec("a", "camera", 3, 1, True)],
                            "train_curve": [{"step": i, "rollout/success_rate": r + 0.1 * s} for i, r in enumerate(rates)],
-                           "eval_curve": [{"step": 0, "zero_shot": {"success_rate": 0.0}}, {"step": 2, "zero_shot": {"success_rate": 0.5 * s}}]}
+                           "eval_curve": [{"step": 0, "zero_shot": {"success_rate": 0.0}, "zero_shot_noisy": {"success_rate": 0.25}},
+                                          {"step": 2, "zero_shot": {"success_rate": 0.5 * s}, "zero_shot_noisy": {"success_rate": 0.75}}]}
                   for s in (0, 1)},
     }
     run = tmp_path / "exp"
@@ -84,6 +85,8 @@ def test_experiment_report_tables_and_curves(tmp_path):
     curves = summary["arms"][0]["curves"]
     assert curves["train"][1] == pytest.approx([0.05, 0.55])  # mean over seeds of r + 0.1 * seed
     assert curves["zero_shot"] == [[0.0, 2.0], [0.0, 0.25], pytest.approx([0.0, math.sqrt(0.125)])]
+    assert curves["zero_shot_noisy"] == [[0.0, 2.0], [0.25, 0.75], [0.0, 0.0]]  # the sampled chain, its own curve
+    assert "sampled with the run's own exploration noise" in text and "Chain: the deterministic ODE" in text
     assert (run / "curves.png").stat().st_size > 0
     combined = build_report([run, _rl_dir(tmp_path / "rl", [0.0, 1.0])], tmp_path / "both").read_text()
     assert "[toy (quick)]" in combined and "| rl | 2 | 100.0 |" in combined

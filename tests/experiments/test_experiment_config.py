@@ -80,3 +80,11 @@ def test_unknown_keys_are_errors_at_every_level(tmp_path):
         load_experiment("rq9", "quick")
     with pytest.raises(SavlaError, match="arm names must be distinct"):
         load_experiment(_write(tmp_path, GOOD.replace("[{name: a, policy: plain}]", "[{name: a}, {name: a}]")), "quick")
+
+
+def test_sampled_final_evaluations_need_an_rl_run_on_every_arm():
+    with pytest.raises(SavlaError, match="arm 'SFT \\(no fusion\\)' has no rl_preset"):
+        load_experiment(_path("rq1_fusion_zero_shot"), "quick", ["run.eval.noise=policy"])
+    with pytest.raises(SavlaError, match=r"must be one of \['ode', 'policy'\]"):
+        load_experiment(_path("rq3_scan"), "quick", ["run.eval.noise=sde"])
+    assert load_experiment(_path("rq3_scan"), "quick", ["run.eval.noise=policy"]).run.eval.noise == "policy"

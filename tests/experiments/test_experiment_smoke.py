@@ -59,6 +59,9 @@ def test_experiment_runs_reuses_and_reports(tiny_policy: Path, tmp_path: Path) -
     assert summary["episodes"] == {"SDE + sparse": 8, "SDE + dense": 8}  # 2 cells x 2 samples x 2 seeds
     report = (out / "report.md").read_text()
     assert "| SDE + sparse |" in report and "Few-shot" in report and "![curves](curves.png)" in report
+    noisy = sorted(json.loads(p.read_text())["summary"]["noise"].get("train_step", -1)
+                   for p in stages.glob("eval/*/eval.json") if json.loads(p.read_text())["summary"]["noise"]["mode"] == "policy")
+    assert noisy and set(noisy) == {0, 2}  # the SFT start with the run's initial noise, and the checkpoint at iteration 2
     assert (out / "curves.png").stat().st_size > 0 and list(out.glob("media/*/*.mp4")) and list(out.glob("media/*/*.png"))
 
     # every arm and seed: evaluated on the same held-out episodes, none from the training subset
@@ -77,6 +80,9 @@ def test_experiment_runs_reuses_and_reports(tiny_policy: Path, tmp_path: Path) -
             assert {(r["task"], r["family"], r["level"], r["sample"]) for r in res["few_shot"]} == train
             assert len(res["few_shot"]) == 2 * len(train)  # few_shot_repeats: every start played twice
             assert all(p["few_shot"]["episodes"] == 2 * len(train) for p in res["eval_curve"])
+            for p in res["eval_curve"]:  # both chains at every point, on the same episodes
+                assert p["zero_shot_noisy"]["episodes"] == p["zero_shot"]["episodes"] > 0
+                assert p["few_shot_noisy"]["episodes"] == p["few_shot"]["episodes"]
             assert seen.setdefault(seed, eps) == eps
 
     second = _savla(*args)

@@ -87,9 +87,14 @@ def plot_band_curves(
     xlabel: str = "RL iteration",
     ylabel: str = "success rate",
 ) -> Path:
-    """One panel per title, one line per label: ``(steps, mean, std)``; a band of one std around the mean."""
-    fig, axes = plt.subplots(1, len(panels), figsize=(4.6 * len(panels), 3.4), squeeze=False)
-    for ax, (title, series) in zip(axes[0], panels.items()):
+    """One panel per title (rows of at most 3), one line per label: ``(steps, mean, std)``; a band of one
+    std around the mean."""
+    cols = min(3, len(panels))
+    rows = -(-len(panels) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.6 * cols, 3.4 * rows), squeeze=False)
+    for ax in axes.flat[len(panels):]:
+        ax.set_visible(False)
+    for ax, (title, series) in zip(axes.flat, panels.items()):
         for label, (x, m, s) in series.items():
             x, m, s = (np.asarray(v, dtype=float) for v in (x, m, s))
             (line,) = ax.plot(x, m, marker="o", ms=3, label=label)

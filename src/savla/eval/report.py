@@ -89,6 +89,12 @@ def _eval_points(seed_result: Mapping[str, Any], which: str) -> list[tuple[int, 
 
 
 # ----------------------------------------------------------------------------- experiment report
+def _chain_text(noise: str) -> str:
+    if noise == "policy":
+        return "Chain: sampled with each RL run's exploration noise (`eval.noise=policy`)."
+    return "Chain: the deterministic ODE (`eval.noise=ode`)."
+
+
 def summarize_experiment(results: Mapping[str, Any]) -> dict[str, Any]:
     """Per arm: zero-shot (and few-shot) summaries over seeds, and its curves as (steps, mean, std)."""
     arms = []
@@ -102,7 +108,7 @@ def summarize_experiment(results: Mapping[str, Any]) -> dict[str, Any]:
         train = [p for p in (_train_points(r) for r in seeds.values()) if p]
         if train:
             curves["train"] = band(train)
-        for which in ("zero_shot", "few_shot"):
+        for which in ("zero_shot", "few_shot", "zero_shot_noisy", "few_shot_noisy"):
             pts = [p for p in (_eval_points(r, which) for r in seeds.values()) if p]
             if pts:
                 curves[which] = band(pts)
@@ -168,7 +174,8 @@ def build_experiment_report(run_dir: str | Path) -> Path:
         "",
         "Mean ± std over seeds " + str(results.get("seeds")) + "; n = evaluation episodes behind each number, pooled over seeds. "
         f"Cells: `{ev.get('perturb')}`, {ev.get('samples_per_cell')} sample(s) per cell x {ev.get('epochs')} epoch(s) per seed; "
-        f"none of the {results.get('excluded_training_episodes', 0)} RL training-subset episodes is evaluated.",
+        f"none of the {results.get('excluded_training_episodes', 0)} RL training-subset episodes is evaluated. "
+        + _chain_text(ev.get("noise", "ode")),
         "",
         family_table(zero, families),
         _overall_table(zero),
@@ -182,15 +189,20 @@ def build_experiment_report(run_dir: str | Path) -> Path:
             lines.append(f"| {name} | {_mean_pm(f)} | {f['episodes']} | {_mean_pm(z)} | {z['episodes']} |")
         lines.append("")
     panels: dict[str, dict[str, Any]] = {}
-    for key, title in (("train", "RL rollouts (training starts, with noise)"), ("few_shot", "few-shot eval (training subset)"),
-                       ("zero_shot", "zero-shot eval (held-out)")):
+    for key, title in (("train", "RL rollouts (training starts, with noise)"), ("few_shot", "few-shot eval (training subset), ODE"),
+                       ("zero_shot", "zero-shot eval (held-out), ODE"),
+                       ("few_shot_noisy", "few-shot eval, sampled with the run's noise"),
+                       ("zero_shot_noisy", "zero-shot eval, sampled with the run's noise")):
         series = {a["name"]: a["curves"][key] for a in summ["arms"] if key in a["curves"]}
         if series:
             panels[title] = series
     if panels:
         n_seeds = len(results.get("seeds") or [])
         plot_band_curves(panels, run_dir / "curves.png", ylabel="success rate")
-        lines += ["## Curves", "", f"Mean over {n_seeds} seed(s); the band is one std over seeds.", "", "![curves](curves.png)", ""]
+        lines += ["## Curves", "", f"Mean over {n_seeds} seed(s); the band is one std over seeds. Evaluation curves: the "
+                  "deterministic ODE chain, and the chain sampled with the run's own exploration noise (as its rollouts "
+                  "play; step 0: the SFT policy with the noise the run started with), on the same episodes.", "",
+                  "![curves](curves.png)", ""]
     media = _media(run_dir, results["arms"])
     if media:
         lines += ["## Rollouts (first seed; video and 8-keyframe strip per sampled episode)", "", *media]

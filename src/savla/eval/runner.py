@@ -46,7 +46,6 @@ class EvalConfig:
     fast_render: bool = False  # LIBERO suites only: MSAA and reflections off (use the demos' setting)
     videos: int = 2  # episodes per seed saved as video + keyframe strip, spread over the set
     noise: EvalNoise = "ode"  # ode: the deterministic chain; policy: the chain sampled with the RL checkpoint's exploration noise (savla.rl.explore)
-    noise_run: str = ""  # noise=policy on a checkpoint without a noise head (SFT): the RL run whose starting noise to sample with
     torch_threads: int = 1  # policy threads while evaluating: outcomes depend on float summation order, so pinned (0 = the process's count)
     eval_offset: int = 1000  # evaluation sets are drawn from seed + eval_offset, apart from training subsets
     out_dir: str = "runs/eval"
@@ -69,8 +68,6 @@ class EvalConfig:
             raise ValueError("fast_render applies to the LIBERO suites only")
         if self.noise not in get_args(EvalNoise):
             raise ValueError(f"noise must be one of {list(get_args(EvalNoise))}, got {self.noise!r}")
-        if self.noise_run and self.noise != "policy":
-            raise ValueError("noise_run only applies with noise=policy")
         parse_perturb_cells(self.perturb)
 
 
@@ -151,12 +148,15 @@ def run_evaluation(
     exclude: Iterable[Any] = (),
     specs: Sequence[Any] | None = None,
     title: str | None = None,
+    noise_run: str | Path = "",
 ) -> dict[str, Any]:
     """Evaluate ``policy`` (or the checkpoint in ``cfg``) and write ``eval.json`` / ``eval.md``.
 
     ``exclude``: episode specs that must not be evaluated (e.g. the RL few-shot training subset).
     ``specs``: evaluate exactly these episodes for every seed instead of the config's set (e.g.
     the few-shot training subset itself); ``cfg.perturb`` then only names the table's families.
+    ``noise_run``: with ``noise=policy`` on a checkpoint without a noise head (the SFT policy an RL
+    run started from), sample with the noise that RL run started with (its curve's first point).
     """
     exclude = list(exclude)
     if policy is None:
@@ -165,7 +165,7 @@ def run_evaluation(
         policy = load_policy(cfg.checkpoint)
     import torch
 
-    act, exploration, noise_info = _actor(cfg, policy)
+    act, exploration, noise_info = _actor(cfg, policy, noise_run)
 
     cells = parse_perturb_cells(cfg.perturb) if specs is None else [(str(getattr(s, "family", "none")), 0) for s in specs]
     out = Path(cfg.out_dir)
@@ -219,15 +219,17 @@ def run_evaluation(
     return summary
 
 
-def _actor(cfg: EvalConfig, policy: Any) -> tuple[Any, Any, dict[str, Any]]:
+def _actor(cfg: EvalConfig, policy: Any, noise_run: str | Path) -> tuple[Any, Any, dict[str, Any]]:
     """(act for :func:`evaluate`, the exploration Ray workers rebuild it from, its eval.json entry)."""
     if cfg.noise == "ode":
+        if noise_run:
+            raise ValueError("noise_run applies to noise=policy only")
         return (lambda obs, episodes: policy.act(obs)), None, {"mode": "ode"}
     if not cfg.checkpoint:
         raise SavlaError("noise=policy needs checkpoint=DIR (its RL noise head and run config)")
     from savla.rl.explore import ExplorationActor, read_exploration  # the chain sampler and RL checkpoints live in rl
 
-    exploration = read_exploration(cfg.checkpoint, policy, cfg.noise_run)
+    exploration = read_exploration(cfg.checkpoint, policy, noise_run)
     return ExplorationActor(policy, exploration).act, exploration, exploration.describe()
 
 

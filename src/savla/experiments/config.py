@@ -61,8 +61,13 @@ class EvalSizes:
     """Plays of every RL training-subset episode in a few-shot evaluation, each with its own flow
     noise (a pinned start is the same scene each time): one play per start gives a 0/1 outcome
     that a last-bit change can flip, repeats estimate each start's success rate."""
+    noise: Literal["ode", "policy"] = "ode"
+    """Chain of the final evaluations: ``ode`` (deterministic) or ``policy`` (sampled with each RL
+    run's exploration noise; every arm needs an RL preset). Curves always show both."""
 
     def __post_init__(self) -> None:
+        if self.noise not in ("ode", "policy"):
+            raise ValueError(f"eval noise must be one of ['ode', 'policy'], got {self.noise!r}")
         if self.samples_per_cell < 1 or self.epochs < 1 or self.num_envs < 1 or self.few_shot_repeats < 1:
             raise ValueError("eval samples_per_cell, epochs, num_envs and few_shot_repeats must be >= 1")
         if self.videos < 0:
@@ -141,6 +146,10 @@ class ExperimentConfig:
         names = [a.name for a in self.arms]
         if len(set(names)) != len(names):
             raise ValueError(f"arm names must be distinct, got {names}")
+        plain = [a.name for a in self.arms if not a.rl_preset]
+        if self.run.eval.noise == "policy" and plain:
+            raise ValueError(f"run.eval.noise=policy samples each RL run's noise, but arm '{plain[0]}' has no rl_preset "
+                             "(an SFT policy has no exploration noise); use noise=ode")
 
     @property
     def folder(self) -> Path:

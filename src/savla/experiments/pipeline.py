@@ -5,7 +5,11 @@ Stages (each cached by its config in ``stage_root``, shared by all experiments, 
 ``sft_checkpoint`` / ``fused_sft_checkpoint`` name existing ones) -> one RL run per RL arm and
 seed -> evaluations (final zero-shot; with ``curve_every`` every saved RL checkpoint, zero-shot
 and, with ``few_shot_eval``, on the RL training subset). Every arm is evaluated on the same
-episodes for a seed, none of them from any arm's training subset.
+episodes for a seed, none of them from any arm's training subset. The final evaluations run the
+chain ``eval.noise`` names; curve points are evaluated both ways on the same episodes: the
+deterministic ODE (``zero_shot``, ``few_shot``) and the chain sampled with the run's own
+exploration noise (``zero_shot_noisy``, ``few_shot_noisy``; step 0 is the SFT policy with the
+noise the run started with), since RL improves the sampled policy and the ODE may lag it.
 
 The run folder gets ``results.json`` (every episode record and curve point behind the report, so
 ``savla report`` can rebuild it from the folder alone), then the report itself.
@@ -150,14 +154,14 @@ def excluded_specs(cfg: ExperimentConfig) -> list[Any]:
     return list(seen.values())
 
 
-def _eval_cfg(cfg: ExperimentConfig, checkpoint: str, seed: int, perturb: str, videos: int) -> Any:
+def _eval_cfg(cfg: ExperimentConfig, checkpoint: str, seed: int, perturb: str, videos: int, noise: str = "ode") -> Any:
     from savla.eval.runner import EvalConfig
 
     ev = cfg.run.eval
     return EvalConfig(
         checkpoint=checkpoint, tasks=list(cfg.run.tasks), perturb=perturb, samples_per_cell=ev.samples_per_cell,
         epochs=ev.epochs, seeds=[seed], num_envs=ev.num_envs, image_size=cfg.image_size, max_steps=ev.max_steps,
-        videos=videos, out_dir="(stage)",
+        videos=videos, noise=noise, out_dir="(stage)",
     )
 
 
@@ -181,19 +185,26 @@ def evaluate_checkpoint(
     videos: int = 0,
     specs: list[Any] | None = None,
     label: str = "eval",
+    noise: str = "ode",
+    noise_run: str = "",
 ) -> dict[str, Any]:
-    """One cached evaluation of a checkpoint for one seed; returns its folder and episode records."""
+    """One cached evaluation of a checkpoint for one seed; returns its folder and episode records.
+
+    ``noise``: ``ode`` or ``policy`` (see :class:`savla.eval.runner.EvalConfig`); ``noise_run``: the RL
+    run whose starting noise samples a checkpoint without a noise head (the SFT policy)."""
     from savla.eval.runner import run_evaluation
 
-    ev_cfg = _eval_cfg(cfg, checkpoint, seed, perturb, videos)
+    ev_cfg = _eval_cfg(cfg, checkpoint, seed, perturb, videos, noise)
     payload = {
         "eval": config_lib.to_dict(ev_cfg), "policy": checkpoint_id(checkpoint),
         "exclude": specs_key(exclude), "specs": specs_key(specs) if specs is not None else None,
     }
+    if noise_run:  # only then, so the keys of every other evaluation stay as they were
+        payload["noise_run"] = str(Path(noise_run).resolve())
 
     def run(d: Path) -> dict[str, Any]:
         ev_cfg.out_dir = str(d)
-        summary = run_evaluation(ev_cfg, exclude=exclude, specs=specs)
+        summary = run_evaluation(ev_cfg, exclude=exclude, specs=specs, noise_run=noise_run)
         return {"success_rate": summary["success_rate"], "episodes": summary["episodes"]}
 
     folder, _ = stages("eval", label, payload, run)
@@ -228,6 +239,7 @@ def run_arm_seed(
     ev = cfg.run.eval
     out: dict[str, Any] = {"init": init}
     final = init
+    run_dir = ""
     if arm.rl_preset:
         rl_cfg = rl_config(cfg, arm, seed)
 
@@ -237,7 +249,8 @@ def run_arm_seed(
 
         rl_dir, rl = stages("rl", f"rl:{arm.name}", {"cfg": config_lib.to_dict(rl_cfg), "init": checkpoint_id(init)}, train)
         final = str(rl["checkpoint"])
-        out["rl_run"] = str(rl_dir / "run")
+        run_dir = str(rl_dir / "run")
+        out["rl_run"] = run_dir
         out["train_curve"] = train_curve(rl_dir / "run")
         if cfg.run.curve_every:
             train_set = training_specs(rl_cfg.rollout) * ev.few_shot_repeats
@@ -245,18 +258,23 @@ def run_arm_seed(
             curve_perturb = ev.curve_perturb or ev.perturb
             out["eval_curve"] = []
             for step, ckpt in points:
-                point: dict[str, Any] = {"step": step, "zero_shot": _rate(evaluate_checkpoint(
-                    cfg, stages, ckpt, seed, exclude=exclude, perturb=curve_perturb, label="eval_curve")["records"])}
-                if cfg.run.few_shot_eval:
-                    point["few_shot"] = _rate(evaluate_checkpoint(
-                        cfg, stages, ckpt, seed, exclude=[], perturb=curve_perturb, specs=train_set, label="eval_curve")["records"])
+                point: dict[str, Any] = {"step": step}
+                for noise, suffix in (("ode", ""), ("policy", "_noisy")):  # the same episodes, both chains
+                    kw: dict[str, Any] = {"perturb": curve_perturb, "label": "eval_curve", "noise": noise,
+                                          "noise_run": run_dir if noise == "policy" and step == 0 else ""}
+                    point["zero_shot" + suffix] = _rate(evaluate_checkpoint(cfg, stages, ckpt, seed, exclude=exclude, **kw)["records"])
+                    if cfg.run.few_shot_eval:
+                        point["few_shot" + suffix] = _rate(evaluate_checkpoint(
+                            cfg, stages, ckpt, seed, exclude=[], specs=train_set, **kw)["records"])
                 out["eval_curve"].append(point)
-    res = evaluate_checkpoint(cfg, stages, final, seed, exclude=exclude, perturb=ev.perturb, videos=ev.videos, label="eval_final")
-    out.update(checkpoint=final, zero_shot_dir=res["dir"], zero_shot=res["records"])
+    res = evaluate_checkpoint(cfg, stages, final, seed, exclude=exclude, perturb=ev.perturb, videos=ev.videos,
+                              label="eval_final", noise=ev.noise)
+    out.update(checkpoint=final, zero_shot_dir=res["dir"], zero_shot=res["records"], eval_noise=ev.noise)
     if cfg.run.few_shot_eval and arm.rl_preset:
         # the same payload as the curve's last point (its cells only name the table's families): reused
         few = evaluate_checkpoint(cfg, stages, final, seed, exclude=[], perturb=(ev.curve_perturb or ev.perturb) if cfg.run.curve_every else ev.perturb,
-                                  specs=training_specs(rl_config(cfg, arm, seed).rollout) * ev.few_shot_repeats, label="eval_final")
+                                  specs=training_specs(rl_config(cfg, arm, seed).rollout) * ev.few_shot_repeats, label="eval_final",
+                                  noise=ev.noise)
         out["few_shot"] = few["records"]
     return out
 

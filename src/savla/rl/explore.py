@@ -10,8 +10,9 @@ Where the noise comes from:
 - an RL checkpoint (``RUN/checkpoints/iter_N``): its ``noise.*`` head tensors, the ``noise``
   section and ``rollout.stochastic_steps`` of ``RUN/config.yaml``, and training step ``N`` (the
   step its next rollout would use: SCAN's floor as the policy would next explore);
-- a checkpoint without a noise head (an SFT policy) with ``noise_run=RUN``: that run's noise as
-  its first rollout drew it, the head as the trainer initialises it, training step 0;
+- a checkpoint without a noise head (the SFT policy an RL run started from) given that run's
+  folder (``noise_run``; the step-0 point of an experiment's RL curve): the run's noise as its
+  first rollout drew it, the head as the trainer initialises it, training step 0;
 - anything else is an error: an SFT policy has no exploration noise of its own.
 
 Every episode draws its chain from its own generator seeded by the episode's env seed, so an
@@ -84,7 +85,7 @@ def read_exploration(checkpoint: str | Path, policy: Any, noise_run: str | Path 
         return Exploration(noise, head, step, steps, f"{ckpt} (iteration {step})")
     if not noise_run:
         raise SavlaError(f"noise=policy needs an RL checkpoint (a checkpoints/iter_* folder of `savla train rl`); '{ckpt}' "
-                         "has no noise head: use noise=ode, or noise_run=RL_RUN_DIR for the noise that run started with")
+                         "has no noise head (an SFT policy?): evaluate it with noise=ode")
     noise, steps, seed = _run_noise(Path(noise_run))
     with torch.random.fork_rng():  # the head as the trainer builds it: right after torch.manual_seed(cfg.seed)
         torch.manual_seed(seed)
