@@ -136,3 +136,21 @@ def test_unknown_noise_names_the_choices(value, match):
         config_lib.resolve(EvalConfig, None, [f"noise={value}"])
     with pytest.raises(ValueError, match=r"\['ode', 'policy'\]"):
         EvalConfig(noise=value)
+
+
+def test_cli_eval_with_policy_noise(tmp_path, capsys):
+    from savla.cli.main import main
+
+    _, _, ckpt = _rl_run(tmp_path / "run")
+    args = ["eval", "--checkpoint", str(ckpt), "--perturb", "none", "--out", str(tmp_path / "ev"), "tasks=[left-cube-plate]",
+            "samples_per_cell=1", "num_envs=1", f"image_size={IMG}", "max_steps=4", "videos=0"]
+    assert main([*args, "noise=policy"]) == 0
+    out = capsys.readouterr().out
+    assert "noise=policy" in out and "scan, training step 3" in out
+    assert json.loads((tmp_path / "ev" / "eval.json").read_text())["summary"]["noise"]["mode"] == "policy"
+    sft = save_policy(tiny_policy(seed=0), tmp_path / "sft")
+    assert main([*args[:2], str(sft), *args[3:], "noise=policy"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "evaluate it with noise=ode" in err
+    assert main([*args, "noise=sampled"]) == 2
+    assert "must be one of ['ode', 'policy']" in capsys.readouterr().err
