@@ -8,6 +8,7 @@ run can always be repeated from its folder.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import types
 import typing
@@ -21,9 +22,41 @@ from savla.errors import SavlaError
 T = TypeVar("T")
 
 
+@functools.lru_cache(maxsize=None)
 def _field_types(cls: type) -> dict[str, Any]:
     hints = typing.get_type_hints(cls)
     return {f.name: hints[f.name] for f in dataclasses.fields(cls)}
+
+
+def literal_choices(tp: Any) -> tuple[Any, ...] | None:
+    """The values a ``Literal`` type (or a union holding one) allows; None for any other type."""
+    if typing.get_origin(tp) is typing.Literal:
+        return typing.get_args(tp)
+    if typing.get_origin(tp) in (typing.Union, types.UnionType):
+        found = [c for a in typing.get_args(tp) for c in (literal_choices(a) or ())]
+        return tuple(found) or None
+    return None
+
+
+def check_choices(cfg: Any) -> None:
+    """Raise ``ValueError`` naming the choices when a ``Literal`` field of dataclass ``cfg`` holds
+    another value: :func:`from_dict` checks YAML and overrides, this catches direct construction.
+    Call it from ``__post_init__``; a union's other members (``| bool``, ``| None``) still pass."""
+    for name, tp in _field_types(type(cfg)).items():
+        choices = literal_choices(tp)
+        if choices is None:
+            continue
+        value = getattr(cfg, name)
+        others = tuple(a for a in typing.get_args(tp) if typing.get_origin(a) is not typing.Literal and isinstance(a, type))
+        if not (others and isinstance(value, others)):
+            check_choice(name, value, choices)
+
+
+def check_choice(name: str, value: Any, choices: Any) -> None:
+    """``ValueError`` naming the choices unless ``value`` is one of them (for choices known at run
+    time, e.g. the env suites; ``Literal`` fields use :func:`check_choices`)."""
+    if value not in tuple(choices):
+        raise ValueError(f"{name} must be one of {list(choices)}, got {value!r}")
 
 
 def _coerce(value: Any, tp: Any, where: str) -> Any:

@@ -13,10 +13,11 @@ import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, get_args
+from typing import Any, Literal
 
 import numpy as np
 
+from savla import config as config_lib
 from savla.errors import SavlaError
 from savla.eval.media import keyframe_strip, write_video
 from savla.eval.ray_eval import EngineConfig, episodes_runner
@@ -66,8 +67,10 @@ class EvalConfig:
             raise ValueError("torch_threads must be >= 0 (0 = the process's count)")
         if self.fast_render and self.suite == "tabletop":
             raise ValueError("fast_render applies to the LIBERO suites only")
-        if self.noise not in get_args(EvalNoise):
-            raise ValueError(f"noise must be one of {list(get_args(EvalNoise))}, got {self.noise!r}")
+        config_lib.check_choices(self)
+        from savla.envs import SUITES
+
+        config_lib.check_choice("suite", self.suite, SUITES)
         parse_perturb_cells(self.perturb)
 
 

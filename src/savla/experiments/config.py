@@ -37,6 +37,7 @@ class ArmConfig:
     def __post_init__(self) -> None:
         if not self.name:
             raise ValueError("every arm needs a name (its row label)")
+        config_lib.check_choices(self)
 
 
 @dataclass
@@ -66,8 +67,12 @@ class EvalSizes:
     run's exploration noise; every arm needs an RL preset). Curves always show both."""
 
     def __post_init__(self) -> None:
-        if self.noise not in ("ode", "policy"):
-            raise ValueError(f"eval noise must be one of ['ode', 'policy'], got {self.noise!r}")
+        config_lib.check_choices(self)
+        from savla.eval.runner import parse_perturb_cells  # a typo fails now, not after the RL runs
+
+        for cells in (self.perturb, self.curve_perturb):
+            if cells:
+                parse_perturb_cells(cells)
         if self.samples_per_cell < 1 or self.epochs < 1 or self.num_envs < 1 or self.few_shot_repeats < 1:
             raise ValueError("eval samples_per_cell, epochs, num_envs and few_shot_repeats must be >= 1")
         if self.videos < 0:
@@ -146,6 +151,10 @@ class ExperimentConfig:
         names = [a.name for a in self.arms]
         if len(set(names)) != len(names):
             raise ValueError(f"arm names must be distinct, got {names}")
+        from savla.envs import PERTURBATION_FAMILIES
+
+        for fam in self.table_families:
+            config_lib.check_choice("table_families entries", fam, PERTURBATION_FAMILIES)
         plain = [a.name for a in self.arms if not a.rl_preset]
         if self.run.eval.noise == "policy" and plain:
             raise ValueError(f"run.eval.noise=policy samples each RL run's noise, but arm '{plain[0]}' has no rl_preset "

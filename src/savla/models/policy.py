@@ -78,6 +78,9 @@ class PolicyConfig:
             self.fusion = "on" if self.fusion else "off"
         if self.fusion not in ("on", "off"):
             raise ValueError(f"fusion must be on or off, got {self.fusion!r}")
+        from savla.config import check_choices
+
+        check_choices(self)  # vision, action_norm, proprio_norm
         if self.fusion == "on" and not self.spatial_checkpoint:
             raise ValueError("fusion on needs spatial_checkpoint (a folder written by `savla train spatial`)")
         for name in ("horizon", "n_exec", "num_steps", "action_dim", "proprio_dim", "image_size", "width", "heads",

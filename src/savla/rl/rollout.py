@@ -89,11 +89,15 @@ class RolloutConfig:
         if self.image_size <= 0:
             raise ValueError("image_size must be positive")
         if self.stochastic_steps not in ("all", "one"):
-            raise ValueError("stochastic_steps must be all or one")
+            raise ValueError(f"stochastic_steps must be all or one, got {self.stochastic_steps!r}")
         if self.policy_threads < 0:
             raise ValueError("policy_threads must be >= 0 (0 = auto)")
         if self.fast_render and self.suite == "tabletop":
             raise ValueError("fast_render applies to the LIBERO suites only")
+        from savla.config import check_choice
+        from savla.envs import SUITES
+
+        check_choice("rollout.suite", self.suite, SUITES)
 
 
 def take_obs(obs: dict[str, Any], idx: Sequence[int]) -> dict[str, Any]:

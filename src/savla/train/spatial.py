@@ -123,6 +123,10 @@ class SpatialDataConfig:
             raise ValueError("data.random_rot_scale must be in [0, 1]")
         if self.max_random_steps < 0 or self.max_depth <= 0:
             raise ValueError("data.max_random_steps must be >= 0 and data.max_depth > 0")
+        from savla.config import check_choice
+        from savla.envs import SUITES
+
+        check_choice("data.suite", self.suite, SUITES)
 
 
 @dataclass
