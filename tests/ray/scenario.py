@@ -10,6 +10,7 @@ that ``test_ray_engine.py`` asserts on.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
 import sys
@@ -105,9 +106,14 @@ def kill_second_learner_mid_update(update_call: int) -> Any:
     return lambda: setattr(RemoteLearners, "update", original)
 
 
-def evaluate(policy: Path, out: Path, engine: list[str]) -> dict[str, Any]:
+def evaluate(policy: Path, out: Path, engine: list[str], fresh: bool = False) -> dict[str, Any]:
     from savla import config as config_lib
     from savla.eval.runner import EvalConfig, run_evaluation
+
+    if fresh:  # instruction embeddings cached by the training above were computed under the rollout's
+        from savla.models.policy import _shared_minilm  # thread count; a Ray actor computes its own under the pinned one
+
+        _shared_minilm.cache_clear()
 
     cfg = config_lib.resolve(EvalConfig, None, [f"checkpoint={policy}", f"out_dir={out}", "tasks=[left-cube-plate,right-cube-tray]",
                                                 "perturb=none,camera:2", "samples_per_cell=1", "num_envs=2", "videos=1",
@@ -117,7 +123,17 @@ def evaluate(policy: Path, out: Path, engine: list[str]) -> dict[str, Any]:
     print(f"{out.name}: {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
     data = json.loads((out / "eval.json").read_text())
     data["summary"].pop("wall_s", None)
-    return {"json": data, "md": (out / "eval.md").read_text(), "videos": sorted(p.name for p in (out / "videos").glob("*"))}
+    strips = {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted((out / "videos").glob("*.png"))}
+    return {"json": data, "md": (out / "eval.md").read_text(), "videos": sorted(p.name for p in (out / "videos").glob("*")),
+            "strips": strips}
+
+
+def latest(run: Path) -> Path:
+    from savla.rl.checkpoint import latest_checkpoint
+
+    ckpt = latest_checkpoint(run / "checkpoints")
+    assert ckpt is not None, f"{run} has no checkpoint; run the 'local' stage first"
+    return ckpt
 
 
 def main(stages: list[str]) -> None:
@@ -165,6 +181,9 @@ def main(stages: list[str]) -> None:
             "ray_ddp_killed": ddp_killed,
             "eval_local": lambda: evaluate(policy, root / "eval_local", []),
             "eval_ray": lambda: evaluate(policy, root / "eval_ray", ray_engine),
+            # the local run's last checkpoint, sampled with its SCAN noise: each episode its own generator
+            "eval_noisy_local": lambda: evaluate(latest(root / "local"), root / "eval_noisy_local", ["noise=policy"], fresh=True),
+            "eval_noisy_ray": lambda: evaluate(latest(root / "local"), root / "eval_noisy_ray", [*ray_engine, "noise=policy"]),
             "ray_killed": ray_killed,  # last: it patches RayEnvGroup for the rest of the process
         }
         for name in stages or list(plan):

@@ -141,3 +141,11 @@ def test_a_killed_learner_rewinds_to_the_checkpoint_and_replays(runs: dict[str, 
     killed, ref = runs["ray_ddp_killed"], runs["ray_ddp"]
     assert Path(killed["result"]["checkpoint"]).name == "iter_000003"
     assert killed["metrics"] == ref["metrics"]
+
+
+def test_noisy_eval_on_ray_replays_the_local_one_exactly(runs: dict[str, Any]) -> None:
+    """noise=policy: every episode draws from its own generator, so sharding changes nothing at all."""
+    local, ray_eval = runs["eval_noisy_local"], runs["eval_noisy_ray"]
+    assert local["json"]["summary"]["noise"]["mode"] == "policy" and local["json"]["summary"]["noise"]["noise"] == "scan"
+    assert ray_eval["json"] == local["json"]
+    assert ray_eval["strips"] == local["strips"] and local["strips"]
