@@ -95,6 +95,10 @@ class RolloutConfig:
             raise ValueError("policy_threads must be >= 0 (0 = auto)")
         if self.fast_render and self.suite == "tabletop":
             raise ValueError("fast_render applies to the LIBERO suites only")
+        from savla.config import check_choice
+        from savla.envs import SUITES
+
+        check_choice("rollout.suite", self.suite, SUITES)
 
 
 def take_obs(obs: dict[str, Any], idx: Sequence[int]) -> dict[str, Any]:
