@@ -157,7 +157,7 @@ class ExperimentConfig:
         from savla.envs import PERTURBATION_FAMILIES
 
         for fam in self.table_families:
-            config_lib.check_choice("table_families entries", fam, PERTURBATION_FAMILIES)
+            config_lib.check_choice("table_families entries", fam, ("none", *PERTURBATION_FAMILIES))
         plain = [a.name for a in self.arms if not a.rl_preset]
         if self.run.eval.noise == "policy" and plain:
             raise ValueError(f"run.eval.noise=policy samples each RL run's noise, but arm '{plain[0]}' has no rl_preset "
