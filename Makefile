@@ -1,6 +1,10 @@
 # Two commands set everything up on a fresh machine:
 #   make quickstart   -- create .venv, install, run the main job on the built-in default
-#   make test         -- create/use .venv, run the test suite
+#   make test         -- create/use .venv, run the test suite (its caches go to a temp folder)
+#   make clean        -- remove the venvs, the quickstart's folder and the caches it reads
+#                        (runs/cache, runs/spatial/cache), so the next `make quickstart` starts
+#                        fresh; your own runs elsewhere under runs/ (sft, rl, spatial/<name>,
+#                        experiments) are kept.
 # On CI (CI=true) `make test` also installs the LIBERO backend into .venv-libero and runs its
 # tests there; elsewhere run `make test-libero` for that (it needs a ~3 GB venv).
 PY ?= python3.11
@@ -49,4 +53,4 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_envs.py
 
 clean:
-	rm -rf $(VENV) $(LIBERO_VENV) runs/quickstart
+	rm -rf $(VENV) $(LIBERO_VENV) runs/quickstart runs/cache runs/spatial/cache

@@ -32,6 +32,7 @@ from savla.models.checkpoint import STATS_FILE, WEIGHTS_FILE, load_policy, load_
 from savla.models.policy import FlowMatchingPolicy, PolicyConfig
 from savla.train.sft_eval import evaluate_success
 from savla.utils.atomic import atomic_write_bytes
+from savla.utils.cache_dir import cache_location
 from savla.utils.run_dir import MetricsLogger, prepare_run_dir
 
 log = logging.getLogger(__name__)
@@ -53,7 +54,8 @@ class SFTConfig:
     grad_clip: float = 1.0  # global grad-norm clip; 0 = off
     ema_decay: float = 0.999  # EMA of weights used for eval and the final checkpoint; 0 = off
     cache_features: bool = True  # precompute frozen backbone / spatial features of every demo frame
-    feature_cache_dir: str | None = "runs/cache/sft_features"  # keep them on disk for later runs; None = memory only
+    # keep them on disk for later runs ($SAVLA_CACHE_DIR/sft_features when set); None = memory only
+    feature_cache_dir: str | None = field(default_factory=lambda: cache_location("sft_features", "runs/cache/sft_features"))
     tasks: list[str] = field(default_factory=list)  # demo tasks to train on; empty = all in the file
     val_fraction: float = 0.05  # share of demos held out for the validation loss
     val_every: int = 1000  # steps between validation losses; 0 = never

@@ -41,6 +41,7 @@ from savla.models.spatial import (
 )
 from savla.models.spatial.geometry import pointmap_in_first_view, relative_pose, rotation_angle
 from savla.utils.atomic import atomic_dir, atomic_write_bytes, atomic_write_text
+from savla.utils.cache_dir import cache_location
 from savla.utils.run_dir import MetricsLogger, prepare_run_dir
 
 log = logging.getLogger(__name__)
@@ -98,8 +99,8 @@ class SpatialDataConfig:
     """Depth beyond this (metres) is treated as invalid (far plane / empty background)."""
     seed: int = 0
     """Seed of the data draw; train and test use disjoint seed ranges."""
-    cache_dir: str = "runs/spatial/cache"
-    """Folder of the generated-data cache (one .npz per data config)."""
+    cache_dir: str = field(default_factory=lambda: cache_location("spatial", "runs/spatial/cache"))
+    """Folder of the generated-data cache (one .npz per data config; ``$SAVLA_CACHE_DIR/spatial`` when set)."""
 
     def __post_init__(self) -> None:
         if self.image_size <= 0:
