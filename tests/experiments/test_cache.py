@@ -41,3 +41,24 @@ def test_evaluation_key_tells_a_pinned_start_from_a_drawn_one():
     assert specs_key(drawn) == specs_key(list(reversed(drawn)))
     assert specs_key(pinned) != specs_key(drawn)
     assert specs_key(pinned) != specs_key([EpisodeSpec("left-cube-plate", "camera", 3, 7, env_seed=1), pinned[1]])
+
+
+def test_reused_stage_reports_the_time_it_was_computed_in(tmp_path):
+    import json
+    import time
+
+    from savla.experiments.cache import Stages
+
+    def slow(folder):
+        time.sleep(0.3)
+        return {"ok": True}
+
+    first = Stages(tmp_path)
+    folder, _ = first("s", "label", {"x": 1}, slow)
+    assert first.reused == [] and first.computed["label"] >= 0.3
+    recorded = json.loads((folder / "stage.json").read_text())["wall_s"]
+    second = Stages(tmp_path)
+    second("s", "label", {"x": 1}, slow)
+    assert second.reused == ["label"]
+    assert second.computed["label"] == recorded == first.computed["label"]
+    assert second.timings["label"] < 0.3  # this run only looked it up

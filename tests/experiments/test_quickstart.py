@@ -26,7 +26,13 @@ def test_quickstart_runs_every_stage_then_reuses_them(tmp_path):
     assert "SA-VLA RL" in report and "| View |" in report
     assert (out / "rl_curve.png").is_file()
     assert list(out.glob("stages/eval_after/*/videos/*.mp4"))
+    timings = json.loads((out / "summary.json").read_text())["timings"]
+    assert set(timings) == {"demos", "spatial", "sft", "rl", "eval_before", "eval_after"} and timings["sft"] > 0
     second, log = _run(out)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["timings"] == timings  # the wall times each stage was computed in, not its lookup
+    assert sorted(summary["reused"]) == sorted(timings)
+    assert f"| sft | {timings['sft']} (reused) |" in Path(second["report"]).read_text()
     assert second["success_before"] == first["success_before"]
     assert second["success_after"] == first["success_after"]
     for stage in ("demos", "spatial", "sft", "rl", "eval_before", "eval_after"):

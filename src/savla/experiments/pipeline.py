@@ -18,39 +18,17 @@ import logging
 import os
 import platform
 import time
-from collections.abc import Callable
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from savla import config as config_lib
 from savla.errors import SavlaError
-from savla.experiments.cache import config_hash, run_stage
+from savla.experiments.cache import Stages, config_hash
 from savla.experiments.config import ArmConfig, ExperimentConfig
 
 log = logging.getLogger(__name__)
 
 RESULTS_FILE = "results.json"
-
-
-@dataclass
-class Stages:
-    """Runs cached stages and keeps their wall times: in this run (a reused stage: its lookup) and
-    when they were computed (from the stage's own record), so a rerun still reports the real cost."""
-
-    root: Path
-    timings: dict[str, float] = field(default_factory=dict)
-    computed: dict[str, float] = field(default_factory=dict)
-
-    def __call__(self, stage: str, label: str, payload: dict[str, Any], fn: Callable[[Path], dict[str, Any]]) -> tuple[Path, dict[str, Any]]:
-        t0 = time.time()
-        folder, result, reused = run_stage(self.root, stage, payload, fn)
-        wall = round(time.time() - t0, 1)
-        self.timings[label] = round(self.timings.get(label, 0.0) + wall, 1)
-        first = json.loads((folder / "stage.json").read_text()).get("wall_s", wall)
-        self.computed[label] = round(self.computed.get(label, 0.0) + float(first), 1)
-        log.info("[%s] %s in %.1fs -> %s", label, "reused" if reused else "done", wall, folder)
-        return folder, result
 
 
 def checkpoint_id(path: str | Path) -> dict[str, Any]:

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from savla import config as config_lib
-from savla.experiments.cache import run_stage
+from savla.experiments.cache import Stages
 
 log = logging.getLogger(__name__)
 
@@ -62,17 +62,12 @@ def run_quickstart(cfg: QuickstartConfig) -> dict[str, Any]:
 
     t0 = time.time()
     root = Path(cfg.out_dir)
-    stages = root / "stages"
     root.mkdir(parents=True, exist_ok=True)
     config_lib.save(cfg, root / "config.yaml")
-    timings: dict[str, float] = {}
+    stages = Stages(root / "stages")  # a reused stage reports the wall time it was computed in
 
     def timed(name: str, *args: Any) -> tuple[Path, dict[str, Any]]:
-        s = time.time()
-        folder, result, reused = run_stage(stages, name, *args)
-        timings[name] = round(time.time() - s, 1)
-        log.info("[%s] %s in %.1fs -> %s", name, "reused" if reused else "done", timings[name], folder)
-        return folder, result
+        return stages(name, name, *args)
 
     # 1. demonstrations from the scripted expert ------------------------------------------------
     demo_payload = {"tasks": cfg.tasks, "episodes": cfg.demo_episodes, "seed": cfg.demo_seed, "image_size": cfg.image_size}
@@ -110,7 +105,7 @@ def run_quickstart(cfg: QuickstartConfig) -> dict[str, Any]:
         train_set = training_specs(rl_cfg.rollout)
         _, results[name] = timed(f"eval_{name}", payload, lambda d, c=ev_cfg: _eval_into(c, d, run_evaluation, train_set))
 
-    report = write_report(root, cfg, results, rl_dir / "run", timings, demos, spatial)
+    report = write_report(root, cfg, results, rl_dir / "run", stages, demos, spatial)
     return {
         "wall_s": round(time.time() - t0, 1),
         "report": str(report),
@@ -131,7 +126,7 @@ def write_report(
     cfg: QuickstartConfig,
     results: dict[str, dict[str, Any]],
     rl_run: Path,
-    timings: dict[str, float],
+    stages: Stages,
     demos: dict[str, Any],
     spatial: dict[str, Any],
 ) -> Path:
@@ -165,14 +160,14 @@ def write_report(
         *[f"- [{v.name}]({v.relative_to(root)})" for v in videos],
         *[f"![keyframes]({s.relative_to(root)})" for s in strips],
         "",
-        "## Stage wall times (s; a reused stage shows its lookup time)",
+        "## Stage wall times (s, when each stage was computed; reused ones are marked)",
         "",
         "| stage | s |",
         "|---|---|",
-        *[f"| {k} | {v} |" for k, v in timings.items()],
+        *[f"| {k} | {v}{' (reused)' if k in stages.reused else ''} |" for k, v in stages.computed.items()],
         "",
     ]
     path = root / "report.md"
     path.write_text("\n".join(lines))
-    (root / "summary.json").write_text(json.dumps({"timings": timings, "before": results["before"], "after": results["after"]}, indent=1, default=str))
+    (root / "summary.json").write_text(json.dumps({"timings": stages.computed, "reused": stages.reused, "this_run_s": stages.timings, "before": results["before"], "after": results["after"]}, indent=1, default=str))
     return path
