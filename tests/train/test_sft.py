@@ -66,7 +66,9 @@ def test_tiny_run_trains_and_saves_a_loadable_policy(demo_file: Path, tmp_path: 
     assert policy.norm_stats.num_samples == 48
     lines = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     assert [x["step"] for x in lines if "train/loss" in x] == [1, 2, 3, 4, 5, 6]
-    assert any("val/loss" in x for x in lines)
+    val_steps = [x["step"] for x in lines if "val/loss" in x]
+    assert val_steps == [3, 6]  # val_every=3; the final validation is step 6's, logged once
+    assert summary["val_loss"] == [x["val/loss"] for x in lines if "val/loss" in x][-1]
     assert (tmp_path / "run" / "config.yaml").is_file() and (tmp_path / "run" / "tb").is_dir()
 
 
@@ -113,6 +115,18 @@ def test_cli_smoke_prints_one_json_line(demo_file: Path, tmp_path: Path) -> None
     assert res.returncode == 0, res.stderr[-2000:]
     last = json.loads(res.stdout.strip().splitlines()[-1])
     assert last["steps"] == 2 and Path(last["checkpoint"]).is_dir()
+
+
+def test_corrupt_demo_file_is_one_line_and_leaves_no_run_folder(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from savla.cli.main import main
+
+    bad = tmp_path / "corrupt.hdf5"
+    bad.write_bytes(b"not an hdf5 file" * 64)
+    out = tmp_path / "run"
+    rc = main(["train", "sft", "--config", "configs/sft/quick.yaml", "--data", str(bad), "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("\n") == 1 and "corrupt" in err
+    assert not out.exists()
 
 
 def test_cli_missing_demo_file_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -318,7 +318,6 @@ def run_sft(
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     random.seed(cfg.seed)
-    prepare_run_dir(out, cfg)
 
     warn_stale_demos(data_paths)
     dataset = ChunkDataset(data_paths, horizon=cfg.policy.horizon, image_size=cfg.policy.image_size, tasks=cfg.tasks or None)
@@ -328,6 +327,7 @@ def run_sft(
         new = init_from_checkpoint(policy, cfg.init_checkpoint)
         log.info("initialised from %s; %d new tensors keep their fresh init", cfg.init_checkpoint, len(new))
     data = DemoBatches(dataset, policy, cfg, data_paths)
+    prepare_run_dir(out, cfg)  # only now: unreadable demos or checkpoints leave no run folder behind
     log.info("%d train / %d val steps from %d demos", len(data.train_idx), len(data.val_idx), dataset.num_episodes)
     params = {n: p for n, p in policy.named_parameters() if p.requires_grad and not n.startswith(policy.frozen_pretrained_prefixes())}
     log.info("trainable parameters: %.2fM", sum(p.numel() for p in params.values()) / 1e6)
@@ -349,6 +349,7 @@ def run_sft(
 
     policy.train()
     loss_avg = float("nan")
+    val_logged: float | None = None  # the newest periodic validation loss
     window: list[float] = []
     bar = tqdm(total=cfg.steps, initial=step, desc="sft", mininterval=30)
     try:
@@ -372,7 +373,7 @@ def run_sft(
                 metrics.log(step, {"train/loss": loss_avg, "train/grad_norm": float(gnorm), "train/lr": sched.get_last_lr()[0]})
                 bar.set_postfix(loss=f"{loss_avg:.4f}")
             if cfg.val_every and step % cfg.val_every == 0:
-                _with_ema(ema, params, lambda: _log_val(policy, data, cfg, metrics, step))
+                val_logged = _with_ema(ema, params, lambda: _log_val(policy, data, cfg, metrics, step))
             if cfg.eval_every and step % cfg.eval_every == 0 and step < cfg.steps:
                 res = _with_ema(ema, params, lambda: evaluate_success(policy, eval_tasks, cfg.eval_episodes, max_steps=cfg.eval_max_steps))
                 metrics.log(step, {"eval/success_rate": res.success_rate, "eval/episodes": res.episodes})
@@ -393,10 +394,14 @@ def run_sft(
         ema.swap(params)
     final = save_policy(policy, out / "checkpoints" / "final")
     summary: dict[str, Any] = {"final_loss": loss_avg, "steps": step, "checkpoint": str(final)}
-    val = validation_loss(policy, data, cfg.batch_size)
+    # a validation of this very step (same EMA weights, same fixed noise) is logged once, not twice
+    val = val_logged if cfg.val_every and step % cfg.val_every == 0 else None
+    if val is None:
+        val = validation_loss(policy, data, cfg.batch_size)
+        if val is not None:
+            metrics.log(step, {"val/loss": val})
     if val is not None:
         summary["val_loss"] = val
-        metrics.log(step, {"val/loss": val})
     if cfg.final_eval_episodes > 0:
         res = evaluate_success(load_policy(final, cfg.device), eval_tasks, cfg.final_eval_episodes, max_steps=cfg.eval_max_steps)
         summary.update(success_rate=res.success_rate, eval_episodes=res.episodes, per_task=res.to_dict()["per_task"])
@@ -417,10 +422,11 @@ def _with_ema(ema: EMA | None, params: dict[str, torch.nn.Parameter], fn):  # no
         ema.swap(params)
 
 
-def _log_val(policy: FlowMatchingPolicy, data: DemoBatches, cfg: SFTConfig, metrics: MetricsLogger, step: int) -> None:
+def _log_val(policy: FlowMatchingPolicy, data: DemoBatches, cfg: SFTConfig, metrics: MetricsLogger, step: int) -> float | None:
     val = validation_loss(policy, data, cfg.batch_size)
     if val is not None:
         metrics.log(step, {"val/loss": val})
+    return val
 
 
 def _save_resumable(path: Path, policy, opt, sched, ema, gen, step: int) -> None:  # noqa: ANN001
