@@ -13,7 +13,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--checkpoint", required=True, help="policy checkpoint folder")
     parser.add_argument("--suite", default="tabletop", help="env suite (savla envs list)")
     parser.add_argument("--perturb", default=None, help="cells, e.g. 'none,camera:1-5,robot_init:1-5'")
-    parser.add_argument("--config", default=None, help="optional YAML preset (configs/eval/)")
+    parser.add_argument("--config", default=None, help="optional YAML file of EvalConfig fields (savla/eval/runner.py); flags and key=value override it")
     parser.add_argument("--out", default=None, help="output folder (default: <checkpoint>/eval)")
     parser.add_argument("overrides", nargs="*", metavar="key=value", help="e.g. samples_per_cell=3 seeds=[0,1] num_envs=2")
     parser.set_defaults(func=run)

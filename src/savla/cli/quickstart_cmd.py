@@ -10,7 +10,7 @@ from savla import config as config_lib
 
 def register(sub: argparse._SubParsersAction) -> None:
     parser = sub.add_parser("quickstart", help="demos -> spatial encoder -> SFT -> SA-VLA RL -> eval -> report")
-    parser.add_argument("--config", default=None, help="optional YAML preset (configs/quickstart.yaml)")
+    parser.add_argument("--config", default=None, help="optional YAML preset, e.g. configs/quickstart/smoke.yaml (a seconds-scale run); default: the built-in main job")
     parser.add_argument("overrides", nargs="*", metavar="key=value", help="e.g. out_dir=runs/qs2 demo_episodes=80")
     parser.set_defaults(func=run)
 
