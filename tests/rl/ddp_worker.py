@@ -45,8 +45,22 @@ def trained_weights(ppo: PPO) -> dict[str, torch.Tensor]:
     return out
 
 
-def rank_main(rank: int, world: int, store: str, out_dir: str, mode: str, level: str = "chunk") -> None:
+def rank_main(rank: int, world: int, store: str, out_dir: str, mode: str, level: str = "chunk",
+              nan_rank: int | None = None) -> None:
+    """``nan_rank``: that rank's loss of the first minibatch is NaN (the others' are not)."""
     import torch.distributed as dist
+
+    if rank == nan_rank:
+        from savla.rl import ppo as ppo_mod
+
+        real, calls = ppo_mod.ppo_loss, []
+
+        def nan_first(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
+            loss, stats = real(*args, **kwargs)
+            calls.append(1)
+            return (loss * float("nan") if len(calls) == 1 else loss), stats
+
+        ppo_mod.ppo_loss = nan_first
 
     os.environ.setdefault("GLOO_SOCKET_IFNAME", "lo")  # ranks talk over loopback only
     torch.set_num_threads(1)

@@ -32,3 +32,13 @@ def test_two_ddp_learners_take_the_single_learner_step(mode: str, level: str, tm
             assert r["stats"][k] == pytest.approx(single_stats[k], rel=1e-4, abs=1e-7), k
     for k in single:  # the ranks agree with each other exactly: the same all-reduced gradients
         assert torch.equal(ranks[0]["weights"][k], ranks[1]["weights"][k]), k
+
+
+def test_a_nonfinite_loss_on_one_rank_makes_every_rank_skip_that_minibatch(tmp_path) -> None:  # noqa: ANN001
+    mp.spawn(rank_main, args=(2, str(tmp_path / "store"), str(tmp_path), "flow_noise", "chunk", 1), nprocs=2, join=True)
+    ranks = [torch.load(tmp_path / f"rank{r}.pt") for r in range(2)]
+    for r in ranks:
+        assert r["stats"]["train/nonfinite_skipped"] == 1 and r["stats"]["train/minibatches"] == 3
+        assert all(torch.isfinite(w).all() for w in r["weights"].values())
+    for k in ranks[0]["weights"]:
+        assert torch.equal(ranks[0]["weights"][k], ranks[1]["weights"][k]), k

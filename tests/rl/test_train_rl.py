@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 import signal
@@ -112,3 +113,52 @@ def test_group_advantage_with_a_rollout_shorter_than_an_episode_fails_before_wri
     with pytest.raises(SavlaError, match="covers 10 of 100 steps"):
         train_rl(cfg, tiny_policy, tmp_path / "run")
     assert not (tmp_path / "run" / "config.yaml").exists()
+
+
+def _smoke_cfg(tmp_path: Path, *overrides: str):  # noqa: ANN202
+    from savla.rl.trainer import resolve_config
+
+    return resolve_config(SMOKE, ["rollout.asynchronous=false", *overrides], tmp_path, resume=False)
+
+
+def test_nonfinite_updates_are_skipped_then_stop_the_run_naming_the_last_good_checkpoint(
+    tiny_policy: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    from savla.errors import SavlaError
+    from savla.rl import ppo as ppo_mod
+    from savla.rl.trainer import train_rl
+
+    real = ppo_mod.PPOObjective.forward
+
+    def nan_from_iteration_2(self, *args, **kwargs):  # noqa: ANN001, ANN002, ANN003, ANN202
+        loss, stats = real(self, *args, **kwargs)
+        return (loss * float("nan") if args[-1] >= 2 else loss), stats  # args[-1]: train_step
+
+    monkeypatch.setattr(ppo_mod.PPOObjective, "forward", nan_from_iteration_2)
+    caplog.set_level(logging.INFO, logger="savla.rl.trainer")
+    cfg = _smoke_cfg(tmp_path, "iterations=10", "max_nonfinite_iterations=2")
+    out = tmp_path / "run"
+    with pytest.raises(SavlaError) as err:
+        train_rl(cfg, tiny_policy, out)
+    msg = str(err.value)
+    assert "\n" not in msg and "2 iterations in a row" in msg
+    assert str(out / "checkpoints" / "iter_000002") in msg and f"savla train rl --out {out} --resume" in msg
+    lines = read_metrics(out)
+    assert [m["step"] for m in lines] == [0, 1, 2, 3]
+    assert [m["train/nonfinite_skipped"] for m in lines] == [0, 0, 2, 2]  # smoke: 1 epoch x 2 minibatches
+    assert (out / "checkpoints" / "latest").read_text().strip() == "iter_000002"  # skipped iterations wrote none
+    # the smoke rollout (2 chunks) ends no episode: the log line says so rather than "nan"
+    iter_lines = [r.getMessage() for r in caplog.records if r.getMessage().startswith("iter ")]
+    assert len(iter_lines) == 4 and not any("nan" in ln for ln in iter_lines)
+    assert "no episode ended" in iter_lines[0] and "skipped 2 non-finite updates" in iter_lines[3]
+
+
+def test_iteration_line_with_and_without_ended_episodes() -> None:
+    from savla.rl.trainer import iteration_line
+
+    ended = iteration_line(4, {"rollout/episodes": 3.0, "rollout/success_rate": 1 / 3, "rollout/return_mean": 2.5,
+                               "rollout/dropped_episodes": 1.0, "train/approx_kl": 0.01, "train/nonfinite_skipped": 0.0})
+    assert ended == "iter 4 success 0.333 return 2.500 (3 episodes) dropped 1 kl 0.0100"
+    none = iteration_line(0, {"rollout/episodes": 0.0, "rollout/success_rate": math.nan, "rollout/return_mean": math.nan,
+                              "rollout/success_any": 0.5})
+    assert "nan" not in none and "no episode ended" in none and "success seen 0.500" in none

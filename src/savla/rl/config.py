@@ -49,6 +49,10 @@ class RLConfig:
     """Intra-op threads of the learner process; env workers run on the other cores (0 = torch default)."""
     tensorboard: bool = True
     """Also write TensorBoard events beside metrics.jsonl."""
+    max_nonfinite_iterations: int = 3
+    """Stop after this many iterations in a row whose every PPO minibatch had a non-finite loss or
+    gradient (each such update is skipped and counted in ``train/nonfinite_skipped``; a skipped
+    iteration writes no checkpoint, so the newest one is the last good state to resume from)."""
     reward: RewardSection = field(default_factory=RewardSection)
     noise: NoiseConfig = field(default_factory=NoiseConfig)
     ppo: PPOConfig = field(default_factory=PPOConfig)
@@ -64,6 +68,8 @@ class RLConfig:
             raise ValueError("torch_threads must be >= 0 (0 = torch default)")
         if self.checkpoint_every < 1 or self.keep_checkpoints < 1:
             raise ValueError("checkpoint_every and keep_checkpoints must be >= 1")
+        if self.max_nonfinite_iterations < 1:
+            raise ValueError("max_nonfinite_iterations must be >= 1")
         if self.ppo.advantage == "group" and not self.rollout.grouped_starts:
             raise ValueError("ppo.advantage=group needs rollout.grouped_starts=true (the plays of one start form its group)")
         if self.noise.mode == "ode":

@@ -247,7 +247,7 @@ class PPO:
             raise ValueError(f"minibatches of {mb_size} rows cannot be shared by {self.world} learners; "
                              "collect more per iteration or lower ppo.num_minibatches / engine.num_learners")
         sums: dict[str, float] = {}
-        count, first_ratio_dev, stopped = 0, None, False
+        count, first_ratio_dev, stopped, skipped = 0, None, False, 0
         critic_only = train_step < cfg.critic_warmup_iterations
         for epoch in range(cfg.update_epochs):
             perm = torch.randperm(n, generator=generator)
@@ -266,6 +266,11 @@ class PPO:
                 (loss * share).backward()
                 gn_pi = nn.utils.clip_grad_norm_(self.policy_params + self.noise_params, cfg.max_grad_norm)
                 gn_v = nn.utils.clip_grad_norm_(list(self.value.parameters()), cfg.max_grad_norm)
+                if self._nonfinite(loss, gn_pi, gn_v):  # one NaN step would poison the weights and Adam's moments
+                    self.policy_opt.zero_grad(set_to_none=True)
+                    self.value_opt.zero_grad(set_to_none=True)
+                    skipped += 1
+                    continue
                 if not critic_only:
                     self.policy_opt.step()
                 self.value_opt.step()
@@ -280,15 +285,28 @@ class PPO:
                 log.info("early stop at epoch %d: approx_kl %.4f > %.4f", epoch, sums["approx_kl"] / count, cfg.target_kl)
                 stopped = True
                 break
+        if skipped:
+            log.warning("iteration %d: skipped %d of %d minibatch updates (non-finite loss or gradient)",
+                        train_step, skipped, skipped + count)
         out = {f"train/{k}": v / max(count, 1) for k, v in sums.items()}
         with torch.no_grad():
             var_y = data.returns.var()
             out["train/explained_variance"] = float(1 - (data.returns - data.values).var() / var_y) if var_y > 0 else float("nan")
         out["train/first_ratio_max_dev"] = float(first_ratio_dev or 0.0)
-        out["train/minibatches"] = float(count)
+        out["train/minibatches"] = float(count)  # updates applied
+        out["train/nonfinite_skipped"] = float(skipped)
         out["train/early_stop"] = float(stopped)
         out["train/critic_only"] = float(critic_only)
         return out
+
+    def _nonfinite(self, *values: torch.Tensor) -> bool:
+        """Whether any of ``values`` is NaN or infinite on any rank (all ranks skip the same minibatches)."""
+        bad = torch.tensor([0.0 if all(bool(torch.isfinite(v).all()) for v in values) else 1.0])
+        if self.world > 1:
+            import torch.distributed as dist
+
+            dist.all_reduce(bad, op=dist.ReduceOp.MAX)
+        return bool(bad.item())
 
     def _combine(self, stats: dict[str, float], weight: float) -> dict[str, float]:
         """Monitors of the whole minibatch: row-weighted means (max for deviations) over the ranks,

@@ -195,7 +195,7 @@ def train_rl(cfg: RLConfig, init: str | Path | None, out: str | Path, resume: bo
     ckpt_path: Path | None = latest_checkpoint(ckpt_root) if resume else None
     if ckpt_path is not None:
         metrics = json.loads((ckpt_path / "state.json").read_text()).get("metrics", {})
-    recoveries = 0
+    recoveries = nonfinite_streak = 0
     try:
         it = start
         while it < cfg.iterations:
@@ -211,10 +211,13 @@ def train_rl(cfg: RLConfig, init: str | Path | None, out: str | Path, resume: bo
                 it = rewind(parts, ckpt, cfg.device, logger)
                 continue
             logger.log(it, metrics)
-            log.info("iter %d success %.3f return %.3f kl %.4f", it, metrics.get("rollout/success_rate", math.nan),
-                     metrics.get("rollout/return_mean", math.nan), metrics.get("train/approx_kl", math.nan))
+            log.info("%s", iteration_line(it, metrics))
             it += 1
-            if it % cfg.checkpoint_every == 0 or it == cfg.iterations:
+            learnt = metrics.get("train/minibatches", 1.0) > 0 or not metrics.get("train/nonfinite_skipped", 0.0)
+            nonfinite_streak = 0 if learnt else nonfinite_streak + 1
+            if nonfinite_streak >= cfg.max_nonfinite_iterations:
+                raise SavlaError(nonfinite_message(nonfinite_streak, latest_checkpoint(ckpt_root), out))
+            if learnt and (it % cfg.checkpoint_every == 0 or it == cfg.iterations):
                 ckpt_path = save_rl_checkpoint(
                     ckpt_root, it, parts.policy, {"noise": parts.noise, "value": parts.value},
                     _trainer_state(parts), _public(metrics), cfg.keep_checkpoints,
@@ -225,6 +228,32 @@ def train_rl(cfg: RLConfig, init: str | Path | None, out: str | Path, resume: bo
         if hasattr(parts.ppo, "close"):
             parts.ppo.close()
     return {"iterations": cfg.iterations, "checkpoint": str(ckpt_path) if ckpt_path else None, **_public(metrics)}
+
+
+def iteration_line(it: int, metrics: dict[str, float]) -> str:
+    """The log line of one iteration; a rollout in which no episode ended says so instead of 'nan'."""
+    episodes = int(metrics.get("rollout/episodes", 0))
+    if episodes:
+        line = (f"iter {it} success {metrics['rollout/success_rate']:.3f} return {metrics['rollout/return_mean']:.3f} "
+                f"({episodes} episodes)")
+    else:
+        line = f"iter {it} no episode ended (rollout shorter than one) success seen {metrics.get('rollout/success_any', 0.0):.3f}"
+    if metrics.get("rollout/dropped_episodes"):
+        line += f" dropped {int(metrics['rollout/dropped_episodes'])}"
+    if "train/approx_kl" in metrics:
+        line += f" kl {metrics['train/approx_kl']:.4f}"
+    if metrics.get("train/nonfinite_skipped"):
+        line += f" skipped {int(metrics['train/nonfinite_skipped'])} non-finite updates"
+    return line
+
+
+def nonfinite_message(streak: int, checkpoint: Path | None, out: Path) -> str:
+    """The one-line error that stops a run whose updates keep coming out non-finite."""
+    head = f"{streak} iterations in a row had a non-finite loss or gradient in every PPO minibatch (all skipped)"
+    if checkpoint is None:
+        return f"{head}, before any checkpoint was written; fix the cause (e.g. a lower ppo.lr_policy) and start again"
+    return (f"{head}; the last good checkpoint is {checkpoint}: fix the cause (e.g. a lower ppo.lr_policy in "
+            f"{out / 'config.yaml'}), then `savla train rl --out {out} --resume`")
 
 
 def rewind(parts: RLParts, ckpt: Path, device: str, logger: MetricsLogger) -> int:
