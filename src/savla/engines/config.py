@@ -32,7 +32,8 @@ class EngineConfig:
     cpus_per_learner: float = 1.0
     """Ray CPU resource each learner actor asks for."""
     max_restarts: int = 3
-    """Times each env worker may be replaced after it dies; its running episodes are dropped and counted."""
+    """Times each env worker (a Ray actor, or a local subprocess with ``kind: local``) may be replaced
+    after it dies; its running episodes are dropped and counted (``rollout/dropped_episodes``)."""
     cpus_per_env_worker: float = 1.0
     """Ray CPU resource each env worker asks for (one simulator process per core is the intended layout)."""
     cpus_per_rollout_worker: float = 1.0

@@ -97,12 +97,17 @@ def _chunk_worker(spec: Any, n_exec: int, env_kwargs: dict[str, Any]) -> ChunkEn
 
 
 def make_chunk_vector_env(
-    first_specs: Sequence[Any], n_exec: int, *, asynchronous: bool = True, **env_kwargs: Any
-) -> gym.vector.VectorEnv:
-    """One chunk-stepping worker per spec (their first episodes); autoreset off."""
+    first_specs: Sequence[Any], n_exec: int, *, asynchronous: bool = True, max_restarts: int = 3, **env_kwargs: Any
+) -> Any:
+    """One chunk-stepping worker per spec (their first episodes); autoreset off.
+
+    ``asynchronous``: a :class:`~savla.rl.worker_pool.ChunkWorkerPool` (one subprocess per env,
+    forkserver so no GL state is inherited; a worker that dies is replaced up to ``max_restarts``
+    times and its episode dropped); else a ``SyncVectorEnv`` in this process.
+    """
     fns = [functools.partial(_chunk_worker, s, n_exec, dict(env_kwargs)) for s in first_specs]
-    mode = gym.vector.AutoresetMode.DISABLED
     if asynchronous:
-        # Text spaces (the instruction) cannot live in shared memory; forkserver inherits no GL state.
-        return gym.vector.AsyncVectorEnv(fns, shared_memory=False, context="forkserver", autoreset_mode=mode)
-    return gym.vector.SyncVectorEnv(fns, autoreset_mode=mode)
+        from savla.rl.worker_pool import ChunkWorkerPool
+
+        return ChunkWorkerPool(fns, n_exec, max_restarts=max_restarts)
+    return gym.vector.SyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.DISABLED)

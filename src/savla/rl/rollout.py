@@ -418,7 +418,7 @@ def rollout_stats(acc: dict[str, Any], noise: ExplorationNoise, num_steps: int, 
     running = acc["running_success"]
     out: dict[str, float] = {
         "rollout/episodes": float(len(finished)),
-        "rollout/dropped_episodes": float(acc["dropped"]),  # episodes of env workers that died (Ray engine)
+        "rollout/dropped_episodes": float(acc["dropped"]),  # episodes of env workers that died (and were replaced)
         "rollout/success_rate": float(np.mean([f[2] for f in finished])) if finished else float("nan"),
         "rollout/return_mean": float(np.mean([f[0] for f in finished])) if finished else float("nan"),
         "rollout/length_mean": float(np.mean([f[1] for f in finished])) if finished else float("nan"),

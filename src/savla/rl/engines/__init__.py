@@ -22,7 +22,8 @@ def make_env_groups(engine: EngineConfig, firsts: Sequence[Sequence[Any]], n_exe
     if engine.kind == "local":
         from savla.rl.chunk_env import make_chunk_vector_env
 
-        return [make_chunk_vector_env(list(first), n_exec, asynchronous=asynchronous, **env_kwargs) for first in firsts]
+        return [make_chunk_vector_env(list(first), n_exec, asynchronous=asynchronous, max_restarts=engine.max_restarts,
+                                      **env_kwargs) for first in firsts]
     require_ray()
     from savla.rl.engines.ray_engine import make_ray_env_groups
 
