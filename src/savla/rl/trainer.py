@@ -237,7 +237,7 @@ def iteration_line(it: int, metrics: dict[str, float]) -> str:
         line = (f"iter {it} success {metrics['rollout/success_rate']:.3f} return {metrics['rollout/return_mean']:.3f} "
                 f"({episodes} episodes)")
     else:
-        line = f"iter {it} no episode ended (rollout shorter than one) success seen {metrics.get('rollout/success_any', 0.0):.3f}"
+        line = f"iter {it} no episode ended, success seen {metrics.get('rollout/success_any', 0.0):.3f}"  # e.g. chunks_per_iter short of one
     if metrics.get("rollout/dropped_episodes"):
         line += f" dropped {int(metrics['rollout/dropped_episodes'])}"
     if "train/approx_kl" in metrics:
