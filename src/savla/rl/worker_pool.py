@@ -76,6 +76,7 @@ def _serve(make_env: Callable[[], gym.Env], conn: Connection) -> None:
 
 
 def _describe(exc: Exception) -> tuple[bool, str, str]:
+    """(is it a user error, its message, the traceback): what the trainer needs to re-raise it."""
     return isinstance(exc, SavlaError), str(exc), traceback.format_exc()
 
 
