@@ -22,19 +22,23 @@ ROOT = Path(__file__).resolve().parents[2]
 SPEC = EpisodeSpec("left-cube-plate", "none", 0, 0)
 
 
+def _gone(pid: int) -> bool:
+    """Whether process ``pid`` has exited (a zombie not yet reaped by its parent counts)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] == "Z"
+    except (FileNotFoundError, ProcessLookupError):  # reaped, or reaped while being read
+        return True
+
+
 def _kill(pid: int) -> None:
     """SIGKILL ``pid`` and wait until it is gone (it is the forkserver's child, not ours to reap)."""
     os.kill(pid, signal.SIGKILL)
     deadline = time.time() + 30
-    while time.time() < deadline:
-        try:
-            with open(f"/proc/{pid}/stat") as f:
-                if f.read().split()[2] == "Z":
-                    return
-        except FileNotFoundError:
-            return
+    while not _gone(pid):
+        if time.time() > deadline:
+            pytest.fail(f"worker {pid} outlived SIGKILL")
         time.sleep(0.01)
-    pytest.fail(f"worker {pid} outlived SIGKILL")
 
 
 def _pool(n: int = 2, max_restarts: int = 1) -> ChunkWorkerPool:
@@ -146,5 +150,4 @@ def test_killing_the_trainer_leaves_no_traceback_and_no_worker(tmp_path: Path) -
     _, err = proc.communicate(timeout=60)  # returns once every holder of stderr (the workers too) has exited
     assert proc.returncode == -signal.SIGKILL
     assert "Traceback" not in err and "leaked" not in err, err[-3000:]
-    for pid in pids:
-        assert not Path(f"/proc/{pid}").exists() or open(f"/proc/{pid}/stat").read().split()[2] == "Z"
+    assert all(_gone(pid) for pid in pids)
