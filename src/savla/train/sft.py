@@ -41,6 +41,7 @@ from savla.models.policy import FlowMatchingPolicy, PolicyConfig
 from savla.train.sft_eval import evaluate_success
 from savla.utils.atomic import atomic_write_bytes
 from savla.utils.device import autocast, check_device, resolve_device, to_device
+from savla.utils.cache_dir import cache_location
 from savla.utils.run_dir import MetricsLogger, prepare_run_dir
 
 log = logging.getLogger(__name__)
@@ -62,7 +63,8 @@ class SFTConfig:
     grad_clip: float = 1.0  # global grad-norm clip; 0 = off
     ema_decay: float = 0.999  # EMA of weights used for eval and the final checkpoint; 0 = off
     cache_features: bool = True  # precompute frozen backbone / spatial features of every demo frame
-    feature_cache_dir: str | None = "runs/cache/sft_features"  # keep them on disk for later runs; None = memory only
+    # keep them on disk for later runs ($SAVLA_CACHE_DIR/sft_features when set); None = memory only
+    feature_cache_dir: str | None = field(default_factory=lambda: cache_location("sft_features", "runs/cache/sft_features"))
     tasks: list[str] = field(default_factory=list)  # demo tasks to train on; empty = all in the file
     val_fraction: float = 0.05  # share of demos held out for the validation loss
     val_every: int = 1000  # steps between validation losses; 0 = never
@@ -328,7 +330,6 @@ def run_sft(
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     random.seed(cfg.seed)
-    prepare_run_dir(out, cfg)
 
     warn_stale_demos(data_paths)
     dataset = ChunkDataset(data_paths, horizon=cfg.policy.horizon, image_size=cfg.policy.image_size, tasks=cfg.tasks or None)
@@ -338,6 +339,7 @@ def run_sft(
         new = init_from_checkpoint(policy, cfg.init_checkpoint)
         log.info("initialised from %s; %d new tensors keep their fresh init", cfg.init_checkpoint, len(new))
     data = DemoBatches(dataset, policy, cfg, data_paths)
+    prepare_run_dir(out, cfg)  # only now: unreadable demos or checkpoints leave no run folder behind
     log.info("%d train / %d val steps from %d demos", len(data.train_idx), len(data.val_idx), dataset.num_episodes)
     params = {n: p for n, p in policy.named_parameters() if p.requires_grad and not n.startswith(policy.frozen_pretrained_prefixes())}
     log.info("trainable parameters: %.2fM", sum(p.numel() for p in params.values()) / 1e6)
@@ -359,6 +361,7 @@ def run_sft(
 
     policy.train()
     loss_avg = float("nan")
+    val_logged: float | None = None  # the newest periodic validation loss
     window: list[float] = []
     bar = tqdm(total=cfg.steps, initial=step, desc="sft", mininterval=30)
     try:
@@ -383,7 +386,7 @@ def run_sft(
                 metrics.log(step, {"train/loss": loss_avg, "train/grad_norm": float(gnorm), "train/lr": sched.get_last_lr()[0]})
                 bar.set_postfix(loss=f"{loss_avg:.4f}")
             if cfg.val_every and step % cfg.val_every == 0:
-                _with_ema(ema, params, lambda: _log_val(policy, data, cfg, metrics, step))
+                val_logged = _with_ema(ema, params, lambda: _log_val(policy, data, cfg, metrics, step))
             if cfg.eval_every and step % cfg.eval_every == 0 and step < cfg.steps:
                 res = _with_ema(ema, params, lambda: evaluate_success(policy, eval_tasks, cfg.eval_episodes, max_steps=cfg.eval_max_steps))
                 metrics.log(step, {"eval/success_rate": res.success_rate, "eval/episodes": res.episodes})
@@ -404,10 +407,14 @@ def run_sft(
         ema.swap(params)
     final = save_policy(policy, out / "checkpoints" / "final")
     summary: dict[str, Any] = {"final_loss": loss_avg, "steps": step, "checkpoint": str(final)}
-    val = validation_loss(policy, data, cfg.batch_size)
+    # a validation of this very step (same EMA weights, same fixed noise) is logged once, not twice
+    val = val_logged if cfg.val_every and step % cfg.val_every == 0 else None
+    if val is None:
+        val = validation_loss(policy, data, cfg.batch_size)
+        if val is not None:
+            metrics.log(step, {"val/loss": val})
     if val is not None:
         summary["val_loss"] = val
-        metrics.log(step, {"val/loss": val})
     if cfg.final_eval_episodes > 0:
         res = evaluate_success(load_policy(final, device), eval_tasks, cfg.final_eval_episodes, max_steps=cfg.eval_max_steps)
         summary.update(success_rate=res.success_rate, eval_episodes=res.episodes, per_task=res.to_dict()["per_task"])
@@ -428,10 +435,11 @@ def _with_ema(ema: EMA | None, params: dict[str, torch.nn.Parameter], fn):  # no
         ema.swap(params)
 
 
-def _log_val(policy: FlowMatchingPolicy, data: DemoBatches, cfg: SFTConfig, metrics: MetricsLogger, step: int) -> None:
+def _log_val(policy: FlowMatchingPolicy, data: DemoBatches, cfg: SFTConfig, metrics: MetricsLogger, step: int) -> float | None:
     val = validation_loss(policy, data, cfg.batch_size)
     if val is not None:
         metrics.log(step, {"val/loss": val})
+    return val
 
 
 def _save_resumable(path: Path, policy, opt, sched, ema, gen, step: int) -> None:  # noqa: ANN001
