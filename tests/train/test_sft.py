@@ -89,6 +89,21 @@ def test_resume_continues_exactly(demo_file: Path, tmp_path: Path) -> None:
     assert la == lb
 
 
+def test_stop_after_ends_with_the_final_policy_of_a_longer_schedule(demo_file: Path, tmp_path: Path) -> None:
+    """A run stopped after N of S steps writes its final EMA policy at step N, on the same path a
+    full S-step run takes (same learning rates up to N), not a short schedule's."""
+    full = run_sft(_cfg("steps=8", "lr=0.003", "val_every=0"), [str(demo_file)], tmp_path / "full")
+    short = run_sft(_cfg("steps=8", "stop_after=5", "lr=0.003", "val_every=0"), [str(demo_file)], tmp_path / "short")
+    assert short["steps"] == 5 and Path(short["checkpoint"]).name == "final"
+    lr = lambda run: [x["train/lr"] for x in map(json.loads, (tmp_path / run / "metrics.jsonl").read_text().splitlines()) if "train/lr" in x]  # noqa: E731
+    assert lr("short") == lr("full")[:5]
+    other = run_sft(_cfg("steps=5", "lr=0.003", "val_every=0"), [str(demo_file)], tmp_path / "five")
+    assert lr("five") != lr("short")  # a 5-step schedule decays differently
+    wa = load_file(str(Path(short["checkpoint"]) / "model.safetensors"))
+    wb = load_file(str(Path(other["checkpoint"]) / "model.safetensors"))
+    assert any(not torch.equal(wa[k], wb[k]) for k in wa)
+
+
 def test_resume_without_checkpoint_is_a_savla_error(demo_file: Path, tmp_path: Path) -> None:
     with pytest.raises(SavlaError, match="cannot resume"):
         run_sft(_cfg("steps=2"), [str(demo_file)], tmp_path / "empty", resume=True)

@@ -55,6 +55,8 @@ class SFTConfig:
 
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     steps: int = 20_000  # optimiser steps
+    stop_after: int = 0  # end the run after this many steps with its final (EMA) policy, the LR schedule still set by
+    # `steps`: a deliberately under-trained policy that a longer run passes through (0 = run all `steps`)
     batch_size: int = 64  # observations per step (each with policy.flow_samples flow times)
     lr: float = 3e-4  # peak AdamW learning rate
     weight_decay: float = 0.01
@@ -84,7 +86,7 @@ class SFTConfig:
         for name in ("steps", "batch_size", "log_every", "ckpt_every"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
-        for name in ("warmup_steps", "val_every", "eval_every", "eval_episodes", "final_eval_episodes"):
+        for name in ("warmup_steps", "stop_after", "val_every", "eval_every", "eval_episodes", "final_eval_episodes"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not 0.0 <= self.val_fraction < 1.0:
@@ -365,7 +367,8 @@ def run_sft(
     window: list[float] = []
     bar = tqdm(total=cfg.steps, initial=step, desc="sft", mininterval=30)
     try:
-        while step < cfg.steps:
+        end = min(cfg.steps, cfg.stop_after) if cfg.stop_after else cfg.steps
+        while step < end:
             # ---- one optimiser step
             with autocast(device, cfg.bf16):
                 loss, _ = policy.loss(to_device(data.sample(cfg.batch_size, gen), device))
@@ -390,13 +393,13 @@ def run_sft(
             if cfg.eval_every and step % cfg.eval_every == 0 and step < cfg.steps:
                 res = _with_ema(ema, params, lambda: evaluate_success(policy, eval_tasks, cfg.eval_episodes, max_steps=cfg.eval_max_steps))
                 metrics.log(step, {"eval/success_rate": res.success_rate, "eval/episodes": res.episodes})
-            if step % cfg.ckpt_every == 0 or step == cfg.steps or step == stop_at:
+            if step % cfg.ckpt_every == 0 or step == end or step == stop_at:
                 _save_resumable(last, policy, opt, sched, ema, gen, step)
             if step == stop_at:
                 break
     finally:
         bar.close()
-    if step < cfg.steps:
+    if step < end:
         metrics.close()
         return {"final_loss": float(np.mean(window)) if window else loss_avg, "steps": step, "checkpoint": str(last)}
 
