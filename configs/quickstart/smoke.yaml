@@ -1,9 +1,14 @@
-# Seconds-scale wiring check of the whole main job (used by the tests): every stage runs, none
-# learns anything useful. The real main job is `savla quickstart` with its defaults.
+# Seconds-scale wiring check of the whole main job from scratch (used by the tests): every stage
+# runs, none learns anything useful. The real main job is `savla quickstart` with its defaults.
+policy: ""
 tasks: [left-cube-plate]
 demo_episodes: 4
 spatial_overrides: [steps=2, data.train_samples=8, data.test_samples=4, batch_size=4, ckpt_every=1]
-sft_overrides: [policy.fusion=on, steps=4, batch_size=4, val_every=0, ckpt_every=2, final_eval_episodes=0]
-rl_overrides: [iterations=1, rollout.num_envs=2, rollout.chunks_per_iter=2, rollout.train_subset=1, "rollout.perturb=[none]"]
-eval_perturb: camera:1
+sft_overrides: [steps=4, batch_size=4, warmup_steps=1, val_every=0, ckpt_every=2, final_eval_episodes=0]
+rl_overrides: [iterations=1, rollout.num_envs=2, rollout.chunks_per_iter=2, rollout.max_steps=10]
+train_starts: 1
+plays: 2
+heldout_starts: 1
 eval_num_envs: 1
+eval_max_steps: 10
+videos: 1

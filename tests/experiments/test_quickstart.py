@@ -9,10 +9,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def _run(out):
+def _run(out, *extra):
     cmd = [sys.executable, "-m", "savla.cli.main", "quickstart", "--config", str(ROOT / "configs/quickstart/smoke.yaml"),
            f"out_dir={out}", f"spatial_preset={ROOT / 'configs/spatial/quick.yaml'}",
-           f"sft_preset={ROOT / 'configs/sft/quick.yaml'}", f"rl_preset={ROOT / 'configs/rl/scan_dense.yaml'}"]
+           f"sft_preset={ROOT / 'configs/sft/quick.yaml'}", f"rl_preset={ROOT / 'configs/rl/scan_dense.yaml'}", *extra]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=dict(os.environ, OMP_NUM_THREADS="1"))
     assert proc.returncode == 0, proc.stderr[-3000:]
     return json.loads(proc.stdout.strip().splitlines()[-1]), proc.stderr
@@ -21,13 +21,16 @@ def _run(out):
 def test_quickstart_runs_every_stage_then_reuses_them(tmp_path):
     out = tmp_path / "qs"
     first, _ = _run(out)
-    assert set(first) >= {"wall_s", "report", "success_before", "success_after"}
+    assert set(first) >= {"wall_s", "report", "success_before", "success_after", "episodes", "p_value", "ci95_before",
+                          "ci95_after", "held_out"}
+    assert first["episodes"] == 2 and first["held_out"]["episodes"] == 1  # 1 training start x 2 plays; 1 held-out start
     report = Path(first["report"]).read_text()
-    assert "SA-VLA RL" in report and "| View |" in report
+    assert "SA-VLA RL" in report and "training starts" in report and "held-out starts" in report
     assert (out / "rl_curve.png").is_file()
-    assert list(out.glob("stages/eval_after/*/videos/*.mp4"))
+    assert list(out.glob("stages/eval_training_after/*/videos/*.mp4"))
     timings = json.loads((out / "summary.json").read_text())["timings"]
-    assert set(timings) == {"demos", "spatial", "sft", "rl", "eval_before", "eval_after"} and timings["sft"] > 0
+    evals = {f"eval_{s}_{a}" for s in ("training", "heldout") for a in ("before", "after")}
+    assert set(timings) == {"demos", "spatial", "sft", "rl"} | evals and timings["sft"] > 0
     second, log = _run(out)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["timings"] == timings  # the wall times each stage was computed in, not its lookup
@@ -35,5 +38,25 @@ def test_quickstart_runs_every_stage_then_reuses_them(tmp_path):
     assert f"| sft | {timings['sft']} (reused) |" in Path(second["report"]).read_text()
     assert second["success_before"] == first["success_before"]
     assert second["success_after"] == first["success_after"]
-    for stage in ("demos", "spatial", "sft", "rl", "eval_before", "eval_after"):
+    for stage in ("demos", "spatial", "sft", "rl", *evals):
         assert f"[{stage}] reused" in log
+
+
+def test_exported_policy_is_used_hash_checked_and_tampering_is_refused(tmp_path):
+    """--from-scratch --export-policy writes the SFT policy with its provenance; a later quickstart
+    starts from it (no demo, encoder or SFT stage) after checking every file's hash."""
+    ship = tmp_path / "ship"
+    _, _ = _run(tmp_path / "a", "--from-scratch", "--export-policy", str(ship))
+    prov = json.loads((ship / "PROVENANCE.json").read_text())
+    assert prov["command"].startswith("savla quickstart") and "--export-policy" in prov["command"]
+    assert {"sft", "spatial", "demos", "seed", "files"} <= set(prov) and len(prov["demos"]["sha256"]) == 64
+    assert "model.safetensors" in prov["files"] and any(f.startswith("spatial/") for f in prov["files"])
+    summary, log = _run(tmp_path / "b", f"policy={ship}")
+    assert summary["policy"] == str(ship)
+    assert "[sft]" not in log and "[demos]" not in log and "[rl] done" in log
+    with open(ship / "norm_stats.json", "a") as f:
+        f.write(" ")
+    cmd = [sys.executable, "-m", "savla.cli.main", "quickstart", "--config", str(ROOT / "configs/quickstart/smoke.yaml"),
+           f"out_dir={tmp_path / 'c'}", f"policy={ship}"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    assert proc.returncode == 2 and "do not match their hashes" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1

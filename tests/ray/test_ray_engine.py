@@ -118,8 +118,10 @@ def test_inference_in_env_workers_plays_every_env(runs: dict[str, Any]) -> None:
     merged rollout has the local run's shape and metrics."""
     local, shard = runs["local"]["metrics"], runs["ray_env_worker"]["metrics"]
     assert [m["step"] for m in shard] == [0, 1, 2]
+    per_cell = lambda m: {k for k in m if not k.startswith("rollout/start_success/")}  # noqa: E731 (which cells start differs)
     for a, b in zip(local, shard):
-        assert b.keys() == a.keys()
+        assert per_cell(b) == per_cell(a)
+        assert any(k.startswith("rollout/start_success/") for k in b)
         assert b["rollout/episodes"] == a["rollout/episodes"] > 0  # 5-step episodes: every env finishes each chunk
         assert b["rollout/env_steps"] == a["rollout/env_steps"] and b["rollout/dropped_episodes"] == 0
         assert b["train/minibatches"] == a["train/minibatches"]

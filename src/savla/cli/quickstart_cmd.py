@@ -9,8 +9,12 @@ from savla import config as config_lib
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    parser = sub.add_parser("quickstart", help="demos -> spatial encoder -> SFT -> SA-VLA RL -> eval -> report")
+    parser = sub.add_parser("quickstart", help="fused SFT policy -> SA-VLA RL -> SFT vs RL on the same episodes -> report")
     parser.add_argument("--config", default=None, help="optional YAML preset, e.g. configs/quickstart/smoke.yaml (a seconds-scale run); default: the built-in main job")
+    parser.add_argument("--from-scratch", action="store_true",
+                        help="train the SFT policy here (demos -> spatial encoder -> fused SFT) instead of using the shipped one")
+    parser.add_argument("--export-policy", default=None, metavar="DIR",
+                        help="with --from-scratch: also copy the trained SFT policy to DIR with its PROVENANCE.json")
     parser.add_argument("overrides", nargs="*", metavar="key=value", help="e.g. out_dir=runs/qs2 demo_episodes=80")
     parser.set_defaults(func=run)
 
@@ -18,8 +22,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from savla.experiments.quickstart import QuickstartConfig, run_quickstart
 
-    cfg = config_lib.resolve(QuickstartConfig, args.config, args.overrides)
-    result = run_quickstart(cfg)
+    from savla.errors import SavlaError
+
+    if args.export_policy and not args.from_scratch:
+        raise SavlaError("--export-policy exports a policy trained here: add --from-scratch")
+    overrides = [*args.overrides, "policy="] if args.from_scratch else args.overrides
+    cfg = config_lib.resolve(QuickstartConfig, args.config, overrides)
+    result = run_quickstart(cfg, export=args.export_policy)
     print(open(result["report"]).read())
     print(f"report: {result['report']}")
     print(json.dumps(result))

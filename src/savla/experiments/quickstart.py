@@ -1,64 +1,161 @@
-"""The main job: the whole SA-VLA method end to end on the built-in tabletop suite, in minutes.
+"""The main job: the SA-VLA method end to end on the built-in tabletop suite, in minutes.
 
-collect demos -> pretrain the spatial encoder -> SFT with fusion -> a short SA-VLA RL run
-(SCAN noise + dense reward) -> evaluate before and after under camera and robot_init
-perturbations -> a small report (table, RL curve, rollout video). Every stage is cached by its
-config (:mod:`savla.experiments.cache`), so a second run reuses what it can.
+A fused SFT policy (the one shipped in ``assets/quickstart/policy``, or with ``--from-scratch``:
+collect demos -> pretrain the spatial encoder -> SFT with fusion) -> SA-VLA RL (SCAN noise on the
+last denoising step + dense phase reward) on pinned starts -> the SFT and the RL policy evaluated
+on the very same episodes (the training starts, several plays each, and held-out starts of the same
+cells) -> a report with paired statistics. Every stage is cached by its config
+(:mod:`savla.experiments.cache`), so a second run reuses what it can.
+
+The shipped policy is produced by this module's own from-scratch path
+(``savla quickstart --from-scratch --export-policy assets/quickstart/policy``); ``PROVENANCE.json``
+beside it records the command, configs, seed, the demos' content hash and the hash of every file,
+checked before it is used.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
+import shutil
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from savla import config as config_lib
+from savla.errors import SavlaError
 from savla.experiments.cache import Stages
 
 log = logging.getLogger(__name__)
 
+REPO_ROOT = Path(__file__).resolve().parents[3]
+PROVENANCE = "PROVENANCE.json"
+
 
 @dataclass
 class QuickstartConfig:
-    """Sizes of each stage; the defaults fit the main job in about 15 minutes on 2 CPU cores."""
+    """Sizes of each stage; the defaults fit the main job in about 10 minutes on 2 CPU cores."""
 
     out_dir: str = "runs/quickstart"  # report and stage folders go here
     tasks: list[str] = field(default_factory=lambda: ["left-cube-plate", "right-cube-tray", "between-cube-plate", "can-left-plate"])
-    demo_episodes: int = 120  # scripted-expert episodes, spread evenly over the tasks
-    demo_seed: int = 0
     image_size: int = 64
+    policy: str = "assets/quickstart/policy"
+    """SFT policy RL starts from: a folder with PROVENANCE.json (relative paths: from the working
+    directory, else from the repository); empty = train it here (``--from-scratch``)."""
+    demo_episodes: int = 240  # from scratch: scripted-expert episodes, spread evenly over the tasks
+    demo_seed: int = 0
     spatial_preset: str = "configs/spatial/quick.yaml"
     spatial_overrides: list[str] = field(default_factory=list)
-    sft_preset: str = "configs/sft/quick.yaml"
-    sft_overrides: list[str] = field(default_factory=lambda: ["policy.fusion=on", "steps=1500", "final_eval_episodes=0"])
+    sft_preset: str = "configs/sft/fusion.yaml"
+    sft_overrides: list[str] = field(default_factory=lambda: ["steps=3000", "stop_after=1000", "warmup_steps=200",
+                                                              "val_every=500", "ckpt_every=500", "final_eval_episodes=0"])
+    """From scratch: a fused SFT run stopped at a third of its schedule: a policy that solves some starts, not all."""
     rl_preset: str = "configs/rl/scan_dense.yaml"
-    rl_overrides: list[str] = field(default_factory=lambda: ["iterations=4"])
-    eval_perturb: str = "camera:1-5,robot_init:1-5"  # the method's spatial-perturbation families
-    eval_samples_per_cell: int = 1
-    eval_num_envs: int = 2
-    videos: int = 1
+    rl_overrides: list[str] = field(default_factory=lambda: ["iterations=10", "rollout.num_envs=48", "rollout.max_steps=100"])
+    rl_perturb: list[str] = field(default_factory=lambda: ["none"])  # training cells of the RL starts
+    train_starts: int = 12  # pinned RL starts per task and cell
+    plays: int = 3  # evaluation plays of every training start (each with its own flow noise)
+    heldout_starts: int = 6  # held-out starts per task and cell, evaluated once each
+    eval_num_envs: int = 4
+    eval_max_steps: int = 100
+    videos: int = 2  # recorded episodes per evaluation (the same starts before and after)
 
     def __post_init__(self) -> None:
         if self.demo_episodes < len(self.tasks):
             raise ValueError("demo_episodes must give every task at least one episode")
         if not self.tasks:
             raise ValueError("tasks must name at least one task")
+        for name in ("train_starts", "plays", "heldout_starts", "eval_num_envs", "eval_max_steps"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.videos < 0:
+            raise ValueError("videos must be >= 0")
+        if not self.rl_perturb:
+            raise ValueError("rl_perturb must name at least one cell (e.g. [none])")
 
 
-def _overrides_with_tasks(cfg: QuickstartConfig, overrides: list[str], key: str) -> list[str]:
-    return [f"{key}=[{', '.join(cfg.tasks)}]", *overrides]
+# ----------------------------------------------------------------------------- the SFT policy
+def file_hashes(folder: Path) -> dict[str, str]:
+    """sha256 of every file under ``folder`` (but the provenance record), by relative path."""
+    out = {}
+    for f in sorted(p for p in folder.rglob("*") if p.is_file() and p.name != PROVENANCE):
+        out[str(f.relative_to(folder))] = hashlib.sha256(f.read_bytes()).hexdigest()
+    return out
 
 
-def run_quickstart(cfg: QuickstartConfig) -> dict[str, Any]:
-    """Run (or reuse) every stage and write ``OUT/report.md``; returns the closing summary."""
+def resolve_policy_dir(path: str) -> Path:
+    """A policy folder given relative to the working directory, else to the repository."""
+    p = Path(path)
+    if p.is_dir() or p.is_absolute():
+        return p
+    return REPO_ROOT / p
+
+
+def shipped_policy(path: str) -> tuple[str, dict[str, Any]]:
+    """The shipped SFT policy and its provenance, after checking every file against its hash."""
+    folder = resolve_policy_dir(path)
+    record = folder / PROVENANCE
+    if not record.is_file():
+        raise SavlaError(f"no SFT policy at '{folder}' (no {PROVENANCE}); run `savla quickstart --from-scratch` to train one")
+    prov = json.loads(record.read_text())
+    if file_hashes(folder) != prov.get("files"):
+        raise SavlaError(f"the policy files in '{folder}' do not match their hashes in {PROVENANCE}; restore them "
+                         "(git checkout assets/) or rebuild with `savla quickstart --from-scratch --export-policy DIR`")
+    return str(folder), prov
+
+
+def trained_policy(cfg: QuickstartConfig, stages: Stages) -> tuple[str, dict[str, Any]]:
+    """demos -> spatial encoder -> fused SFT, each a cached stage; returns the checkpoint and its provenance."""
     from savla.data.collect import collect_demos
-    from savla.eval.runner import EvalConfig, run_evaluation
-    from savla.rl.trainer import resolve_config, train_rl, training_specs
     from savla.train.sft import SFTConfig, run_sft
     from savla.train.spatial import SpatialPretrainConfig, pretrain
+
+    demo_payload = {"tasks": cfg.tasks, "episodes": cfg.demo_episodes, "seed": cfg.demo_seed, "image_size": cfg.image_size}
+    demo_dir, demos = stages("demos", "demos", demo_payload, lambda d: collect_demos(
+        cfg.tasks, cfg.demo_episodes, d / "demos.hdf5", seed=cfg.demo_seed, image_size=cfg.image_size))
+    demo_file = demo_dir / "demos.hdf5"
+    sp_cfg = config_lib.resolve(SpatialPretrainConfig, cfg.spatial_preset, cfg.spatial_overrides)
+    _, spatial = stages("spatial", "spatial", config_lib.to_dict(sp_cfg), lambda d: pretrain(sp_cfg, d))
+    sft_over = [*cfg.sft_overrides, "policy.fusion=on", f"policy.spatial_checkpoint={spatial['checkpoint']}",
+                f"policy.image_size={cfg.image_size}"]
+    sft_cfg = config_lib.resolve(SFTConfig, cfg.sft_preset, sft_over)
+    _, sft = stages("sft", "sft", {"cfg": config_lib.to_dict(sft_cfg), "demos": demo_payload},
+                    lambda d: run_sft(sft_cfg, [str(demo_file)], d))
+    prov = {
+        "produced_by": "savla quickstart --from-scratch",
+        "quickstart": config_lib.to_dict(cfg),
+        "sft": config_lib.to_dict(sft_cfg),
+        "spatial": config_lib.to_dict(sp_cfg),
+        "seed": sft_cfg.seed,
+        "demos": {**demo_payload, "sha256": hashlib.sha256(demo_file.read_bytes()).hexdigest(),
+                  "expert_success_rate": demos.get("success_rate")},
+        "spatial_encoder": {k: spatial.get(k) for k in ("abs_rel", "abs_rel_baseline") if k in spatial},
+        "sft_result": {k: sft.get(k) for k in ("final_loss", "val_loss", "steps") if k in sft},
+    }
+    return str(sft["checkpoint"]), prov
+
+
+def export_policy(checkpoint: str, dest: str | Path, provenance: dict[str, Any], command: str) -> Path:
+    """Copy a self-contained SFT checkpoint to ``dest`` with its provenance and file hashes."""
+    dest = Path(dest)
+    if dest.exists():
+        shutil.rmtree(dest)
+    shutil.copytree(checkpoint, dest, ignore=shutil.ignore_patterns("train_state.pt"))
+    record = {**provenance, "command": command, "files": file_hashes(dest)}
+    (dest / PROVENANCE).write_text(json.dumps(record, indent=1, default=str))
+    return dest
+
+
+# ----------------------------------------------------------------------------- the main job
+def run_quickstart(cfg: QuickstartConfig, export: str | Path | None = None) -> dict[str, Any]:
+    """Run (or reuse) every stage and write ``OUT/report.md``; returns the closing summary."""
+    from savla.eval.runner import EvalConfig, run_evaluation
+    from savla.eval.stats import paired_comparison
+    from savla.experiments.pipeline import checkpoint_id
+    from savla.rl.trainer import resolve_config, train_rl, training_specs
 
     t0 = time.time()
     root = Path(cfg.out_dir)
@@ -66,108 +163,91 @@ def run_quickstart(cfg: QuickstartConfig) -> dict[str, Any]:
     config_lib.save(cfg, root / "config.yaml")
     stages = Stages(root / "stages")  # a reused stage reports the wall time it was computed in
 
-    def timed(name: str, *args: Any) -> tuple[Path, dict[str, Any]]:
-        return stages(name, name, *args)
+    # 1. the fused SFT policy: shipped (hash-checked) or trained here ---------------------------
+    if cfg.policy and export is None:
+        sft_ckpt, provenance = shipped_policy(cfg.policy)
+    else:
+        sft_ckpt, provenance = trained_policy(cfg, stages)
+        if export is not None:
+            exported = export_policy(sft_ckpt, export, provenance, "savla " + " ".join(sys.argv[1:]))
+            log.info("exported the SFT policy to %s", exported)
 
-    # 1. demonstrations from the scripted expert ------------------------------------------------
-    demo_payload = {"tasks": cfg.tasks, "episodes": cfg.demo_episodes, "seed": cfg.demo_seed, "image_size": cfg.image_size}
-    demo_dir, demos = timed("demos", demo_payload, lambda d: collect_demos(
-        cfg.tasks, cfg.demo_episodes, d / "demos.hdf5", seed=cfg.demo_seed, image_size=cfg.image_size))
-    demo_file = str(demo_dir / "demos.hdf5")
-
-    # 2. the spatial encoder, pretrained on simulator geometry ----------------------------------
-    sp_cfg = config_lib.resolve(SpatialPretrainConfig, cfg.spatial_preset, cfg.spatial_overrides)
-    sp_dir, spatial = timed("spatial", config_lib.to_dict(sp_cfg), lambda d: pretrain(sp_cfg, d))
-    spatial_ckpt = spatial["checkpoint"]
-
-    # 3. SFT with spatial token fusion -----------------------------------------------------------
-    sft_over = [*cfg.sft_overrides, f"policy.spatial_checkpoint={spatial_ckpt}", f"policy.image_size={cfg.image_size}"]
-    sft_cfg = config_lib.resolve(SFTConfig, cfg.sft_preset, sft_over)
-    sft_dir, sft = timed("sft", {"cfg": config_lib.to_dict(sft_cfg), "demos": demo_payload},
-                         lambda d: run_sft(sft_cfg, [demo_file], d))
-    sft_ckpt = sft["checkpoint"]
-
-    # 4. a short SA-VLA RL run (SCAN + dense reward) ---------------------------------------------
-    rl_over = _overrides_with_tasks(cfg, cfg.rl_overrides, "rollout.tasks")
+    # 2. SA-VLA RL (SCAN + dense reward, fused policy) on pinned starts -------------------------
+    rl_over = [f"rollout.tasks=[{', '.join(cfg.tasks)}]", f"rollout.perturb=[{', '.join(cfg.rl_perturb)}]",
+               f"rollout.train_subset={cfg.train_starts}", f"rollout.image_size={cfg.image_size}", *cfg.rl_overrides]
     rl_cfg = resolve_config(cfg.rl_preset, rl_over, Path("unused"), resume=False)
-    rl_dir, rl = timed("rl", {"cfg": config_lib.to_dict(rl_cfg), "init": sft_ckpt},
-                       lambda d: train_rl(rl_cfg, sft_ckpt, d / "run"))
+    rl_dir, rl = stages("rl", "rl", {"cfg": config_lib.to_dict(rl_cfg), "init": checkpoint_id(sft_ckpt)},
+                        lambda d: train_rl(rl_cfg, sft_ckpt, d / "run"))
     rl_ckpt = rl["checkpoint"]
 
-    # 5. evaluation before and after RL, on disjoint perturbed episodes --------------------------
-    results: dict[str, dict[str, Any]] = {}
-    for name, ckpt in (("before", sft_ckpt), ("after", rl_ckpt)):
-        ev_cfg = EvalConfig(
-            checkpoint=ckpt, tasks=list(cfg.tasks), perturb=cfg.eval_perturb, samples_per_cell=cfg.eval_samples_per_cell,
-            num_envs=cfg.eval_num_envs, image_size=cfg.image_size, videos=cfg.videos, out_dir="(stage)",
-        )
-        payload = {"eval": config_lib.to_dict(ev_cfg), "exclude": config_lib.to_dict(rl_cfg.rollout)}
-        train_set = training_specs(rl_cfg.rollout)
-        _, results[name] = timed(f"eval_{name}", payload, lambda d, c=ev_cfg: _eval_into(c, d, run_evaluation, train_set))
+    # 3. both policies on the very same episodes ------------------------------------------------
+    train_set = training_specs(rl_cfg.rollout)
+    sets: dict[str, dict[str, Any]] = {
+        "training starts": {"specs": train_set * cfg.plays, "exclude": [], "samples": cfg.train_starts},
+        "held-out starts": {"specs": None, "exclude": train_set, "samples": cfg.heldout_starts},
+    }
+    evals: dict[str, dict[str, Any]] = {}
+    for set_name, spec in sets.items():
+        evals[set_name] = {}
+        for arm, ckpt in (("before", sft_ckpt), ("after", rl_ckpt)):
+            ev_cfg = EvalConfig(
+                checkpoint=ckpt, tasks=list(cfg.tasks), perturb=",".join(cfg.rl_perturb), samples_per_cell=spec["samples"],
+                num_envs=cfg.eval_num_envs, image_size=cfg.image_size, max_steps=cfg.eval_max_steps, videos=cfg.videos,
+                out_dir="(stage)",
+            )
+            payload = {"eval": config_lib.to_dict(ev_cfg), "policy": checkpoint_id(ckpt), "set": set_name,
+                       "rl": config_lib.to_dict(rl_cfg.rollout)}
+            stage = f"eval_{set_name.split()[0].replace('-', '')}_{arm}"
+            _, evals[set_name][arm] = stages(stage, stage, payload, lambda d, c=ev_cfg, s=spec: _eval_into(c, d, run_evaluation, s))
+        records = {arm: json.loads((Path(evals[set_name][arm]["out_dir"]) / "eval.json").read_text())["episodes"]["0"]
+                   for arm in ("before", "after")}
+        evals[set_name]["paired"] = paired_comparison(records["before"], records["after"]).to_dict()
 
-    report = write_report(root, cfg, results, rl_dir / "run", stages, demos, spatial)
+    report = write_report(root, cfg, evals, rl_dir / "run", stages, provenance)
+    main = evals["training starts"]["paired"]
     return {
         "wall_s": round(time.time() - t0, 1),
         "report": str(report),
-        "success_before": results["before"]["success_rate"],
-        "success_after": results["after"]["success_rate"],
-        "episodes_per_eval": results["after"]["episodes"],
+        **main,
+        "gain": main["success_after"] - main["success_before"],
+        "held_out": evals["held-out starts"]["paired"],
+        "policy": sft_ckpt,
     }
 
 
-def _eval_into(ev_cfg: Any, folder: Path, run_evaluation: Any, exclude: list[Any]) -> dict[str, Any]:
+def _eval_into(ev_cfg: Any, folder: Path, run_evaluation: Any, spec: dict[str, Any]) -> dict[str, Any]:
     ev_cfg.out_dir = str(folder)
-    summary = run_evaluation(ev_cfg, exclude=exclude)
+    summary = run_evaluation(ev_cfg, exclude=spec["exclude"], specs=spec["specs"])
     return {**summary, "out_dir": str(folder)}
 
 
 def write_report(
     root: Path,
     cfg: QuickstartConfig,
-    results: dict[str, dict[str, Any]],
+    evals: dict[str, dict[str, Any]],
     rl_run: Path,
     stages: Stages,
-    demos: dict[str, Any],
-    spatial: dict[str, Any],
+    provenance: dict[str, Any],
 ) -> Path:
-    """``report.md`` with the before/after table, the RL curve and links to a rollout video."""
+    """``report.md``: the paired before/after result per evaluation set, the RL curve, stage times."""
     from savla.eval.plots import plot_rl_curve
-    from savla.eval.summary import family_table
 
-    families = list(dict.fromkeys(p.split(":")[0] for p in cfg.eval_perturb.split(",")))
-    table = family_table({"SFT (fusion)": results["before"], "SA-VLA RL (SCAN + dense)": results["after"]}, families)
     curve = plot_rl_curve(rl_run, root / "rl_curve.png")
-    videos = sorted(Path(results["after"]["out_dir"]).glob("videos/*.mp4"))
-    strips = sorted(Path(results["after"]["out_dir"]).glob("videos/*.png"))
-    lines = [
-        "# savla quickstart report",
-        "",
-        f"Tasks: {', '.join(cfg.tasks)}. Demos: {demos.get('saved', demos.get('successes'))} expert episodes "
-        f"(expert success {100 * demos['success_rate']:.0f}%). Spatial encoder depth AbsRel "
-        f"{spatial.get('abs_rel', float('nan')):.3f} vs mean-depth baseline {spatial.get('abs_rel_baseline', float('nan')):.3f}.",
-        "",
-        "## Success rate (%) before and after RL, zero-shot under perturbations",
-        "",
-        table,
-        "n = evaluation episodes behind each number (single seed; perturbation samples disjoint from RL training).",
-        "",
-        "## RL curve",
-        "",
-        f"![RL curve]({curve.name})" if curve else "(no RL metrics found)",
-        "",
-        "## Rollouts after RL",
-        "",
-        *[f"- [{v.name}]({v.relative_to(root)})" for v in videos],
-        *[f"![keyframes]({s.relative_to(root)})" for s in strips],
-        "",
-        "## Stage wall times (s, when each stage was computed; reused ones are marked)",
-        "",
-        "| stage | s |",
-        "|---|---|",
-        *[f"| {k} | {v}{' (reused)' if k in stages.reused else ''} |" for k, v in stages.computed.items()],
-        "",
-    ]
+    lines = ["# savla quickstart report", "",
+             f"Policy: {provenance.get('command') or provenance.get('produced_by', 'trained here')}.", "",
+             "## SFT vs SA-VLA RL on the same episodes", "",
+             "| episodes | n | SFT % [95% CI] | RL % [95% CI] | better / worse | p (sign test) |", "|---|---|---|---|---|---|"]
+    for name, ev in evals.items():
+        c = ev["paired"]
+        lines.append(f"| {name} | {c['episodes']} | {100 * c['success_before']:.1f} [{100 * c['ci95_before'][0]:.1f}, "
+                     f"{100 * c['ci95_before'][1]:.1f}] | {100 * c['success_after']:.1f} [{100 * c['ci95_after'][0]:.1f}, "
+                     f"{100 * c['ci95_after'][1]:.1f}] | {c['better']} / {c['worse']} | {c['p_value']:.2g} |")
+    lines += ["", "## RL curve", "", f"![RL curve]({curve.name})" if curve else "(no RL metrics found)", "",
+              "## Stage wall times (s, when each stage was computed; reused ones are marked)", "",
+              "| stage | s |", "|---|---|",
+              *[f"| {k} | {v}{' (reused)' if k in stages.reused else ''} |" for k, v in stages.computed.items()], ""]
     path = root / "report.md"
     path.write_text("\n".join(lines))
-    (root / "summary.json").write_text(json.dumps({"timings": stages.computed, "reused": stages.reused, "this_run_s": stages.timings, "before": results["before"], "after": results["after"]}, indent=1, default=str))
+    (root / "summary.json").write_text(json.dumps({"timings": stages.computed, "reused": stages.reused, "this_run_s": stages.timings,
+                                                   "evals": {k: v["paired"] for k, v in evals.items()}}, indent=1, default=str))
     return path
