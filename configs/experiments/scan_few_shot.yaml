@@ -9,7 +9,7 @@ description: >
   on disjoint samples.
 table_families: [camera, robot_init]
 arms:
-  - {name: "SCAN + dense", policy: plain, rl_preset: configs/rl/scan_dense.yaml}
+  - {name: "SA-VLA (SCAN + dense + fusion)", policy: fused, rl_preset: configs/rl/scan_dense.yaml}
 scales:
   smoke:   # end to end (demos, spatial encoder, SFT, RL, evaluation) in a few minutes: the wiring, not results
     seeds: [0]
@@ -29,13 +29,10 @@ scales:
     demo_episodes: 120
     spatial_preset: configs/spatial/quick.yaml
     sft_overrides: [steps=800, batch_size=32, warmup_steps=100, val_every=0, ckpt_every=400, final_eval_episodes=0]
-    # 48 envs, 3 per training cell (each draws one of its cell's 3 starts per episode); one ratio per Gaussian dimension
-    # (the chunk ratio of 140 dims clipped a third of each update away); low exploration noise, so
-    # the training rollouts stay close to the policy that is evaluated; value head first; an update
-    # stops once it moves the chain distribution by approx-KL 0.05; SCAN's floor over K = 80.
+    # 48 envs, 3 per training cell (each draws one of its cell's 3 starts per episode); the preset's
+    # noise (SCAN on the last denoising step), ratio (per dimension), lr and epochs; SCAN's floor over K = 80.
     rl_overrides: [iterations=80, checkpoint_every=10, keep_checkpoints=10, rollout.num_envs=48, rollout.max_steps=100,
-                   noise.scan_steps=80, noise.scan_alpha0=0.1, noise.std_min=0.04, noise.std_max=0.08,
-                   ppo.ratio_level=dim, ppo.lr_policy=5e-6, ppo.critic_warmup_iterations=3, ppo.target_kl=0.05]
+                   noise.scan_steps=80]
     curve_every: 10
     few_shot_eval: true
     # every checkpoint plays each of the 48 training starts 3 times (its own flow noise each time)
