@@ -4,11 +4,8 @@ from __future__ import annotations
 
 import argparse
 import json
-from typing import Any
-
 
 from savla import config as config_lib
-
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -26,30 +23,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_phases(args: argparse.Namespace) -> int:
-    from savla import envs
-    from savla.data.collect import resolve_tasks, run_expert_episode
-    from savla.rewards import PHASE_NAMES, DenseRewardConfig, reward_trace
+    from savla.eval.phases import plot_expert_phases
+    from savla.rewards import DenseRewardConfig
 
     cfg = config_lib.resolve(DenseRewardConfig, None, args.overrides)
-    task = args.task or resolve_tasks(None)[0]
-    resolve_tasks([task])
-    env = envs.make_env(task, perturb=args.perturb, image_size=16, terminate_on_success=False)
-    try:
-        rollout = run_expert_episode(
-            env, envs.make_expert(env), task=task, seed=args.seed, sample=args.sample,
-            perturb=args.perturb, record=False, steps_after_success=args.after_success,
-        )
-    finally:
-        env.close()
-    from savla.eval.plots import plot_phase_trace
-
-    trace = reward_trace(rollout.geometries, cfg)
-    title = f"{task}" + (f" [{args.perturb}]" if args.perturb else "") + f"  seed {args.seed}  lambda={cfg.lambda_:g}"
-    out = plot_phase_trace(trace, args.out, title)
-    phase = trace["phase"]
-    starts: dict[str, Any] = {PHASE_NAMES[p]: int(i) for i, p in reversed(list(enumerate(phase)))}
-    print(json.dumps({
-        "out": str(out), "task": task, "steps": rollout.steps, "success": rollout.success,
-        "total_reward": round(float(trace["reward"].sum()), 4), "phase_start": dict(sorted(starts.items(), key=lambda kv: kv[1])),
-    }))
+    result = plot_expert_phases(args.task, args.out, perturb=args.perturb, seed=args.seed, sample=args.sample,
+                                after_success=args.after_success, reward=cfg)
+    print(json.dumps(result))
     return 0

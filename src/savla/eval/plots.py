@@ -2,19 +2,25 @@
 
 from __future__ import annotations
 
+import itertools
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib.ticker import MaxNLocator  # noqa: E402
 import numpy as np  # noqa: E402
 
 from savla.utils.run_dir import read_metrics  # noqa: E402
 
 PHASE_COLORS = ("#dbe9f6", "#fde3c8", "#d9f0d3")  # reach, place, leave backgrounds
 SUCCESS_KEY = "rollout/success_rate"
+START_KEY = "rollout/start_success_rate"
 RETURN_KEY = "rollout/return_mean"
+EVAL_COLORS = ("tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink", "tab:olive")  # one per evaluation set
 
 
 def _save(fig: plt.Figure, out: str | Path, dpi: int = 100) -> Path:
@@ -27,18 +33,46 @@ def _save(fig: plt.Figure, out: str | Path, dpi: int = 100) -> Path:
     return out
 
 
-def plot_rl_curve(run_dir: str | Path, out: str | Path) -> Path | None:
-    """Success rate and mean return of the rollouts per iteration; None if the run logged nothing."""
-    rows = read_metrics(run_dir)
-    rows = [r for r in rows if SUCCESS_KEY in r]
+def plot_rl_curve(
+    run_dir: str | Path,
+    out: str | Path,
+    eval_points: Mapping[str, Sequence[Mapping[str, Any]]] | None = None,
+) -> Path | None:
+    """Success and mean return of the RL plays per iteration, with evaluation points if given;
+    None if the run logged nothing.
+
+    The plays' success is their start success (every worker's first episode of the iteration, so
+    each start weighs the same) where logged, with the all-episode rate beside it.
+    ``eval_points[label]``: ``{"step", "success_rate"[, "ci95"]}`` per evaluated checkpoint, where
+    step counts the policy updates behind it (0 = the policy RL started from).
+    """
+    rows = [r for r in read_metrics(run_dir) if SUCCESS_KEY in r or START_KEY in r]
     if not rows:
         return None
     steps = [r["step"] for r in rows]
-    fig, ax = plt.subplots(1, 2, figsize=(8, 3))
-    ax[0].plot(steps, [r[SUCCESS_KEY] for r in rows], marker="o")
-    ax[0].set(xlabel="RL iteration", ylabel="rollout success rate", ylim=(-0.02, 1.02))
-    ax[1].plot(steps, [r.get(RETURN_KEY, np.nan) for r in rows], marker="o", color="tab:orange")
-    ax[1].set(xlabel="RL iteration", ylabel="mean episode return")
+    col = lambda key: [r.get(key, np.nan) for r in rows]  # noqa: E731
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
+    if any(START_KEY in r for r in rows):
+        ax[0].plot(steps, col(START_KEY), marker="o", label="plays: start success")
+        ax[0].plot(steps, col(SUCCESS_KEY), ls="--", lw=1, color="tab:gray", label="plays: all episodes")
+    else:
+        ax[0].plot(steps, col(SUCCESS_KEY), marker="o", label="plays: success")
+    for (label, points), color in zip((eval_points or {}).items(), itertools.cycle(EVAL_COLORS)):
+        x = [p["step"] for p in points]
+        y = np.array([p["success_rate"] for p in points], dtype=float)
+        cis = [p.get("ci95") for p in points]
+        if all(c is not None for c in cis):
+            err = np.abs(np.array(cis, dtype=float).T - y)  # (2, n): below, above
+            ax[0].errorbar(x, y, yerr=err, marker="s", capsize=3, lw=1.5, label=f"eval: {label}", color=color)
+        else:
+            ax[0].plot(x, y, marker="s", lw=1.5, label=f"eval: {label}", color=color)
+    ax[0].set(xlabel="RL iteration (policy updates)", ylabel="success rate", ylim=(-0.02, 1.02))
+    ax[0].legend(fontsize=7)
+    ax[1].plot(steps, col(RETURN_KEY), marker="o", color="tab:orange")
+    ax[1].set(xlabel="RL iteration (policy updates)", ylabel="mean episode return (plays)")
+    for a in ax:
+        a.grid(alpha=0.3)
+        a.xaxis.set_major_locator(MaxNLocator(integer=True))
     return _save(fig, out)
 
 
@@ -104,3 +138,20 @@ def plot_band_curves(
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
     return _save(fig, out)
+
+
+def text_image(lines: list[str], width: int, height: int, fontsize: float = 11, bold_first: bool = True) -> np.ndarray:
+    """Lines of text on white, rendered to an exact (height, width, 3) uint8 array, so labels can be
+    laid out next to frames pixel for pixel (DejaVu Sans, matplotlib's font, has the ✓ and ✗)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    dpi = 100
+    fig = plt.Figure(figsize=(width / dpi, height / dpi), dpi=dpi, facecolor="white")
+    canvas = FigureCanvasAgg(fig)
+    step = 1.0 / (len(lines) + 1)
+    for i, line in enumerate(lines):
+        fig.text(0.03, 1 - step * (i + 1), line, fontsize=fontsize, va="center", ha="left",
+                 weight="bold" if bold_first and i == 0 else "normal")
+    canvas.draw()
+    rgba = np.asarray(canvas.buffer_rgba())  # (height, width, 4)
+    return np.array(rgba[:height, :width, :3])

@@ -119,3 +119,17 @@ def paired_comparison(before: Sequence[dict[str, Any]], after: Sequence[dict[str
     worse = sum(b and not a for a, b in zip(sa, sb))
     p = binomtest(better, better + worse, 0.5).pvalue if better + worse else 1.0
     return PairedComparison(Rate(sum(sb), len(sb)), Rate(sum(sa), len(sa)), better, worse, float(p))
+
+
+def paired_by_group(
+    before: Sequence[dict[str, Any]], after: Sequence[dict[str, Any]], key: str | tuple[str, ...]
+) -> dict[Any, PairedComparison]:
+    """:func:`paired_comparison` within each value of ``key`` (a record field or a tuple of fields),
+    e.g. per (task, family) cell; the pairs are checked over the whole set first."""
+    paired_comparison(before, after)  # the whole set pairs up, or this raises
+    keys = (key,) if isinstance(key, str) else key
+    groups: dict[Any, list[int]] = defaultdict(list)
+    for i, rec in enumerate(before):
+        groups[rec[keys[0]] if len(keys) == 1 else tuple(rec[f] for f in keys)].append(i)
+    return {g: paired_comparison([before[i] for i in idx], [after[i] for i in idx])
+            for g, idx in sorted(groups.items(), key=lambda kv: str(kv[0]))}

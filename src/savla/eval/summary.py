@@ -73,3 +73,34 @@ def ci_text(ci: Sequence[float] | None) -> str:
     if not ci or any(math.isnan(v) for v in ci):
         return "-"
     return f"[{100 * ci[0]:.1f}, {100 * ci[1]:.1f}]"
+
+
+def _pct(rate: Any) -> str:
+    return "-" if rate.n == 0 else f"{100 * rate.mean:.1f}"
+
+
+def paired_table(rows: Mapping[str, Any], label: str = "Cell") -> str:
+    """Markdown table of before/after comparisons on the same episodes, one row per name.
+
+    ``rows[name]`` is a :class:`savla.eval.stats.PairedComparison`; better / worse count the
+    episodes solved only after / only before RL.
+    """
+    lines = [f"| {label} | n | before % | 95% CI | after % | 95% CI | better | worse | p |", "|---|---|---|---|---|---|---|---|---|"]
+    for name, c in rows.items():
+        lines.append(f"| {name} | {c.after.n} | {_pct(c.before)} | {ci_text(c.before.ci95)} | {_pct(c.after)} | "
+                     f"{ci_text(c.after.ci95)} | {c.better} | {c.worse} | {c.p_value:.3g} |")
+    return "\n".join(lines) + "\n"
+
+
+def paired_sentence(name: str, c: Any, alpha: float = 0.05) -> str:
+    """One plain-words line: both rates with their intervals, the changed episodes and the verdict."""
+    changed = c.better + c.worse
+    if changed == 0:
+        verdict = "no episode changed outcome, so there is no evidence of a change"
+    elif c.p_value < alpha:
+        verdict = f"RL made it {'better' if c.better > c.worse else 'worse'} (p = {c.p_value:.3g} < {alpha:g})"
+    else:
+        verdict = f"not a significant change at the {100 * alpha:g}% level (p = {c.p_value:.3g})"
+    return (f"**{name}** ({c.after.n} episodes, the same starts before and after): success {_pct(c.before)}% "
+            f"{ci_text(c.before.ci95)} before RL -> {_pct(c.after)}% {ci_text(c.after.ci95)} after RL; "
+            f"{c.better} episode(s) solved only after RL, {c.worse} only before (exact sign test on those {changed}): {verdict}.")

@@ -2,7 +2,7 @@
 
 collect demos -> pretrain the spatial encoder -> SFT with fusion -> a short SA-VLA RL run
 (SCAN noise + dense reward) -> evaluate before and after under camera and robot_init
-perturbations -> a small report (table, RL curve, rollout video). Every stage is cached by its
+perturbations -> a report (paired before/after table, RL curve, dense reward, the same starts before and after). Every stage is cached by its
 config (:mod:`savla.experiments.cache`), so a second run reuses what it can.
 """
 
@@ -105,7 +105,7 @@ def run_quickstart(cfg: QuickstartConfig) -> dict[str, Any]:
         train_set = training_specs(rl_cfg.rollout)
         _, results[name] = timed(f"eval_{name}", payload, lambda d, c=ev_cfg: _eval_into(c, d, run_evaluation, train_set))
 
-    report = write_report(root, cfg, results, rl_dir / "run", stages, demos, spatial)
+    report = write_report(root, cfg, {"held-out starts": results}, rl_dir / "run", stages, {"SFT checkpoint": sft_ckpt, "demos": f"{demos['saved']} scripted-expert episodes (expert success {100 * demos['success_rate']:.0f}%)", "spatial encoder": spatial_ckpt})
     return {
         "wall_s": round(time.time() - t0, 1),
         "report": str(report),
@@ -124,42 +124,46 @@ def _eval_into(ev_cfg: Any, folder: Path, run_evaluation: Any, exclude: list[Any
 def write_report(
     root: Path,
     cfg: QuickstartConfig,
-    results: dict[str, dict[str, Any]],
+    evals: dict[str, dict[str, Any]],
     rl_run: Path,
     stages: Stages,
-    demos: dict[str, Any],
-    spatial: dict[str, Any],
+    provenance: dict[str, Any],
 ) -> Path:
-    """``report.md`` with the before/after table, the RL curve and links to a rollout video."""
-    from savla.eval.plots import plot_rl_curve
-    from savla.eval.summary import family_table
+    """``report.md``: the paired before/after result in words and per cell, the RL curve, the dense
+    reward of one episode, the same starts before and after RL, and the stage wall times.
 
-    families = list(dict.fromkeys(p.split(":")[0] for p in cfg.eval_perturb.split(",")))
-    table = family_table({"SFT (fusion)": results["before"], "SA-VLA RL (SCAN + dense)": results["after"]}, families)
-    curve = plot_rl_curve(rl_run, root / "rl_curve.png")
-    videos = sorted(Path(results["after"]["out_dir"]).glob("videos/*.mp4"))
-    strips = sorted(Path(results["after"]["out_dir"]).glob("videos/*.png"))
+    ``evals[set name]`` holds the ``before`` and ``after`` summaries of one evaluation set (each
+    with its ``out_dir``), evaluated on the same episodes; an optional ``curve`` lists
+    ``{"step", "success_rate"}`` evaluation points along the RL run.
+    """
+    from savla.eval import quickstart_report as qr
+    from savla.eval.paired import PairedSet
+    from savla.eval.summary import paired_sentence
+
+    sets = {name: PairedSet.load(name, ev["before"]["out_dir"], ev["after"]["out_dir"]) for name, ev in evals.items()}
     lines = [
         "# savla quickstart report",
         "",
-        f"Tasks: {', '.join(cfg.tasks)}. Demos: {demos.get('saved', demos.get('successes'))} expert episodes "
-        f"(expert success {100 * demos['success_rate']:.0f}%). Spatial encoder depth AbsRel "
-        f"{spatial.get('abs_rel', float('nan')):.3f} vs mean-depth baseline {spatial.get('abs_rel_baseline', float('nan')):.3f}.",
+        f"Tasks: {', '.join(cfg.tasks)}. RL: {qr.rl_text(rl_run)}.",
         "",
-        "## Success rate (%) before and after RL, zero-shot under perturbations",
+        "## Result",
         "",
-        table,
-        "n = evaluation episodes behind each number (single seed; perturbation samples disjoint from RL training).",
+        *[f"- {paired_sentence(name, s.overall)}" for name, s in sets.items()],
         "",
-        "## RL curve",
+        "## Policy",
         "",
-        f"![RL curve]({curve.name})" if curve else "(no RL metrics found)",
+        *qr.provenance_lines(provenance),
         "",
-        "## Rollouts after RL",
+        *qr.tables_section(sets),
+        "## RL learning curve",
         "",
-        *[f"- [{v.name}]({v.relative_to(root)})" for v in videos],
-        *[f"![keyframes]({s.relative_to(root)})" for s in strips],
+        *qr.rl_curve_lines(rl_run, sets, {n: ev.get("curve") for n, ev in evals.items()}, root / "rl_curve.png"),
+        "## Dense reward along one episode",
         "",
+        *qr.phase_lines(rl_run, sets, cfg.tasks[0], root / "phases.png"),
+        "## The same start before and after RL",
+        "",
+        *qr.media_section(sets, root, root / "media"),
         "## Stage wall times (s, when each stage was computed; reused ones are marked)",
         "",
         "| stage | s |",
@@ -169,5 +173,7 @@ def write_report(
     ]
     path = root / "report.md"
     path.write_text("\n".join(lines))
-    (root / "summary.json").write_text(json.dumps({"timings": stages.computed, "reused": stages.reused, "this_run_s": stages.timings, "before": results["before"], "after": results["after"]}, indent=1, default=str))
+    summary = {"timings": stages.computed, "reused": stages.reused, "this_run_s": stages.timings, "provenance": provenance,
+               "evals": {n: {**evals[n], "paired": s.to_dict()} for n, s in sets.items()}}
+    (root / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
     return path
