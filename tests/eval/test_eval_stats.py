@@ -102,3 +102,29 @@ def test_paired_comparison_counts_discordant_pairs_and_tests_them() -> None:
 
     with pytest.raises(ValueError, match="differs"):
         paired_comparison(before, [rec(i + 1, True) for i in range(12)])
+
+
+def test_paired_by_group_splits_the_pairs_per_cell_and_tabulates_them() -> None:
+    from savla.eval.stats import paired_by_group
+    from savla.eval.summary import paired_sentence, paired_table
+
+    def rec(task: str, fam: str, i: int, ok: bool) -> dict:
+        return {"task": task, "family": fam, "level": 1, "sample": i, "success": ok}
+
+    before = [rec("a", "camera", 0, False), rec("b", "camera", 1, True), rec("a", "camera", 2, False), rec("a", "layout", 3, True)]
+    after = [rec("a", "camera", 0, True), rec("b", "camera", 1, False), rec("a", "camera", 2, True), rec("a", "layout", 3, True)]
+    cells = paired_by_group(before, after, ("task", "family"))
+    assert list(cells) == [("a", "camera"), ("a", "layout"), ("b", "camera")]
+    a_cam = cells[("a", "camera")]
+    assert (a_cam.before.n, a_cam.before.successes, a_cam.after.successes, a_cam.better, a_cam.worse) == (2, 0, 2, 2, 0)
+    assert a_cam.p_value == 0.5 and cells[("a", "layout")].p_value == 1.0  # 2 of 2 discordant pairs one way: 2 * 1/4
+    table = paired_table({"a / camera": a_cam})
+    assert "| a / camera | 2 | 0.0 | [0.0, 65.8] | 100.0 | [34.2, 100.0] | 2 | 0 | 0.5 |" in table
+    assert "not a significant change" in paired_sentence("set", a_cam)
+    assert "no episode changed outcome" in paired_sentence("set", cells[("a", "layout")])
+    with pytest.raises(ValueError, match="differs"):
+        paired_by_group(before, after[::-1], "task")
+    from savla.eval.stats import PairedComparison
+
+    worse = PairedComparison(Rate(10, 10), Rate(0, 10), better=0, worse=10, p_value=2 / 2**10)
+    assert "RL made it worse (p = 0.00195 < 0.05)" in paired_sentence("set", worse)

@@ -92,7 +92,7 @@ def test_report_pairs_cells_curve_phases_and_same_start_media(tmp_path):
     overall = f"| all | 24 | 16.7 | {_ci(4, 24)} | 37.5 | {_ci(9, 24)} | 6 | 1 | 0.125 |"
     assert overall in text
     result = text.split("## Result")[1].split("## Policy")[0]
-    assert "16.7%" in result and "37.5%" in result and "6 episode(s) solved only after RL, 1 only before" in result
+    assert "16.7%" in result and "37.5%" in result and "6 episodes solved only after RL, 1 only before" in result
     assert "p = 0.125" in result and "not a significant change" in result
     assert "- SFT checkpoint: runs/sft/final" in text
     assert "| demos | 12.5 (reused) |" in text and "| rl | 40.0 |" in text

@@ -70,8 +70,13 @@ def plot_rl_curve(
     ax[0].legend(fontsize=7)
     ax[1].plot(steps, col(RETURN_KEY), marker="o", color="tab:orange")
     ax[1].set(xlabel="RL iteration (policy updates)", ylabel="mean episode return (plays)")
+    if all(np.isnan(v) for v in col(RETURN_KEY)):  # rollouts shorter than an episode: nothing finished
+        for a in ax:
+            a.text(0.5, 0.5, "no play finished an episode", transform=a.transAxes, ha="center", color="tab:gray")
+    last = max([*steps, *(p["step"] for pts in (eval_points or {}).values() for p in pts)])
     for a in ax:
         a.grid(alpha=0.3)
+        a.set_xlim(-0.3, last + 0.3)
         a.xaxis.set_major_locator(MaxNLocator(integer=True))
     return _save(fig, out)
 

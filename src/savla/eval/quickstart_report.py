@@ -7,7 +7,6 @@ the RL run's ``metrics.jsonl``, ``config.yaml`` and checkpoints, and the recorde
 from __future__ import annotations
 
 import json
-import logging
 import os
 import re
 from collections.abc import Mapping, Sequence
@@ -15,10 +14,8 @@ from pathlib import Path
 from typing import Any
 
 from savla.eval.paired import PairedSet, perturbation_text
-from savla.eval.summary import family_table, paired_table, summarize
+from savla.eval.summary import family_table, paired_table, plural, summarize
 from savla.utils.run_dir import read_metrics
-
-log = logging.getLogger(__name__)
 
 MIN_FRAME_PX = 128  # frames in the report are at least this high
 STRIP_FRAMES = 6
@@ -41,7 +38,7 @@ def final_iteration(rl_run: Path) -> int:
 def rl_text(rl_run: Path) -> str:
     """``4 PPO iterations, noise scan, reward dense`` from the run's saved config."""
     cfg = _run_config(rl_run)
-    parts = [f"{final_iteration(rl_run)} PPO iterations"]
+    parts = [plural(final_iteration(rl_run), "PPO iteration")]
     if cfg:
         parts += [f"noise {cfg.get('noise', {}).get('mode', '?')}", f"reward {cfg.get('reward', {}).get('kind', '?')}"]
     return ", ".join(parts) + f" (run folder `{rl_run}`)"

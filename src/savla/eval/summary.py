@@ -101,6 +101,11 @@ def paired_sentence(name: str, c: Any, alpha: float = 0.05) -> str:
         verdict = f"RL made it {'better' if c.better > c.worse else 'worse'} (p = {c.p_value:.3g} < {alpha:g})"
     else:
         verdict = f"not a significant change at the {100 * alpha:g}% level (p = {c.p_value:.3g})"
-    return (f"**{name}** ({c.after.n} episodes, the same starts before and after): success {_pct(c.before)}% "
+    return (f"**{name}** ({plural(c.after.n, 'episode')}, the same starts before and after): success {_pct(c.before)}% "
             f"{ci_text(c.before.ci95)} before RL -> {_pct(c.after)}% {ci_text(c.after.ci95)} after RL; "
-            f"{c.better} episode(s) solved only after RL, {c.worse} only before (exact sign test on those {changed}): {verdict}.")
+            f"{plural(c.better, 'episode')} solved only after RL, {c.worse} only before (exact sign test on those {changed}): {verdict}.")
+
+
+def plural(n: int, word: str) -> str:
+    """``1 episode`` / ``3 episodes``."""
+    return f"{n} {word}{'' if n == 1 else 's'}"

@@ -2,8 +2,9 @@
 
 collect demos -> pretrain the spatial encoder -> SFT with fusion -> a short SA-VLA RL run
 (SCAN noise + dense reward) -> evaluate before and after under camera and robot_init
-perturbations -> a report (paired before/after table, RL curve, dense reward, the same starts before and after). Every stage is cached by its
-config (:mod:`savla.experiments.cache`), so a second run reuses what it can.
+perturbations -> a report (paired before/after tables, RL curve, dense reward of one episode, the
+same starts before and after RL). Every stage is cached by its config
+(:mod:`savla.experiments.cache`), so a second run reuses what it can.
 """
 
 from __future__ import annotations
