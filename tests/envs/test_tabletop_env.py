@@ -87,6 +87,29 @@ def test_depth_and_camera_params_agree_with_the_image(small_env):
     assert obs["wrist_T"].shape == (4, 4) and np.allclose(obs["wrist_T"][3], [0, 0, 0, 1])
 
 
+def test_video_size_renders_a_larger_agentview_and_leaves_observations_bit_identical(small_env):
+    plain = small_env("left-cube-plate", perturb="camera:3")
+    video = small_env("left-cube-plate", perturb="camera:3", video_size=32)
+    rng = np.random.default_rng(0)
+    pairs = [plain.reset(seed=5, options={"sample": 2})[0], video.reset(seed=5, options={"sample": 2})[0]]
+    for _ in range(4):
+        a = rng.uniform(-1, 1, contract.ACTION_DIM).astype(np.float32)
+        pairs.append(plain.step(a)[0])
+        pairs.append(video.step(a)[0])
+    for o_plain, o_video in zip(pairs[::2], pairs[1::2]):
+        assert set(o_plain) == set(o_video)
+        for k in contract.VIEWS + ("proprio",):
+            assert np.array_equal(o_plain[k], o_video[k])
+    frame = video.video_frame()  # the state the last observation shows, from the (perturbed) agentview
+    assert frame.shape == (32, 32, 3) and frame.dtype == np.uint8 and frame.std() > 5
+    pooled = frame.reshape(16, 2, 16, 2, 3).mean(axis=(1, 3))  # (16, 16, 3): back at the observation's size
+    last = pairs[-1]
+    diff = {v: np.abs(pooled - last[v].astype(float)).mean() for v in contract.VIEWS}
+    assert diff["agentview"] < 10 and diff["agentview"] < min(diff.values()) + 1e-9
+    with pytest.raises(SavlaError, match="video_size"):
+        plain.video_frame()
+
+
 def test_gymnasium_registration():
     env = gym.make(gym_id("can-left-plate"), image_size=16)
     obs, _ = env.reset(seed=0)
@@ -103,6 +126,8 @@ def test_gymnasium_registration():
         {"task": "left-cube-plate", "perturb": "camera:x"},
         {"task": "left-cube-plate", "perturb": "camera"},
         {"task": "left-cube-plate", "image_size": 0},
+        {"task": "left-cube-plate", "video_size": 0},
+        {"task": "left-cube-plate", "video_size": 4096},
         {"task": "left-cube-plate", "suite": "nope"},
     ],
 )

@@ -104,6 +104,18 @@ def test_run_evaluation_writes_json_markdown_videos_and_strips(tmp_path):
     assert strip.shape == (16, 4 * 16 + 3 * 2, 3)  # an episode of 4 frames: 4 frames, 3 gaps of 2 px
 
 
+def test_run_evaluation_renders_videos_at_video_size(tmp_path):
+    from savla.eval.media import read_video
+
+    cfg = EvalConfig(tasks=["left-cube-plate"], perturb="camera:1", samples_per_cell=2, num_envs=2, image_size=16,
+                     max_steps=4, videos=1, video_size=48, out_dir=str(tmp_path))
+    run_evaluation(cfg, policy=_StillPolicy())
+    (video,) = (tmp_path / "videos").glob("*.mp4")
+    assert {f.shape for f in read_video(video)} == {(48, 48, 3)}
+    with pytest.raises(ValueError, match="video_size"):
+        EvalConfig(video_size=0)
+
+
 def test_keyframe_strip_has_eight_frames(tmp_path):
     import imageio.v2 as imageio
 

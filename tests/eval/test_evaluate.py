@@ -70,3 +70,18 @@ def test_act_is_told_which_episode_each_worker_plays():
     evaluate(act, SPECS, n_exec=3, num_envs=2, seed=10, asynchronous=False, progress=False,
              env_kwargs={"image_size": 16, "max_steps": 3})
     assert seen == [[10, 11], [12, None]]  # two workers, three episodes of one chunk each
+
+
+@pytest.mark.parametrize("asynchronous", [False, True])
+def test_video_size_renders_kept_frames_larger_and_changes_no_outcome(asynchronous):
+    base = {"image_size": 16, "max_steps": 6}
+    kw = dict(n_exec=2, num_envs=2, asynchronous=asynchronous, progress=False, record_episodes=[0, 2])
+    plain = evaluate(_still, SPECS, env_kwargs=base, **kw)
+    video = evaluate(_still, SPECS, env_kwargs={**base, "video_size": 32}, **kw)
+    assert [r.to_dict() for r in video] == [r.to_dict() for r in plain]
+    for i in (0, 2):  # the third episode starts on a worker after its first episode ended
+        assert len(video[i].frames) == len(plain[i].frames) == 6
+        assert all(f.shape == (32, 32, 3) for f in video[i].frames)
+        pooled = video[i].frames[0].reshape(16, 2, 16, 2, 3).mean(axis=(1, 3))  # (16, 16, 3)
+        assert np.abs(pooled - plain[i].frames[0]).mean() < 10  # the same view of the same start
+    assert video[1].frames == []

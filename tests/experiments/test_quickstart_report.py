@@ -36,14 +36,14 @@ BEFORE_1 = [0, 0, 1, 0, 0, 0, 0, 0, 0, 0, 0, 0]
 AFTER_1 = [0, 0, 1, 1, 0, 0, 0, 0, 0, 0, 0, 0]
 
 
-def _eval_dir(path, seeds, colour, videos=(0, 11)):
-    """eval.json with records per seed and, for the given episode indices of seed 0, a 64 px mp4."""
+def _eval_dir(path, seeds, colour, videos=(0, 11), size=64):
+    """eval.json with records per seed and, for the given episode indices of seed 0, an mp4 of ``size`` px."""
     episodes = {str(s): _episodes([bool(x) for x in out]) for s, out in seeds.items()}
     path.mkdir(parents=True)
     (path / "eval.json").write_text(json.dumps({"summary": {}, "episodes": episodes}))
     for i in videos:
         rec = episodes["0"][i]
-        frames = [np.full((64, 64, 3), colour, dtype=np.uint8) for _ in range(rec["steps"] // 4)]
+        frames = [np.full((size, size, 3), colour, dtype=np.uint8) for _ in range(rec["steps"] // 4)]
         frames[0][:8] = 255  # not one flat colour throughout
         name = f"seed0_{i:02d}_{rec['task']}_{rec['family']}{rec['level']}_{'ok' if rec['success'] else 'fail'}.mp4"
         write_video(frames, path / "videos" / name)
@@ -111,10 +111,19 @@ def test_report_pairs_cells_curve_phases_and_same_start_media(tmp_path):
     assert f"{B}  |  perturbation robot_init:2  |  sample 32  |  before ✗  after ✗" in text
     side = imageio.mimread(root / "media" / "held-out-starts_seed0_11.mp4")
     assert side[0].shape[0] >= 128 and side[0].shape[1] >= 2 * 128
-    assert "enlarged x2 by nearest neighbour" in text
+    assert "the recorded 64 px agentview images, enlarged x2 by nearest neighbour" in text
     assert all((root / m).is_file() for m in re.findall(r"\]\((media/[^)]+)\)", text))
     summary = json.loads((root / "summary.json").read_text())
     assert summary["evals"]["held-out starts"]["paired"]["overall"]["better"] == 6
+
+
+def test_frames_rendered_large_enough_are_shown_as_recorded(tmp_path):
+    evals = {"training starts": {"before": _eval_dir(tmp_path / "before", {0: BEFORE_0}, RED, videos=(3,), size=144),
+                                 "after": _eval_dir(tmp_path / "after", {0: AFTER_0}, BLUE, videos=(3,), size=144)}}
+    root, text = _report(tmp_path, evals)
+    assert "Frames: the recorded 144 px agentview images; 6 frames" in text and "enlarged" not in text
+    strip = imageio.imread(root / "media" / "training-starts_seed0_03.png")[..., :3].astype(int)
+    assert np.all(np.abs(strip - RED) < 60, axis=-1).sum(axis=0).max() >= 144 - 8
 
 
 def test_report_refuses_unpaired_evaluations(tmp_path):

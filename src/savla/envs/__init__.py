@@ -104,7 +104,7 @@ def make_env(
     """One task as a Gymnasium env; ``perturb`` is ``"family:level"`` (e.g. ``"camera:3"``) or None.
 
     Extra keyword arguments go to :class:`~savla.envs.tabletop.env.TabletopEnv` (``shadows``,
-    ``msaa``, ``terminate_on_success``, ``control``).
+    ``msaa``, ``terminate_on_success``, ``control``, ``video_size``).
     """
     _check_suite(suite)
     if suite != TABLETOP:

@@ -42,6 +42,8 @@ class EpisodeEnv(gym.Env):
         self.current: Any = None
         self._final: tuple[Any, dict[str, Any]] | None = None
         self._render_images = True
+        self.record_video = False
+        """True while this worker plays an episode whose video is kept: :meth:`video_frame` renders."""
         env = self._env_for(first)
         self.observation_space = env.observation_space
         self.action_space = env.action_space
@@ -113,6 +115,16 @@ class EpisodeEnv(gym.Env):
         if self._final is not None:
             self._final = (obs, self._final[1])
         return obs
+
+    def video_frame(self) -> np.ndarray | None:
+        """The current episode's agentview at the env's ``video_size`` while :attr:`record_video`
+        is set, else None (so a vector env's ``call`` costs a render only where a video is kept)."""
+        if not self.record_video:
+            return None
+        env = self._env_for(self.current).unwrapped
+        if not hasattr(env, "video_frame"):
+            raise SavlaError(f"{type(env).__name__} renders no video frames; video_size is for the tabletop suite")
+        return env.video_frame()
 
     def close(self) -> None:
         for env in self._envs.values():

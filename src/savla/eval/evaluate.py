@@ -63,7 +63,9 @@ def evaluate(
     """Play every episode in ``specs`` once with ``act``; records come back in ``specs`` order.
 
     ``record_frames``: keep the agentview frames of the first that-many episodes (for videos);
-    ``record_episodes``: keep those of exactly these episode indices instead.
+    ``record_episodes``: keep those of exactly these episode indices instead. With
+    ``env_kwargs["video_size"]`` the kept frames are rendered at that size (tabletop), not taken
+    from the observation; what the policy sees and does is unchanged.
     The env seed of episode ``i`` is ``seed + i``, so a set replays identically.
     """
     if not specs:
@@ -76,8 +78,14 @@ def evaluate(
     steps = np.zeros(num_envs, dtype=np.int64)
     wanted = range(min(record_frames, len(specs))) if record_episodes is None else [i for i in record_episodes if 0 <= i < len(specs)]
     frames: dict[int, list[np.ndarray]] = {i: [] for i in wanted}
+    video = bool((env_kwargs or {}).get("video_size"))
+
+    def mark_recording() -> None:  # which workers render video frames for the episodes they now play
+        if video:
+            vec.set_attr("record_video", [e in frames for e in slot_episode])
     bar = tqdm(total=len(specs), desc="eval", unit="ep", disable=not progress)
     try:
+        mark_recording()
         obs, _ = vec.reset(seed=[seed + i for i in range(num_envs)])
         while any(e >= 0 for e in slot_episode):
             playing = [seed + e if e >= 0 else None for e in slot_episode]  # env seed = episode identity
@@ -85,9 +93,10 @@ def evaluate(
             done = np.zeros(num_envs, dtype=bool)
             success = np.zeros(num_envs, dtype=bool)
             for j in range(n_exec):
+                shots = vec.call("video_frame") if video and any(e in frames for e in slot_episode) else obs["agentview"]
                 for w, e in enumerate(slot_episode):
                     if e in frames and not done[w]:
-                        frames[e].append(np.array(obs["agentview"][w]))
+                        frames[e].append(np.array(shots[w]))
                 obs, _, _, _, info = vec.step(chunk[:, j])
                 newly = np.asarray(info["episode_done"], dtype=bool) & ~done
                 geo_success = np.asarray(info["success"], dtype=bool)
@@ -114,6 +123,7 @@ def evaluate(
                     next_episode += 1
                 else:
                     slot_episode[w] = -1
+            mark_recording()
             restart = [w for w in finished if slot_episode[w] >= 0]
             if restart:
                 pending = [specs[slot_episode[w]] if w in restart else None for w in range(num_envs)]

@@ -140,27 +140,32 @@ def media_section(sets: Mapping[str, PairedSet], root: Path, media: Path) -> lis
     from savla.eval.media import before_after_strip, before_after_video, outcome_text, read_video
 
     lines: list[str] = []
-    size = None
     for name, s in sets.items():
         pairs = s.video_pairs()[:MAX_PAIRS]
         lines += [f"### {name}", ""]
         if not pairs:
             lines += ["(no episode recorded in both evaluations)", ""]
+        sizes = set()
         for b_path, a_path, b_rec, a_rec in pairs:
             b, a = read_video(b_path), read_video(a_path)
-            size = b[0].shape[0]
+            sizes.add(b[0].shape[0])
             title = (f"{b_rec['task']}  |  perturbation {perturbation_text(b_rec)}  |  sample {b_rec['sample']}  |  "
                      f"before {'✓' if b_rec['success'] else '✗'}  after {'✓' if a_rec['success'] else '✗'}")
             labels = (outcome_text(b_rec["success"], b_rec["steps"]), outcome_text(a_rec["success"], a_rec["steps"]))
-            stem = media / f"{_slug(name)}_{b_path.stem.split('_')[0]}_{b_path.stem.split('_')[1]}"
+            stem = media / f"{_slug(name)}_{'_'.join(b_path.stem.split('_')[:2])}"  # e.g. held-out-starts_seed0_03
             strip = before_after_strip(b, a, stem.with_suffix(".png"), title, labels, k=STRIP_FRAMES, min_size=MIN_FRAME_PX)
             video = before_after_video(b, a, stem.with_suffix(".mp4"), title, labels, min_size=MIN_FRAME_PX)
             lines += [f"![{title}]({strip.relative_to(root)})", "",
                       f"[side-by-side video]({video.relative_to(root)}) · as recorded: "
                       f"[before]({os.path.relpath(b_path, root)}), [after]({os.path.relpath(a_path, root)})", ""]
-    if size is not None:
-        factor = max(1, -(-MIN_FRAME_PX // size))
-        lines += [f"Frames: the policy's {size} px agentview images" +
-                  (f", enlarged x{factor} by nearest neighbour (each square is one policy pixel)" if factor > 1 else "") +
-                  f"; {STRIP_FRAMES} frames evenly spaced from each episode's first to its last step.", ""]
+        if sizes:
+            lines += [frames_caption(min(sizes)), ""]
     return lines
+
+
+def frames_caption(size: int) -> str:
+    """What the strips' pixels are: recorded frames, enlarged (and by how much) or not."""
+    factor = max(1, -(-MIN_FRAME_PX // size))
+    grown = f", enlarged x{factor} by nearest neighbour (each square is one recorded pixel)" if factor > 1 else ""
+    return (f"Frames: the recorded {size} px agentview images{grown}; {STRIP_FRAMES} frames evenly spaced from each "
+            "episode's first to its last step.")

@@ -47,6 +47,7 @@ class EvalConfig:
     max_steps: int | None = None  # episode step limit; None = the env default
     fast_render: bool = False  # LIBERO suites only: MSAA and reflections off (use the demos' setting)
     videos: int = 2  # episodes per seed saved as video + keyframe strip, spread over the set
+    video_size: int | None = None  # tabletop: render the saved videos' agentview at this size (the policy still sees image_size); None = the observation frames
     noise: EvalNoise = "ode"  # ode: the deterministic chain; policy: the chain sampled with the RL checkpoint's exploration noise (savla.rl.explore)
     torch_threads: int = 1  # policy threads while evaluating: outcomes depend on float summation order, so pinned (0 = the process's count)
     device: str = "auto"  # where the policy runs: auto (CUDA when available) | cpu | cuda | cuda:N
@@ -67,6 +68,13 @@ class EvalConfig:
             raise ValueError("seeds must name at least one seed")
         if self.torch_threads < 0:
             raise ValueError("torch_threads must be >= 0 (0 = the process's count)")
+        if self.video_size is not None:
+            from savla.envs.tabletop.env import MAX_IMAGE_SIZE
+
+            if self.suite != "tabletop":
+                raise ValueError("video_size applies to the tabletop suite only")
+            if not 1 <= self.video_size <= MAX_IMAGE_SIZE:
+                raise ValueError(f"video_size must be in 1..{MAX_IMAGE_SIZE} (or null)")
         if self.fast_render and self.suite == "tabletop":
             raise ValueError("fast_render applies to the LIBERO suites only")
         check_device(self.device)
@@ -183,6 +191,8 @@ def run_evaluation(
         env_kwargs.update(suite=cfg.suite, fast_render=cfg.fast_render)
     if cfg.max_steps is not None:
         env_kwargs["max_steps"] = cfg.max_steps
+    if cfg.video_size is not None and cfg.videos:
+        env_kwargs["video_size"] = cfg.video_size
     for seed in cfg.seeds:
         epochs = build_eval_epochs(cfg, seed, exclude) if specs is None else [list(specs)]
         seed_specs = [s for epoch in epochs for s in epoch]

@@ -66,11 +66,14 @@ class TabletopEnv(gym.Env):
         terminate_on_success: bool = True,
         control: ControlConfig | None = None,
         vector_index: int | None = None,
+        video_size: int | None = None,
     ) -> None:
         if task not in TASKS:
             raise SavlaError(f"unknown tabletop task '{task}'; run 'savla envs list' to see the {len(TASKS)} tasks")
         if not isinstance(image_size, int) or not 0 < image_size <= MAX_IMAGE_SIZE:
             raise SavlaError(f"image_size must be an integer in 1..{MAX_IMAGE_SIZE}, got {image_size!r}")
+        if video_size is not None and (not isinstance(video_size, int) or not 0 < video_size <= MAX_IMAGE_SIZE):
+            raise SavlaError(f"video_size must be an integer in 1..{MAX_IMAGE_SIZE} (or None), got {video_size!r}")
         if max_steps is not None and max_steps <= 0:
             raise SavlaError(f"max_steps must be positive, got {max_steps}")
         if msaa < 0:
@@ -99,10 +102,14 @@ class TabletopEnv(gym.Env):
         self.robot = Robot(self.model, self.data, control)
         self._ids()
         self.renderer = mujoco.Renderer(self.model, image_size, image_size)
-        flags = self.renderer.scene.flags
-        flags[mujoco.mjtRndFlag.mjRND_SHADOW] = shadows
-        flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
-        flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = False
+        # recorded videos only: the agentview at a size a person can see; observations never use it
+        self.video_renderer = None if video_size is None else mujoco.Renderer(self.model, video_size, video_size)
+        for renderer in (self.renderer, self.video_renderer):
+            if renderer is not None:
+                flags = renderer.scene.flags
+                flags[mujoco.mjtRndFlag.mjRND_SHADOW] = shadows
+                flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
+                flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = False
 
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(contract.ACTION_DIM,), dtype=np.float32)
         self.observation_space = self._make_observation_space()
@@ -338,6 +345,14 @@ class TabletopEnv(gym.Env):
             raise SavlaError("call reset() before render()")
         return contract.side_by_side(self._last_obs)
 
+    def video_frame(self) -> np.ndarray:
+        """The agentview of the current state at ``video_size`` (video_size, video_size, 3) uint8,
+        for recorded videos; the observation keeps the policy's ``image_size``."""
+        if self.video_renderer is None:
+            raise SavlaError("video_frame needs the env built with video_size=N")
+        self.video_renderer.update_scene(self.data, camera=self.cam_ids["agentview"])
+        return self.video_renderer.render()
+
     def timing(self, reset: bool = True) -> dict[str, float]:
         """Mean wall milliseconds per step in physics and rendering since the last call, and the
         process CPU milliseconds per ``step`` (all threads; robust to other load on the machine)."""
@@ -354,10 +369,11 @@ class TabletopEnv(gym.Env):
         return out
 
     def close(self) -> None:
-        renderer = getattr(self, "renderer", None)
-        if renderer is not None:
-            renderer.close()
-            self.renderer = None
+        for name in ("renderer", "video_renderer"):
+            renderer = getattr(self, name, None)
+            if renderer is not None:
+                renderer.close()
+                setattr(self, name, None)
 
 
 def _camera_option(value: Any) -> pert.CameraOffset:
