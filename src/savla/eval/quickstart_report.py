@@ -72,7 +72,7 @@ def tables_section(sets: Mapping[str, PairedSet]) -> list[str]:
             paired_table({**s.cells, "all": s.overall}, label="Task / perturbation"),
         ]
     lines += [
-        "n: episodes behind a row (levels 1-5 of a family pooled). 95% CI: Wilson interval over episodes. "
+        "n: episodes behind a row (all levels of a family pooled). 95% CI: Wilson interval over episodes. "
         "better / worse: episodes solved only after / only before RL; p: two-sided exact sign test on those "
         "(McNemar's exact test), the evidence that RL changed the outcome.",
         "",
