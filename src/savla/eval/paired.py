@@ -1,4 +1,5 @@
-"""Before/after evaluations of the same episodes: their pairs, overall and per cell, and the videos of the same starts.
+"""Before/after evaluations of the same episodes: their pairs, overall and per cell, and the
+videos of the same starts.
 
 An evaluation folder (``savla eval`` / :func:`savla.eval.runner.run_evaluation`) holds
 ``eval.json`` (episode records per seed, in episode order) and ``videos/seed<S>_<i>_*.mp4`` for
