@@ -4,7 +4,8 @@ A fused SFT policy (the one shipped in ``assets/quickstart/policy``, or with ``-
 collect demos -> pretrain the spatial encoder -> SFT with fusion) -> SA-VLA RL (SCAN noise on the
 last denoising step + dense phase reward) on pinned starts -> the SFT and the RL policy evaluated
 on the very same episodes (the training starts, several plays each, and held-out starts of the same
-cells) -> a report with paired statistics. Every stage is cached by its config
+cells) -> a report (paired before/after tables, RL curve, dense reward of one episode, the
+same starts before and after RL). Every stage is cached by its config
 (:mod:`savla.experiments.cache`), so a second run reuses what it can.
 
 The shipped policy is produced by this module's own from-scratch path
@@ -62,6 +63,7 @@ class QuickstartConfig:
     eval_num_envs: int = 4
     eval_max_steps: int = 100
     videos: int = 2  # recorded episodes per evaluation (the same starts before and after)
+    video_size: int = 192  # recorded episodes' agentview rendered at this size for the report (the policy sees image_size)
 
     def __post_init__(self) -> None:
         if self.demo_episodes < len(self.tasks):
@@ -193,7 +195,7 @@ def run_quickstart(cfg: QuickstartConfig, export: str | Path | None = None) -> d
             ev_cfg = EvalConfig(
                 checkpoint=ckpt, tasks=list(cfg.tasks), perturb=",".join(cfg.rl_perturb), samples_per_cell=spec["samples"],
                 num_envs=cfg.eval_num_envs, image_size=cfg.image_size, max_steps=cfg.eval_max_steps, videos=cfg.videos,
-                out_dir="(stage)",
+                video_size=cfg.video_size, out_dir="(stage)",
             )
             payload = {"eval": config_lib.to_dict(ev_cfg), "policy": checkpoint_id(ckpt), "set": set_name,
                        "rl": config_lib.to_dict(rl_cfg.rollout)}
@@ -203,7 +205,8 @@ def run_quickstart(cfg: QuickstartConfig, export: str | Path | None = None) -> d
                    for arm in ("before", "after")}
         evals[set_name]["paired"] = paired_comparison(records["before"], records["after"]).to_dict()
 
-    report = write_report(root, cfg, evals, rl_dir / "run", stages, provenance)
+    shown = {k: provenance[k] for k in ("command", "produced_by", "seed", "demos", "spatial_encoder", "sft_result") if k in provenance}
+    report = write_report(root, cfg, evals, rl_dir / "run", stages, {"checkpoint": sft_ckpt, **shown})
     main = evals["training starts"]["paired"]
     return {
         "wall_s": round(time.time() - t0, 1),
@@ -229,25 +232,51 @@ def write_report(
     stages: Stages,
     provenance: dict[str, Any],
 ) -> Path:
-    """``report.md``: the paired before/after result per evaluation set, the RL curve, stage times."""
-    from savla.eval.plots import plot_rl_curve
+    """``report.md``: the paired before/after result in words and per cell, the RL curve, the dense
+    reward of one episode, the same starts before and after RL, and the stage wall times.
 
-    curve = plot_rl_curve(rl_run, root / "rl_curve.png")
-    lines = ["# savla quickstart report", "",
-             f"Policy: {provenance.get('command') or provenance.get('produced_by', 'trained here')}.", "",
-             "## SFT vs SA-VLA RL on the same episodes", "",
-             "| episodes | n | SFT % [95% CI] | RL % [95% CI] | better / worse | p (sign test) |", "|---|---|---|---|---|---|"]
-    for name, ev in evals.items():
-        c = ev["paired"]
-        lines.append(f"| {name} | {c['episodes']} | {100 * c['success_before']:.1f} [{100 * c['ci95_before'][0]:.1f}, "
-                     f"{100 * c['ci95_before'][1]:.1f}] | {100 * c['success_after']:.1f} [{100 * c['ci95_after'][0]:.1f}, "
-                     f"{100 * c['ci95_after'][1]:.1f}] | {c['better']} / {c['worse']} | {c['p_value']:.2g} |")
-    lines += ["", "## RL curve", "", f"![RL curve]({curve.name})" if curve else "(no RL metrics found)", "",
-              "## Stage wall times (s, when each stage was computed; reused ones are marked)", "",
-              "| stage | s |", "|---|---|",
-              *[f"| {k} | {v}{' (reused)' if k in stages.reused else ''} |" for k, v in stages.computed.items()], ""]
+    ``evals[set name]`` holds the ``before`` and ``after`` summaries of one evaluation set (each
+    with its ``out_dir``), evaluated on the same episodes; an optional ``curve`` lists
+    ``{"step", "success_rate"}`` evaluation points along the RL run.
+    """
+    from savla.eval import quickstart_report as qr
+    from savla.eval.paired import PairedSet
+    from savla.eval.summary import paired_sentence
+
+    sets = {name: PairedSet.load(name, ev["before"]["out_dir"], ev["after"]["out_dir"]) for name, ev in evals.items()}
+    lines = [
+        "# savla quickstart report",
+        "",
+        f"Tasks: {', '.join(cfg.tasks)}. RL: {qr.rl_text(rl_run)}.",
+        "",
+        "## Result",
+        "",
+        *[f"- {paired_sentence(name, s.overall)}" for name, s in sets.items()],
+        "",
+        "## Policy",
+        "",
+        *qr.provenance_lines(provenance),
+        "",
+        *qr.tables_section(sets),
+        "## RL learning curve",
+        "",
+        *qr.rl_curve_lines(rl_run, sets, {n: ev.get("curve") for n, ev in evals.items()}, root / "rl_curve.png"),
+        "## Dense reward along one episode",
+        "",
+        *qr.phase_lines(rl_run, sets, cfg.tasks[0], root / "phases.png"),
+        "## The same start before and after RL",
+        "",
+        *qr.media_section(sets, root, root / "media"),
+        "## Stage wall times (s, when each stage was computed; reused ones are marked)",
+        "",
+        "| stage | s |",
+        "|---|---|",
+        *[f"| {k} | {v}{' (reused)' if k in stages.reused else ''} |" for k, v in stages.computed.items()],
+        "",
+    ]
     path = root / "report.md"
     path.write_text("\n".join(lines))
-    (root / "summary.json").write_text(json.dumps({"timings": stages.computed, "reused": stages.reused, "this_run_s": stages.timings,
-                                                   "evals": {k: v["paired"] for k, v in evals.items()}}, indent=1, default=str))
+    summary = {"timings": stages.computed, "reused": stages.reused, "this_run_s": stages.timings, "provenance": provenance,
+               "evals": {n: {**evals[n], "paired": s.to_dict()} for n, s in sets.items()}}
+    (root / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
     return path
