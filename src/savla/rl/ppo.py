@@ -308,7 +308,8 @@ class PPO:
 
     def _nonfinite(self, *values: torch.Tensor) -> bool:
         """Whether any of ``values`` is NaN or infinite on any rank (all ranks skip the same minibatches)."""
-        bad = torch.tensor([0.0 if all(bool(torch.isfinite(v).all()) for v in values) else 1.0])
+        # a host flag: the learners' process group is gloo (see savla.rl.engines.learners)
+        bad = torch.tensor([0.0 if all(bool(torch.isfinite(v).all()) for v in values) else 1.0], device="cpu")
         if self.world > 1:
             import torch.distributed as dist
 
