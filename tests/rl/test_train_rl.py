@@ -19,16 +19,6 @@ ROOT = Path(__file__).resolve().parents[2]
 SMOKE = ROOT / "configs" / "rl" / "smoke.yaml"
 
 
-@pytest.fixture(scope="module")
-def tiny_policy(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from savla.models.checkpoint import save_policy
-    from savla.models.policy import FlowMatchingPolicy, PolicyConfig
-
-    cfg = PolicyConfig(vision="vit", vit_width=32, vit_depth=1, width=32, heads=2, prefix_depth=1,
-                       expert_depth=1, max_lang_tokens=8, fusion_heads=2)
-    return save_policy(FlowMatchingPolicy(cfg), tmp_path_factory.mktemp("sft") / "policy")
-
-
 def _cmd(*args: str) -> list[str]:
     return [sys.executable, "-m", "savla.cli.main", "train", "rl", *args]
 
@@ -79,6 +69,11 @@ def test_train_rl_smoke_then_kill_and_resume_is_exact(tiny_policy: Path, tmp_pat
     assert [m["step"] for m in b] == [0, 1, 2]
     assert a == b
     assert all("noise/scan_floor_mean" in m and "train/approx_kl" in m for m in a)
+    timed = read_metrics(full)
+    for m in timed:  # every iteration logs its time breakdown
+        assert m["time/iteration_s"] >= m["time/rollout_s"] + m["time/update_s"] > 0
+        assert m["time/env_steps_per_s_total"] == pytest.approx(m["rollout/env_steps"] / m["time/iteration_s"])
+    assert "time/startup_s" in timed[0] and not any("time/startup_s" in m for m in timed[1:])
 
 
 def test_resume_without_checkpoint_is_a_one_line_error(tmp_path: Path) -> None:

@@ -1,9 +1,11 @@
-"""``savla bench rollout``: env rate with and without the policy in the loop (one JSON line)."""
+"""``savla bench rollout`` (env rate with and without the policy in the loop) and ``savla bench rl``
+(where a training iteration's time goes); each prints one JSON object as its last line."""
 
 from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 
 from savla.errors import SavlaError
 
@@ -20,6 +22,30 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--torch-threads", type=int, default=0,
                    help="intra-op threads of policy inference (0 = auto: all cores serial, 1 pipelined)")
     p.set_defaults(func=run)
+
+    q = bench_sub.add_parser("rl", help="time whole RL training iterations: rollout, update, other; env rate end to end")
+    q.add_argument("--config", default="configs/rl/scan_dense.yaml", help="RL preset (default: %(default)s)")
+    q.add_argument("--num-envs", type=int, nargs="+", default=[16, 48, 64], help="env worker counts to time (default: 16 48 64)")
+    q.add_argument("--iterations", type=int, default=3, help="training iterations per setting; the first is a warm-up when >= 2")
+    q.add_argument("--policy", choices=["plain", "fused"], default="fused",
+                   help="freshly initialised policy to time: plain, or fused (Spatial Token Fusion, untrained spatial encoder)")
+    q.add_argument("--init", default=None, help="time this policy checkpoint folder instead of a fresh --policy")
+    q.add_argument("--bare-steps", type=int, default=20, help="vector-env steps of the bare env rate per setting")
+    q.add_argument("--out", default=None, help="keep the benchmark runs (metrics.jsonl, tb/) in this new folder")
+    q.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides, e.g. rollout.max_steps=100 ppo.ratio_level=dim")
+    q.set_defaults(func=run_rl)
+
+
+def run_rl(args: argparse.Namespace) -> int:
+    from savla.rl.bench_train import bench_rl, format_table, rounded
+
+    if args.init is not None and not Path(args.init).is_dir():
+        raise SavlaError(f"--init '{args.init}' is not a policy folder; drop it to time a fresh --policy")
+    result = bench_rl(args.config, args.overrides, num_envs=tuple(args.num_envs), iterations=args.iterations,
+                      policy=args.policy, init=args.init, bare_steps=args.bare_steps, out=args.out)
+    print(format_table(result))
+    print(json.dumps(rounded(result)))
+    return 0
 
 
 def run(args: argparse.Namespace) -> int:

@@ -32,11 +32,11 @@ def _tasks(num_envs: int) -> list[str]:
     return [names[i % len(names)] for i in range(num_envs)]
 
 
-def bare_rate(tasks: list[str], steps: int, image_size: int, asynchronous: bool) -> float:
-    """Env steps per second of the plain vector env under random actions."""
+def bare_rate(tasks: list[str], steps: int, image_size: int = 64, asynchronous: bool = True, **env_kwargs: Any) -> float:
+    """Env steps per second of the plain vector env under random actions (``env_kwargs`` go to every env)."""
     from savla.envs import make_vector_env
 
-    vec = make_vector_env(tasks, image_size=image_size, asynchronous=asynchronous)
+    vec = make_vector_env(tasks, image_size=image_size, asynchronous=asynchronous, **env_kwargs)
     try:
         vec.reset(seed=0)
         rng = np.random.default_rng(0)

@@ -23,6 +23,7 @@ would have taken on the whole minibatch.
 from __future__ import annotations
 
 import logging
+import time
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -332,12 +333,19 @@ def _ddp(objective: PPOObjective) -> nn.Module:
 
 # ====================================================================== iteration
 def train_iteration(collector: Any, ppo: PPO, iteration: int, generator: torch.Generator) -> dict[str, float]:
-    """One PPO iteration: rollout -> advantages -> update. ``iteration`` is SCAN's training step k."""
+    """One PPO iteration: rollout -> advantages -> update. ``iteration`` is SCAN's training step k.
+
+    Wall times: ``time/rollout_s`` (with ``time/env_wait_s`` and ``time/policy_s``) from the
+    collector, ``time/advantages_s`` and ``time/update_s`` (the epochs of minibatch steps) here.
+    """
     # ---- rollout: chunk-level transitions from the vector env, prefix features cached
     buffer, rollout_stats = collector.collect(iteration)
     # ---- advantages: chunk-level GAE (truncation bootstrapped, termination not), or group-relative
+    t0 = time.perf_counter()
     data = buffer.finish(ppo.cfg.gamma, ppo.cfg.gae_lambda, ppo.cfg.advantage)
+    t1 = time.perf_counter()
     # ---- loss + update: minibatches over the cached prefixes
     train_stats = ppo.update(data, train_step=iteration, generator=generator)
+    t2 = time.perf_counter()
     return {**rollout_stats, **train_stats, "train/advantage_mean": float(data.advantages.mean()),
-            "train/return_mean": float(data.returns.mean())}
+            "train/return_mean": float(data.returns.mean()), "time/advantages_s": t1 - t0, "time/update_s": t2 - t1}

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -154,7 +155,16 @@ def _public(metrics: dict[str, float]) -> dict[str, float]:
 
 
 def train_rl(cfg: RLConfig, init: str | Path | None, out: str | Path, resume: bool = False) -> dict[str, Any]:
-    """Run (or resume) RL fine-tuning into ``out``; returns final metrics and the checkpoint path."""
+    """Run (or resume) RL fine-tuning into ``out``; returns final metrics and the checkpoint path.
+
+    Besides the stage times of :func:`~savla.rl.ppo.train_iteration`, every iteration logs
+    ``time/iteration_s``: the wall time since the previous iteration's metrics were computed, so it
+    holds that iteration's logging and checkpoint too, and the iterations' times add up to the run
+    less its start-up and the last checkpoint. ``time/env_steps_per_s_total`` is the iteration's
+    env steps over it; the first iteration of a process also logs ``time/startup_s`` (from this
+    call to its start: loading, building the envs, the collector's and the learner's set-up).
+    """
+    called = time.perf_counter()
     out = Path(out)
     ckpt_root = out / "checkpoints"
     specs = training_specs(cfg.rollout)  # bad tasks / cells fail before anything is written
@@ -196,6 +206,8 @@ def train_rl(cfg: RLConfig, init: str | Path | None, out: str | Path, resume: bo
     if ckpt_path is not None:
         metrics = json.loads((ckpt_path / "state.json").read_text()).get("metrics", {})
     recoveries = 0
+    mark = time.perf_counter()  # where the next iteration's wall time starts
+    startup: float | None = mark - called
     try:
         it = start
         while it < cfg.iterations:
@@ -209,7 +221,11 @@ def train_rl(cfg: RLConfig, init: str | Path | None, out: str | Path, resume: bo
                                      f"fix the cause, then `savla train rl --out {out} --resume`") from err
                 log.warning("%s; rewinding to %s (%d/%d)", err, ckpt, recoveries, cfg.engine.max_restarts)
                 it = rewind(parts, ckpt, cfg.device, logger)
+                mark = time.perf_counter()
                 continue
+            now = time.perf_counter()
+            metrics.update(iteration_times(metrics, now - mark, startup))
+            mark, startup = now, None
             logger.log(it, metrics)
             log.info("iter %d success %.3f return %.3f kl %.4f", it, metrics.get("rollout/success_rate", math.nan),
                      metrics.get("rollout/return_mean", math.nan), metrics.get("train/approx_kl", math.nan))
@@ -225,6 +241,17 @@ def train_rl(cfg: RLConfig, init: str | Path | None, out: str | Path, resume: bo
         if hasattr(parts.ppo, "close"):
             parts.ppo.close()
     return {"iterations": cfg.iterations, "checkpoint": str(ckpt_path) if ckpt_path else None, **_public(metrics)}
+
+
+def iteration_times(metrics: dict[str, float], wall: float, startup: float | None) -> dict[str, float]:
+    """``time/*`` keys of one iteration of ``wall`` seconds: its end-to-end env rate and the part
+    spent outside the rollout and the update (advantages, logging, checkpoint, bookkeeping)."""
+    out = {"time/iteration_s": wall,
+           "time/other_s": wall - metrics.get("time/rollout_s", 0.0) - metrics.get("time/update_s", 0.0),
+           "time/env_steps_per_s_total": metrics.get("rollout/env_steps", 0.0) / max(wall, 1e-9)}
+    if startup is not None:
+        out["time/startup_s"] = startup
+    return out
 
 
 def rewind(parts: RLParts, ckpt: Path, device: str, logger: MetricsLogger) -> int:
