@@ -53,6 +53,15 @@ def _cfg(*extra: str) -> SFTConfig:
     return resolve(SFTConfig, None, [*TINY, *extra])
 
 
+def _lines(run: Path) -> list[dict]:
+    return [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+
+
+def _untimed(run: Path) -> list[dict]:
+    """Logged metrics without wall-clock rates (those legitimately differ between runs)."""
+    return [{k: v for k, v in x.items() if not k.startswith("time/")} for x in _lines(run)]
+
+
 def test_schedule_warms_up_then_decays() -> None:
     f = lr_lambda(_cfg("steps=100", "warmup_steps=10", "min_lr_ratio=0.1"))
     assert f(0) == pytest.approx(0.1) and f(9) == pytest.approx(1.0)
@@ -82,9 +91,9 @@ def test_resume_continues_exactly(demo_file: Path, tmp_path: Path) -> None:
     wa = load_file(str(Path(straight["checkpoint"]) / "model.safetensors"))
     wb = load_file(str(Path(resumed["checkpoint"]) / "model.safetensors"))
     assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
-    la = [json.loads(x) for x in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
-    lb = [json.loads(x) for x in (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()]
+    la, lb = _untimed(tmp_path / "a"), _untimed(tmp_path / "b")
     assert la == lb
+    assert all(x["time/steps_per_s"] > 0 for x in _lines(tmp_path / "a") if "train/loss" in x)
 
 
 def test_resume_without_checkpoint_is_a_savla_error(demo_file: Path, tmp_path: Path) -> None:

@@ -348,6 +348,7 @@ def run_sft(
     policy.train()
     loss_avg = float("nan")
     window: list[float] = []
+    window_start = time.perf_counter()  # wall clock of the current logging window (validation, checkpoints included)
     bar = tqdm(total=cfg.steps, initial=step, desc="sft", mininterval=30)
     try:
         while step < cfg.steps:
@@ -366,8 +367,11 @@ def run_sft(
             # ---- logging, validation, evaluation, checkpoints
             if step % cfg.log_every == 0:
                 loss_avg = float(np.mean(window))
+                now = time.perf_counter()
+                metrics.log(step, {"train/loss": loss_avg, "train/grad_norm": float(gnorm), "train/lr": sched.get_last_lr()[0],
+                                   "time/steps_per_s": len(window) / (now - window_start)})
                 window.clear()
-                metrics.log(step, {"train/loss": loss_avg, "train/grad_norm": float(gnorm), "train/lr": sched.get_last_lr()[0]})
+                window_start = now
                 bar.set_postfix(loss=f"{loss_avg:.4f}")
             if cfg.val_every and step % cfg.val_every == 0:
                 _with_ema(ema, params, lambda: _log_val(policy, data, cfg, metrics, step))

@@ -1,0 +1,76 @@
+"""SFT optimiser steps per second on cached frozen features: the real ``run_sft`` loop, timed.
+
+    MUJOCO_GL=egl .venv/bin/python benchmarks/bench_sft_speed.py --data runs/demos/tabletop.hdf5 \
+        [--config configs/sft/default.yaml] [--steps 200] [--repeats 3] [key=value ...]
+
+Each repeat is a fresh ``run_sft`` of ``--steps`` steps (no validation, evaluation or intermediate
+checkpoint; the feature cache is built once, then loaded) into a scratch folder. Its rate is read
+from the ``time/steps_per_s`` that SFT logs every ``log_every`` steps, with the first window left
+out (one-off set-up costs). Prints one row per repeat with the machine's load average before it,
+then one JSON line (median rate, the repeats, the final training losses, threads, CPU model).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+from savla import config as config_lib
+from savla.train.sft import SFTConfig, run_sft
+from savla.utils.run_dir import read_metrics
+
+
+def cpu_model() -> str:
+    for line in Path("/proc/cpuinfo").read_text().splitlines() if Path("/proc/cpuinfo").is_file() else []:
+        if line.startswith("model name"):
+            return line.split(":", 1)[1].strip()
+    return "unknown"
+
+
+def one_run(cfg: SFTConfig, data: list[str], out: Path) -> tuple[float, float]:
+    """(steps/s after the first logging window, last logged training loss) of one run."""
+    run_sft(cfg, data, out)
+    rows = [m for m in read_metrics(out) if "time/steps_per_s" in m]
+    timed = rows[1:] or rows
+    steps = cfg.log_every * len(timed)
+    return steps / sum(cfg.log_every / m["time/steps_per_s"] for m in timed), float(rows[-1]["train/loss"])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", nargs="+", required=True)
+    ap.add_argument("--config", default="configs/sft/default.yaml")
+    ap.add_argument("--steps", type=int, default=200)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--cache", default="runs/cache/sft_features", help="feature cache folder (shared with savla train sft)")
+    ap.add_argument("overrides", nargs="*", metavar="key=value")
+    args = ap.parse_args()
+    logging.basicConfig(level=logging.WARNING)
+    fixed = [f"steps={args.steps}", "val_every=0", "eval_every=0", "final_eval_episodes=0", f"ckpt_every={args.steps}",
+             "log_every=25", f"feature_cache_dir={args.cache}"]
+    cfg = config_lib.resolve(SFTConfig, args.config, [*fixed, *args.overrides])
+    rates, losses = [], []
+    with tempfile.TemporaryDirectory(prefix="savla-bench-sft-") as scratch:
+        for r in range(args.repeats):
+            load = os.getloadavg()[0]
+            t0 = time.perf_counter()
+            rate, loss = one_run(cfg, args.data, Path(scratch) / f"run{r}")
+            rates.append(rate)
+            losses.append(loss)
+            print(json.dumps({"repeat": r, "steps_per_s": round(rate, 3), "final_train_loss": round(loss, 5),
+                              "load_before": round(load, 2), "wall_s": round(time.perf_counter() - t0, 1)}), flush=True)
+    print(json.dumps({"steps_per_s_median": round(statistics.median(rates), 3), "steps_per_s": [round(x, 3) for x in rates],
+                      "final_train_loss": [round(x, 5) for x in losses], "batch_size": cfg.batch_size,
+                      "torch_threads": torch.get_num_threads(), "cpu": cpu_model()}))
+
+
+if __name__ == "__main__":
+    main()
