@@ -5,8 +5,9 @@
 
 Each repeat is a fresh ``run_sft`` of ``--steps`` steps (no validation, evaluation or intermediate
 checkpoint; the feature cache is built once, then loaded) into a scratch folder. Its rate is read
-from the ``time/steps_per_s`` that SFT logs every ``log_every`` steps, with the first window left
-out (one-off set-up costs). Prints one row per repeat with the machine's load average before it,
+from the ``time/steps_per_s`` (and ``time/cpu_s_per_step``: CPU seconds of all threads, which other
+jobs on a shared machine disturb less) that SFT logs every ``log_every`` steps, with the first
+window left out (one-off set-up costs). Prints one row per repeat with the machine's load average before it,
 then one JSON line (median rate, the repeats, the final training losses, threads, CPU model).
 """
 
@@ -35,13 +36,14 @@ def cpu_model() -> str:
     return "unknown"
 
 
-def one_run(cfg: SFTConfig, data: list[str], out: Path) -> tuple[float, float]:
-    """(steps/s after the first logging window, last logged training loss) of one run."""
+def one_run(cfg: SFTConfig, data: list[str], out: Path) -> tuple[float, float | None, float]:
+    """(steps/s and CPU ms per step after the first logging window, last logged training loss) of one run."""
     run_sft(cfg, data, out)
     rows = [m for m in read_metrics(out) if "time/steps_per_s" in m]
     timed = rows[1:] or rows
-    steps = cfg.log_every * len(timed)
-    return steps / sum(cfg.log_every / m["time/steps_per_s"] for m in timed), float(rows[-1]["train/loss"])
+    rate = cfg.log_every * len(timed) / sum(cfg.log_every / m["time/steps_per_s"] for m in timed)
+    cpu = [m["time/cpu_s_per_step"] for m in timed if "time/cpu_s_per_step" in m]
+    return rate, 1e3 * statistics.mean(cpu) if cpu else None, float(rows[-1]["train/loss"])
 
 
 def main() -> None:
@@ -57,17 +59,20 @@ def main() -> None:
     fixed = [f"steps={args.steps}", "val_every=0", "eval_every=0", "final_eval_episodes=0", f"ckpt_every={args.steps}",
              "log_every=25", f"feature_cache_dir={args.cache}"]
     cfg = config_lib.resolve(SFTConfig, args.config, [*fixed, *args.overrides])
-    rates, losses = [], []
+    rates, cpus, losses = [], [], []
     with tempfile.TemporaryDirectory(prefix="savla-bench-sft-") as scratch:
         for r in range(args.repeats):
             load = os.getloadavg()[0]
             t0 = time.perf_counter()
-            rate, loss = one_run(cfg, args.data, Path(scratch) / f"run{r}")
+            rate, cpu, loss = one_run(cfg, args.data, Path(scratch) / f"run{r}")
             rates.append(rate)
+            cpus.append(cpu)
             losses.append(loss)
-            print(json.dumps({"repeat": r, "steps_per_s": round(rate, 3), "final_train_loss": round(loss, 5),
+            print(json.dumps({"repeat": r, "steps_per_s": round(rate, 3), "cpu_ms_per_step": cpu and round(cpu, 1),
+                              "final_train_loss": round(loss, 5),
                               "load_before": round(load, 2), "wall_s": round(time.perf_counter() - t0, 1)}), flush=True)
     print(json.dumps({"steps_per_s_median": round(statistics.median(rates), 3), "steps_per_s": [round(x, 3) for x in rates],
+                      "cpu_ms_per_step": [x and round(x, 1) for x in cpus],
                       "final_train_loss": [round(x, 5) for x in losses], "batch_size": cfg.batch_size,
                       "torch_threads": torch.get_num_threads(), "cpu": cpu_model()}))
 

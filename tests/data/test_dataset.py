@@ -52,6 +52,22 @@ def test_collate_and_loader(two_files):
     assert batch["instruction"] == ["do pick cube"] * 4 and batch["step"].tolist() == [0, 1, 2, 3]
 
 
+@pytest.mark.parametrize("normalised", [False, True])
+def test_batch_without_images_is_the_collated_items(two_files, normalised):
+    raw = ChunkDataset(list(two_files), horizon=4)
+    ds = ChunkDataset(list(two_files), horizon=4, stats=raw.compute_stats()) if normalised else raw
+    idx = np.array([9, 0, 3, 5, 5, 7])  # pads, episode starts and ends, a repeat
+    fast, slow = ds.batch_without_images(idx), collate([ds[int(i)] for i in idx])
+    assert fast.keys() == slow.keys() - {"agentview", "wrist"}
+    for key, value in fast.items():
+        if isinstance(value, torch.Tensor):
+            assert value.dtype == slow[key].dtype and torch.equal(value, slow[key]), key
+        else:
+            assert value == slow[key], key
+    with pytest.raises(IndexError):
+        ds.batch_without_images([10])
+
+
 def test_normalised_items(two_files):
     raw = ChunkDataset(two_files[0], horizon=3)
     stats = raw.compute_stats()

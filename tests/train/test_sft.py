@@ -96,6 +96,39 @@ def test_resume_continues_exactly(demo_file: Path, tmp_path: Path) -> None:
     assert all(x["time/steps_per_s"] > 0 for x in _lines(tmp_path / "a") if "train/loss" in x)
 
 
+def test_bf16_steps_train_close_to_fp32_and_resume_exactly(demo_file: Path, tmp_path: Path) -> None:
+    cfg = _cfg("steps=6", "ckpt_every=2", "lr=0.003", "precision=bf16", "val_every=0")
+    straight = run_sft(cfg, [str(demo_file)], tmp_path / "a")
+    run_sft(cfg, [str(demo_file)], tmp_path / "b", stop_at=3)
+    resumed = run_sft(cfg, [str(demo_file)], tmp_path / "b", resume=True)
+    wa = load_file(str(Path(straight["checkpoint"]) / "model.safetensors"))
+    wb = load_file(str(Path(resumed["checkpoint"]) / "model.safetensors"))
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+    assert all(v.dtype == torch.float32 for v in wa.values())  # weights stay float32
+    fp32 = run_sft(_cfg("steps=6", "lr=0.003", "precision=fp32", "val_every=0"), [str(demo_file)], tmp_path / "c")
+    assert straight["final_loss"] != fp32["final_loss"]  # bf16 did run ...
+    assert straight["final_loss"] == pytest.approx(fp32["final_loss"], rel=0.05)  # ... close to fp32
+
+
+def test_bf16_run_fills_the_instruction_cache_in_fp32(demo_file: Path, tmp_path: Path) -> None:
+    from savla.models.policy import _shared_minilm
+
+    run_sft(_cfg("steps=1", "precision=bf16", "val_every=0", "policy.max_lang_tokens=11"), [str(demo_file)], tmp_path / "run")
+    encoder = _shared_minilm(11)  # the process-wide encoder the run used (a fresh one: no other test uses 11 tokens)
+    for text, cached in encoder._cache.items():
+        assert cached.dtype == torch.float32 and torch.equal(cached, encoder._embed_one(text))
+
+
+def test_precision_auto_is_fp32_off_cpu_and_explicit_values_stay() -> None:
+    from savla.train.sft import step_precision
+
+    assert step_precision(_cfg("precision=auto", "device=cuda")) == "fp32"
+    assert step_precision(_cfg("precision=bf16")) == "bf16" and step_precision(_cfg("precision=fp32")) == "fp32"
+    assert step_precision(_cfg("precision=auto")) in ("fp32", "bf16")
+    with pytest.raises(SavlaError, match="precision"):
+        _cfg("precision=fp16")
+
+
 def test_resume_without_checkpoint_is_a_savla_error(demo_file: Path, tmp_path: Path) -> None:
     with pytest.raises(SavlaError, match="cannot resume"):
         run_sft(_cfg("steps=2"), [str(demo_file)], tmp_path / "empty", resume=True)

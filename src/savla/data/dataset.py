@@ -118,6 +118,33 @@ class ChunkDataset(Dataset):
         pad = steps >= length  # (H,)
         return start + np.minimum(steps, length - 1), pad
 
+    def batch_without_images(self, indices: Sequence[int] | np.ndarray) -> dict[str, Any]:
+        """``collate([self[i] for i in indices])`` less the camera images, in one vectorised gather:
+        what training on cached image features needs, without building B image tensors per step."""
+        idx = np.asarray(indices, dtype=np.int64)  # (B,)
+        if idx.size == 0:
+            raise ValueError("cannot collate an empty batch")
+        if idx.min() < 0 or idx.max() >= len(self):
+            raise IndexError(f"indices out of range for {len(self)} steps")
+        ep = self._episode_of[idx]  # (B,)
+        start, length = self._starts[ep], self._lengths[ep]  # (B,), (B,)
+        steps = (idx - start)[:, None] + np.arange(self.horizon)  # (B, H)
+        pad = steps >= length[:, None]  # (B, H)
+        proprio = self._proprio[idx]  # (B, 7)
+        actions = self._actions[start[:, None] + np.minimum(steps, length[:, None] - 1)]  # (B, H, 7)
+        if self.stats is not None:
+            proprio = self.stats.proprio.normalize(proprio, self.norm_mode, "proprio")
+            actions = self.stats.action.normalize(actions, self.norm_mode, "actions")
+        return {
+            "proprio": torch.from_numpy(np.array(proprio, dtype=np.float32)),
+            "actions": torch.from_numpy(np.array(actions, dtype=np.float32)),
+            "action_is_pad": torch.from_numpy(pad),
+            "instruction": [self.instructions[e] for e in ep],
+            "task": [self.tasks[e] for e in ep],
+            "episode": torch.from_numpy(ep.astype(np.int64)),
+            "step": torch.from_numpy(idx - start),
+        }
+
     def __getitem__(self, index: int) -> dict[str, Any]:
         if not 0 <= index < len(self):
             raise IndexError(f"index {index} out of range for {len(self)} steps")

@@ -1,7 +1,8 @@
 """Small transformer pieces shared by the vision ViT, the prefix transformer, fusion and the expert.
 
-One attention implementation (``F.scaled_dot_product_attention``) with separate query and key/value
-projections, so cross-attention can project a shared prefix into keys/values once and reuse them.
+One attention implementation (``F.scaled_dot_product_attention``, see :func:`attention`) with separate
+query and key/value projections, so cross-attention can project a shared prefix into keys/values
+once and reuse them.
 """
 
 from __future__ import annotations
@@ -46,8 +47,18 @@ class MultiHeadAttention(nn.Module):
             k = k.expand(b, -1, -1, -1)
             v = v.expand(b, -1, -1, -1)
         mask = None if key_mask is None else key_mask[:, None, None, :]  # (B, 1, 1, T)
-        attn = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)  # (B, h, N, d/h)
+        attn = attention(q, k, v, mask)  # (B, h, N, d/h)
         return self.out(attn.transpose(1, 2).reshape(b, n, d))
+
+
+def attention(q: Tensor, k: Tensor, v: Tensor, mask: Tensor | None) -> Tensor:
+    """``F.scaled_dot_product_attention``; under CPU bfloat16 autocast it runs in float32, because
+    torch's CPU flash-attention backward is several times slower in bfloat16 than in float32 at
+    these sizes (the projections around it keep the bfloat16 speed-up)."""
+    if q.device.type == "cpu" and torch.is_autocast_enabled("cpu"):
+        with torch.autocast("cpu", enabled=False):
+            return F.scaled_dot_product_attention(q.float(), k.float(), v.float(), attn_mask=mask)
+    return F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
 
 
 class Mlp(nn.Module):

@@ -10,6 +10,7 @@ restores model, optimiser, scheduler, EMA, every RNG and the step from ``RUN/che
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import io
 import json
@@ -19,7 +20,7 @@ import random
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -67,6 +68,7 @@ class SFTConfig:
     init_checkpoint: str | None = None  # start from this policy's weights and norm stats (e.g. add fusion to a trained policy)
     seed: int = 0
     device: str = "cpu"
+    precision: Literal["auto", "fp32", "bf16"] = "auto"  # training step arithmetic; auto: bf16 on CPUs with AMX (see step_precision)
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size", "log_every", "ckpt_every"):
@@ -81,6 +83,8 @@ class SFTConfig:
             raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
         if self.lr <= 0 or not 0.0 <= self.min_lr_ratio <= 1.0:
             raise ValueError("lr must be > 0 and min_lr_ratio in [0, 1]")
+        if self.precision not in ("auto", "fp32", "bf16"):
+            raise ValueError(f"precision must be auto, fp32 or bf16, got {self.precision!r}")
 
 
 # ----------------------------------------------------------------------------- data
@@ -158,7 +162,7 @@ class DemoBatches:
         return torch.stack([torch.stack([it[v] for v in self.views]) for it in items])  # (b, V, 3, H, W)
 
     def batch(self, indices: np.ndarray) -> dict[str, Any]:
-        items = collate([self.ds[int(i)] for i in indices])
+        items = collate([self.ds[int(i)] for i in indices]) if self.need_images else self.ds.batch_without_images(indices)
         out: dict[str, Any] = {
             "proprio": items["proprio"],
             "instruction": items["instruction"],
@@ -258,8 +262,8 @@ class EMA:
 
     @torch.no_grad()
     def update(self, params: dict[str, torch.nn.Parameter]) -> None:
-        for k, p in params.items():
-            self.shadow[k].lerp_(p.detach(), 1.0 - self.decay)
+        keys = list(params)
+        torch._foreach_lerp_([self.shadow[k] for k in keys], [params[k].detach() for k in keys], 1.0 - self.decay)
 
     @torch.no_grad()
     def swap(self, params: dict[str, torch.nn.Parameter]) -> None:
@@ -268,6 +272,33 @@ class EMA:
             tmp = p.detach().clone()
             p.copy_(self.shadow[k])
             self.shadow[k] = tmp
+
+
+def step_precision(cfg: SFTConfig) -> str:
+    """``cfg.precision`` with ``auto`` resolved for this machine.
+
+    bf16 autocasts the training step's matmuls to bfloat16 (weights, gradients, optimiser and EMA
+    stay float32; attention and normalisation run in float32): far fewer CPU seconds per step where
+    AMX tiles run them (Intel Sapphire Rapids and later), slower where the CPU has no bfloat16
+    units, hence auto = bf16 only when the CPU flags list amx_bf16. Validation and evaluation
+    always run in float32.
+    """
+    if cfg.precision != "auto":
+        return cfg.precision
+    if torch.device(cfg.device).type != "cpu":
+        return "fp32"
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return "fp32"
+    return "bf16" if " amx_bf16" in flags else "fp32"
+
+
+def autocast(precision: str, device: str) -> contextlib.AbstractContextManager:
+    """The training step's autocast context (a no-op for fp32)."""
+    if precision == "bf16":
+        return torch.autocast(torch.device(device).type, dtype=torch.bfloat16)
+    return contextlib.nullcontext()
 
 
 def _rng_state(gen: torch.Generator) -> dict[str, Any]:
@@ -331,7 +362,8 @@ def run_sft(
     log.info("trainable parameters: %.2fM", sum(p.numel() for p in params.values()) / 1e6)
     decay = [p for n, p in params.items() if p.dim() >= 2]
     no_decay = [p for n, p in params.items() if p.dim() < 2]
-    opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr)
+    groups = [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+    opt = torch.optim.AdamW(groups, lr=cfg.lr, fused=True)  # one kernel per step, not ~10 ops per tensor
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(cfg))
     ema = EMA(params, cfg.ema_decay) if cfg.ema_decay > 0 else None
     gen = torch.Generator().manual_seed(cfg.seed)
@@ -344,19 +376,25 @@ def run_sft(
         metrics.truncate_after(step)
         log.info("resumed from %s at step %d", last, step)
     eval_tasks = cfg.eval_tasks or sorted(set(dataset.tasks))
+    precision = step_precision(cfg)
+    log.info("training step precision: %s", precision)
+    policy.language(sorted(set(dataset.instructions)))  # the shared instruction cache is filled in fp32, outside autocast
 
     policy.train()
     loss_avg = float("nan")
     window: list[float] = []
     window_start = time.perf_counter()  # wall clock of the current logging window (validation, checkpoints included)
+    window_cpu = time.process_time()  # CPU seconds of this process (all threads), less sensitive to other jobs' load
     bar = tqdm(total=cfg.steps, initial=step, desc="sft", mininterval=30)
     try:
         while step < cfg.steps:
             # ---- one optimiser step
-            loss, _ = policy.loss(data.sample(cfg.batch_size, gen))
+            with autocast(precision, cfg.device):
+                loss, _ = policy.loss(data.sample(cfg.batch_size, gen))
             opt.zero_grad(set_to_none=True)
             loss.backward()
-            gnorm = torch.nn.utils.clip_grad_norm_(params.values(), cfg.grad_clip if cfg.grad_clip > 0 else float("inf"))
+            gnorm = torch.nn.utils.clip_grad_norm_(params.values(), cfg.grad_clip if cfg.grad_clip > 0 else float("inf"),
+                                                   foreach=True)
             opt.step()
             sched.step()
             if ema is not None:
@@ -367,11 +405,12 @@ def run_sft(
             # ---- logging, validation, evaluation, checkpoints
             if step % cfg.log_every == 0:
                 loss_avg = float(np.mean(window))
-                now = time.perf_counter()
+                now, cpu = time.perf_counter(), time.process_time()
                 metrics.log(step, {"train/loss": loss_avg, "train/grad_norm": float(gnorm), "train/lr": sched.get_last_lr()[0],
-                                   "time/steps_per_s": len(window) / (now - window_start)})
+                                   "time/steps_per_s": len(window) / (now - window_start),
+                                   "time/cpu_s_per_step": (cpu - window_cpu) / len(window)})
                 window.clear()
-                window_start = now
+                window_start, window_cpu = now, cpu
                 bar.set_postfix(loss=f"{loss_avg:.4f}")
             if cfg.val_every and step % cfg.val_every == 0:
                 _with_ema(ema, params, lambda: _log_val(policy, data, cfg, metrics, step))
