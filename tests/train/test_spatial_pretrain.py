@@ -138,6 +138,19 @@ def test_resume_is_exact(tmp_path):
     assert strip(read_metrics(tmp_path / "full")) == strip(read_metrics(tmp_path / "cut"))
 
 
+def test_thread_count_holds_for_the_run_only(tmp_path):
+    """A later stage of the same process (the quickstart's SFT) keeps its own thread count."""
+    cfg = _cfg(tmp_path, "steps=2", "num_threads=1", "data.train_samples=8", "data.val_samples=4", "data.test_samples=4")
+    _write_cache(cfg)
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        pretrain(cfg, tmp_path / "run", progress=False)
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_tiny_real_run_lowers_loss(tmp_path):
     """Render a handful of real scenes, train a tiny model on them: the loss must go down."""
     cfg = _cfg(tmp_path, "steps=40", "lr=0.003", "data.train_samples=8", "data.val_samples=4", "data.test_samples=4",

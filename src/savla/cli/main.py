@@ -12,6 +12,7 @@ import logging
 import sys
 
 from savla.errors import SavlaError
+from savla.utils.threads import passive_openmp_waits
 
 # Modules that add sub-commands, in the order they appear in ``savla --help``.
 COMMAND_MODULES = [
@@ -39,6 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    passive_openmp_waits()  # before anything imports torch
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")

@@ -42,6 +42,7 @@ from savla.models.spatial import (
 from savla.models.spatial.geometry import pointmap_in_first_view, relative_pose, rotation_angle
 from savla.utils.atomic import atomic_dir, atomic_write_bytes, atomic_write_text
 from savla.utils.run_dir import MetricsLogger, prepare_run_dir
+from savla.utils.threads import torch_threads
 
 log = logging.getLogger(__name__)
 
@@ -489,12 +490,11 @@ def evaluate_splits(model: SpatialPretrainModel, data: dict[str, SpatialDataset]
 
 def evaluate_run(cfg: SpatialPretrainConfig, out: str | Path, progress: bool = True) -> dict[str, Any]:
     """Re-evaluate the final checkpoint of a finished run (``--eval-only``); rewrites ``eval.json``."""
-    if cfg.num_threads:
-        torch.set_num_threads(cfg.num_threads)
     ckpt = Path(out) / "checkpoint"
-    model = load_spatial_pretrain_model(ckpt)
-    data = load_or_generate(cfg.data, progress=progress)
-    result = evaluate_splits(model, data, fit_baselines(data["train"], cfg.data.max_depth), cfg)
+    with torch_threads(cfg.num_threads):  # restored afterwards: later stages in this process keep their count
+        model = load_spatial_pretrain_model(ckpt)
+        data = load_or_generate(cfg.data, progress=progress)
+        result = evaluate_splits(model, data, fit_baselines(data["train"], cfg.data.max_depth), cfg)
     result["checkpoint"] = str(ckpt)
     atomic_write_text(Path(out) / "eval.json", json.dumps(result, indent=2) + "\n")
     return result
@@ -558,10 +558,14 @@ def pretrain(
     (latest resumable state), ``OUT/eval.json`` and the run files; returns the final evaluation
     with the checkpoint path. ``stop_after=k`` stops after step k with a resumable
     checkpoint and no final evaluation (an interruption on purpose; returns ``{"step": k}``).
+    ``cfg.num_threads`` holds for the call only; the process's thread count is restored afterwards
+    (the quickstart's later stages run in the same process).
     """
-    if cfg.num_threads:
-        torch.set_num_threads(cfg.num_threads)
-    out = Path(out)
+    with torch_threads(cfg.num_threads):
+        return _pretrain(cfg, Path(out), resume, progress, stop_after)
+
+
+def _pretrain(cfg: SpatialPretrainConfig, out: Path, resume: bool, progress: bool, stop_after: int | None) -> dict[str, Any]:
     resume_dir = out / "resume"
     if resume and not resume_dir.is_dir():
         raise SavlaError(f"--resume given but '{resume_dir}' does not exist; start without --resume")
