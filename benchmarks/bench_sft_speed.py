@@ -8,7 +8,8 @@ checkpoint; the feature cache is built once, then loaded) into a scratch folder.
 from the ``time/steps_per_s`` (and ``time/cpu_s_per_step``: CPU seconds of all threads, which other
 jobs on a shared machine disturb less) that SFT logs every ``log_every`` steps, with the first
 window left out (one-off set-up costs). Prints one row per repeat with the machine's load average before it,
-then one JSON line (median rate, the repeats, the final training losses, threads, CPU model).
+then one JSON line (median rate, the repeats, the final training losses, threads, OpenMP wait
+policy, CPU model).
 """
 
 from __future__ import annotations
@@ -22,11 +23,15 @@ import tempfile
 import time
 from pathlib import Path
 
-import torch
+from savla.utils.threads import passive_openmp_waits
 
-from savla import config as config_lib
-from savla.train.sft import SFTConfig, run_sft
-from savla.utils.run_dir import read_metrics
+passive_openmp_waits()  # as the savla CLI does, before torch loads libgomp (an explicit OMP_WAIT_POLICY wins)
+
+import torch  # noqa: E402
+
+from savla import config as config_lib  # noqa: E402
+from savla.train.sft import SFTConfig, run_sft  # noqa: E402
+from savla.utils.run_dir import read_metrics  # noqa: E402
 
 
 def cpu_model() -> str:
@@ -74,7 +79,8 @@ def main() -> None:
     print(json.dumps({"steps_per_s_median": round(statistics.median(rates), 3), "steps_per_s": [round(x, 3) for x in rates],
                       "cpu_ms_per_step": [x and round(x, 1) for x in cpus],
                       "final_train_loss": [round(x, 5) for x in losses], "batch_size": cfg.batch_size,
-                      "torch_threads": torch.get_num_threads(), "cpu": cpu_model()}))
+                      "torch_threads": torch.get_num_threads(), "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
+                      "cpu": cpu_model()}))
 
 
 if __name__ == "__main__":
