@@ -53,6 +53,15 @@ def _cfg(*extra: str) -> SFTConfig:
     return resolve(SFTConfig, None, [*TINY, *extra])
 
 
+def _lines(run: Path) -> list[dict]:
+    return [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+
+
+def _untimed(run: Path) -> list[dict]:
+    """Logged metrics without wall-clock rates (those legitimately differ between runs)."""
+    return [{k: v for k, v in x.items() if not k.startswith("time/")} for x in _lines(run)]
+
+
 def test_schedule_warms_up_then_decays() -> None:
     f = lr_lambda(_cfg("steps=100", "warmup_steps=10", "min_lr_ratio=0.1"))
     assert f(0) == pytest.approx(0.1) and f(9) == pytest.approx(1.0)
@@ -84,9 +93,42 @@ def test_resume_continues_exactly(demo_file: Path, tmp_path: Path) -> None:
     wa = load_file(str(Path(straight["checkpoint"]) / "model.safetensors"))
     wb = load_file(str(Path(resumed["checkpoint"]) / "model.safetensors"))
     assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
-    la = [json.loads(x) for x in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
-    lb = [json.loads(x) for x in (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()]
+    la, lb = _untimed(tmp_path / "a"), _untimed(tmp_path / "b")
     assert la == lb
+    assert all(x["time/steps_per_s"] > 0 for x in _lines(tmp_path / "a") if "train/loss" in x)
+
+
+def test_bf16_steps_train_close_to_fp32_and_resume_exactly(demo_file: Path, tmp_path: Path) -> None:
+    cfg = _cfg("steps=6", "ckpt_every=2", "lr=0.003", "precision=bf16", "val_every=0")
+    straight = run_sft(cfg, [str(demo_file)], tmp_path / "a")
+    run_sft(cfg, [str(demo_file)], tmp_path / "b", stop_at=3)
+    resumed = run_sft(cfg, [str(demo_file)], tmp_path / "b", resume=True)
+    wa = load_file(str(Path(straight["checkpoint"]) / "model.safetensors"))
+    wb = load_file(str(Path(resumed["checkpoint"]) / "model.safetensors"))
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+    assert all(v.dtype == torch.float32 for v in wa.values())  # weights stay float32
+    fp32 = run_sft(_cfg("steps=6", "lr=0.003", "precision=fp32", "val_every=0"), [str(demo_file)], tmp_path / "c")
+    assert straight["final_loss"] != fp32["final_loss"]  # bf16 did run ...
+    assert straight["final_loss"] == pytest.approx(fp32["final_loss"], rel=0.05)  # ... close to fp32
+
+
+def test_bf16_run_fills_the_instruction_cache_in_fp32(demo_file: Path, tmp_path: Path) -> None:
+    from savla.models.policy import _shared_minilm
+
+    run_sft(_cfg("steps=1", "precision=bf16", "val_every=0", "policy.max_lang_tokens=11"), [str(demo_file)], tmp_path / "run")
+    encoder = _shared_minilm(11)  # the process-wide encoder the run used (a fresh one: no other test uses 11 tokens)
+    for text, cached in encoder._cache.items():
+        assert cached.dtype == torch.float32 and torch.equal(cached, encoder._embed_one(text))
+
+
+def test_precision_auto_is_fp32_off_cpu_and_explicit_values_stay() -> None:
+    from savla.train.sft import step_precision
+
+    assert step_precision(_cfg("precision=auto", "device=cuda")) == "fp32"
+    assert step_precision(_cfg("precision=bf16")) == "bf16" and step_precision(_cfg("precision=fp32")) == "fp32"
+    assert step_precision(_cfg("precision=auto")) in ("fp32", "bf16")
+    with pytest.raises(SavlaError, match="precision"):
+        _cfg("precision=fp16")
 
 
 def test_stop_after_ends_with_the_final_policy_of_a_longer_schedule(demo_file: Path, tmp_path: Path) -> None:

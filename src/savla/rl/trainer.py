@@ -12,6 +12,7 @@ import dataclasses
 import json
 import logging
 import math
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -157,7 +158,16 @@ def _public(metrics: dict[str, float]) -> dict[str, float]:
 
 
 def train_rl(cfg: RLConfig, init: str | Path | None, out: str | Path, resume: bool = False) -> dict[str, Any]:
-    """Run (or resume) RL fine-tuning into ``out``; returns final metrics and the checkpoint path."""
+    """Run (or resume) RL fine-tuning into ``out``; returns final metrics and the checkpoint path.
+
+    Besides the stage times of :func:`~savla.rl.ppo.train_iteration`, every iteration logs
+    ``time/iteration_s``: the wall time since the previous iteration's metrics were computed, so it
+    holds that iteration's logging and checkpoint too, and the iterations' times add up to the run
+    less its start-up and the last checkpoint. ``time/env_steps_per_s_total`` is the iteration's
+    env steps over it; the first iteration of a process also logs ``time/startup_s`` (from this
+    call to its start: loading, building the envs, the collector's and the learner's set-up).
+    """
+    called = time.perf_counter()
     out = Path(out)
     ckpt_root = out / "checkpoints"
     saved_cfg, cfg = cfg, dataclasses.replace(cfg, device=str(resolve_device(cfg.device)))  # the run folder keeps `auto`
@@ -201,6 +211,8 @@ def train_rl(cfg: RLConfig, init: str | Path | None, out: str | Path, resume: bo
         metrics = json.loads((ckpt_path / "state.json").read_text()).get("metrics", {})
     recoveries = nonfinite_streak = 0
     bar = tqdm(total=cfg.iterations, initial=start, desc="rl", unit="it", mininterval=10)
+    mark = time.perf_counter()  # where the next iteration's wall time starts
+    startup: float | None = mark - called
     try:
         it = start
         while it < cfg.iterations:
@@ -214,7 +226,11 @@ def train_rl(cfg: RLConfig, init: str | Path | None, out: str | Path, resume: bo
                                      f"fix the cause, then `savla train rl --out {out} --resume`") from err
                 log.warning("%s; rewinding to %s (%d/%d)", err, ckpt, recoveries, cfg.engine.max_restarts)
                 it = rewind(parts, ckpt, cfg.device, logger)
+                mark = time.perf_counter()
                 continue
+            now = time.perf_counter()
+            metrics.update(iteration_times(metrics, now - mark, startup))
+            mark, startup = now, None
             logger.log(it, metrics)
             log.info("%s", iteration_line(it, metrics))
             bar.update(1)
@@ -263,6 +279,17 @@ def nonfinite_message(streak: int, checkpoint: Path | None, out: Path) -> str:
         return f"{head}, before any checkpoint was written; fix the cause (e.g. a lower ppo.lr_policy) and start again"
     return (f"{head}; the last good checkpoint is {checkpoint}: fix the cause (e.g. a lower ppo.lr_policy in "
             f"{out / 'config.yaml'}), then `savla train rl --out {out} --resume`")
+
+
+def iteration_times(metrics: dict[str, float], wall: float, startup: float | None) -> dict[str, float]:
+    """``time/*`` keys of one iteration of ``wall`` seconds: its end-to-end env rate and the part
+    spent outside the rollout and the update (advantages, logging, checkpoint, bookkeeping)."""
+    out = {"time/iteration_s": wall,
+           "time/other_s": wall - metrics.get("time/rollout_s", 0.0) - metrics.get("time/update_s", 0.0),
+           "time/env_steps_per_s_total": metrics.get("rollout/env_steps", 0.0) / max(wall, 1e-9)}
+    if startup is not None:
+        out["time/startup_s"] = startup
+    return out
 
 
 def rewind(parts: RLParts, ckpt: Path, device: str, logger: MetricsLogger) -> int:
