@@ -49,7 +49,7 @@ def test_exported_policy_is_used_hash_checked_and_tampering_is_refused(tmp_path)
     _, _ = _run(tmp_path / "a", "--from-scratch", "--export-policy", str(ship))
     prov = json.loads((ship / "PROVENANCE.json").read_text())
     assert prov["command"].startswith("savla quickstart") and "--export-policy" in prov["command"]
-    assert {"sft", "spatial", "demos", "seed", "files"} <= set(prov) and len(prov["demos"]["sha256"]) == 64
+    assert {"sft", "spatial", "demos", "seed", "files", "code"} <= set(prov) and len(prov["demos"]["sha256"]) == 64
     assert "model.safetensors" in prov["files"] and any(f.startswith("spatial/") for f in prov["files"])
     summary, log = _run(tmp_path / "b", f"policy={ship}")
     assert summary["policy"] == str(ship)

@@ -129,6 +129,7 @@ def trained_policy(cfg: QuickstartConfig, stages: Stages) -> tuple[str, dict[str
                     lambda d: run_sft(sft_cfg, [str(demo_file)], d))
     prov = {
         "produced_by": "savla quickstart --from-scratch",
+        "code": source_revision(),
         "quickstart": config_lib.to_dict(cfg),
         "sft": config_lib.to_dict(sft_cfg),
         "spatial": config_lib.to_dict(sp_cfg),
@@ -139,6 +140,19 @@ def trained_policy(cfg: QuickstartConfig, stages: Stages) -> tuple[str, dict[str
         "sft_result": {k: sft.get(k) for k in ("final_loss", "val_loss", "steps") if k in sft},
     }
     return str(sft["checkpoint"]), prov
+
+
+def source_revision() -> str:
+    """The git commit of the code that trains (with ``+dirty`` for uncommitted changes), or ``unknown``."""
+    import subprocess
+
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO_ROOT, capture_output=True, text=True, timeout=10, check=True)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=REPO_ROOT, capture_output=True,
+                               text=True, timeout=10, check=True)
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
 
 
 def export_policy(checkpoint: str, dest: str | Path, provenance: dict[str, Any], command: str) -> Path:
