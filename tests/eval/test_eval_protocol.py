@@ -76,9 +76,11 @@ def test_videos_are_spread_over_the_set():
 class _StillPolicy:
     """Holds still: every episode runs to its step limit and fails."""
 
-    cfg = SimpleNamespace(n_exec=2)
+    cfg = SimpleNamespace(n_exec=2, horizon=4, action_dim=7)
+    device = "cpu"
 
-    def act(self, obs):
+    def act(self, obs, noise=None):
+        assert noise is not None and noise.shape == (len(obs["instruction"]), 4, 7)  # x_1 from the episodes' generators
         return np.zeros((len(obs["instruction"]), 4, 7), dtype=np.float32)
 
 
@@ -136,9 +138,9 @@ def test_run_evaluation_pins_the_policy_thread_count(tmp_path, threads):
     seen = []
 
     class Counting(_StillPolicy):
-        def act(self, obs):
+        def act(self, obs, noise=None):
             seen.append(torch.get_num_threads())
-            return super().act(obs)
+            return super().act(obs, noise)
 
     cfg = EvalConfig(tasks=["left-cube-plate"], perturb="camera:1", samples_per_cell=1, num_envs=1, image_size=16,
                      max_steps=2, videos=0, out_dir=str(tmp_path), torch_threads=threads)

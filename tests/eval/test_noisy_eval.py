@@ -154,3 +154,22 @@ def test_cli_eval_with_policy_noise(tmp_path, capsys):
     assert len(err.splitlines()) == 1 and "evaluate it with noise=ode" in err
     assert main([*args, "noise=sampled"]) == 2
     assert "must be one of ['ode', 'policy']" in capsys.readouterr().err
+
+
+def test_ode_evaluation_replays_whatever_the_process_drew_before(tmp_path):
+    """x_1 of the deterministic chain comes from each episode's own generator, so the same
+    evaluation gives the same actions after unrelated draws from torch's global stream."""
+    from savla.eval.runner import SeededODEActor
+
+    policy = tiny_policy(seed=0)
+    obs = fake_obs(3)
+    torch.manual_seed(0)
+    first = SeededODEActor(policy).act(obs, [11, 12, None])
+    torch.randn(1000)  # another evaluation, a training step, ... moved the global stream
+    again = SeededODEActor(policy).act(obs, [11, 12, None])
+    np.testing.assert_array_equal(first, again)
+    assert not np.allclose(first[0], first[1])  # two episodes, two x_1
+    order = [1, 0, 2]  # the same two episodes dealt to the other workers
+    moved = {k: (v[order] if isinstance(v, np.ndarray) else tuple(v[i] for i in order)) for k, v in obs.items()}
+    swapped = SeededODEActor(policy).act(moved, [12, 11, None])
+    np.testing.assert_allclose(swapped[1], first[0], atol=1e-5)

@@ -43,7 +43,9 @@ class EvalWorker:
         from savla.engines.transfer import unpack_policy
 
         self.policy = unpack_policy(policy_pack)
-        self.act: Callable[..., Any] = lambda obs, episodes: self.policy.act(obs)
+        from savla.eval.runner import SeededODEActor
+
+        self.act: Callable[..., Any] = SeededODEActor(self.policy).act
         if exploration is not None:
             from savla.rl.explore import ExplorationActor  # the chain sampler lives in rl
 

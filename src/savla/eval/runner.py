@@ -25,6 +25,7 @@ from savla.utils.threads import torch_threads
 from savla.eval.summary import breakdown_table, ci_text, family_table, summarize
 from savla.utils.atomic import atomic_write_text
 from savla.utils.device import check_device, resolve_device
+from savla.utils.seeding import EpisodeGenerators
 
 log = logging.getLogger(__name__)
 
@@ -240,7 +241,7 @@ def _actor(cfg: EvalConfig, policy: Any, noise_run: str | Path) -> tuple[Any, An
     if cfg.noise == "ode":
         if noise_run:
             raise ValueError("noise_run applies to noise=policy only")
-        return (lambda obs, episodes: policy.act(obs)), None, {"mode": "ode"}
+        return SeededODEActor(policy).act, None, {"mode": "ode"}
     if not cfg.checkpoint:
         raise SavlaError("noise=policy needs checkpoint=DIR (its RL noise head and run config)")
     from savla.rl.explore import ExplorationActor, read_exploration  # the chain sampler and RL checkpoints live in rl
@@ -249,9 +250,29 @@ def _actor(cfg: EvalConfig, policy: Any, noise_run: str | Path) -> tuple[Any, An
     return ExplorationActor(policy, exploration).act, exploration, exploration.describe()
 
 
+class SeededODEActor:
+    """``act(obs, episodes)`` of the deterministic chain whose x_1 comes from each episode's own
+    generator (:mod:`savla.utils.seeding`): an evaluation replays exactly, whatever the process
+    ran before it (torch's global stream would carry that history into every x_1)."""
+
+    def __init__(self, policy: Any) -> None:
+        self.policy = policy
+        self.generators = EpisodeGenerators()
+
+    def act(self, obs: dict[str, Any], episodes: list[int | None]) -> np.ndarray:
+        import torch
+
+        cfg = self.policy.cfg
+        x_1 = torch.zeros(len(episodes), cfg.horizon, cfg.action_dim)  # (B, H, A); idle workers get zeros
+        for b, gen in enumerate(self.generators.for_batch(episodes)):
+            if gen is not None:
+                x_1[b] = torch.randn(cfg.horizon, cfg.action_dim, generator=gen)
+        return self.policy.act(obs, noise=x_1.to(self.policy.device))
+
+
 def _noise_text(info: dict[str, Any]) -> str:
     if info["mode"] == "ode":
-        return "deterministic ODE (`noise=ode`)"
+        return "deterministic ODE (`noise=ode`), x_1 of each episode seeded by its env seed"
     return (f"sampled with the RL exploration noise (`noise=policy`): {info['noise']}, training step {info['train_step']}, "
             f"{info['stochastic_steps']} step(s) stochastic, from {info['source']}; each episode's noise seeded by its env seed")
 

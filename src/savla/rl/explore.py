@@ -36,6 +36,7 @@ from savla.errors import SavlaError
 from savla.models.noise import ExplorationNoise, NoiseConfig
 from savla.rl.chain import StochasticSteps, sample_chain
 from savla.rl.rollout import take_obs
+from savla.utils.seeding import EpisodeGenerators, episode_generator  # noqa: F401 (episode_generator: re-exported)
 
 HEADS_FILE, STATE_FILE, RUN_CONFIG = "heads.safetensors", "state.json", "config.yaml"
 
@@ -94,12 +95,6 @@ def read_exploration(checkpoint: str | Path, policy: Any, noise_run: str | Path 
     return Exploration(noise, head, 0, steps, f"{noise_run} at its start (iteration 0)")
 
 
-def episode_generator(key: int) -> torch.Generator:
-    """The chain-noise generator of the episode with env seed ``key`` (decorrelated from that seed)."""
-    state = np.random.SeedSequence([int(key), 0x5A7A]).generate_state(1, dtype=np.uint64)[0]
-    return torch.Generator().manual_seed(int(state))
-
-
 class ExplorationActor:
     """``act(obs, episodes)`` for :func:`savla.eval.evaluate.evaluate`: one sampled chain per worker,
     drawn from the generator of the episode it plays."""
@@ -110,7 +105,7 @@ class ExplorationActor:
         self.noise = ExplorationNoise(exploration.noise, int(policy.cfg.width), int(policy.cfg.action_dim))
         self.noise.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in exploration.head.items()}, strict=True)
         self.noise.eval()
-        self.generators: dict[int, torch.Generator] = {}
+        self.generators = EpisodeGenerators()
 
     @torch.no_grad()
     def act(self, obs: dict[str, Any], episodes: list[int | None]) -> np.ndarray:
@@ -121,13 +116,11 @@ class ExplorationActor:
         ``num_envs`` and Ray shards (a batched matmul may round differently with the batch size).
         """
         policy, ex = self.policy, self.exploration
-        self.generators = {k: g for k, g in self.generators.items() if k in episodes}  # finished episodes' go
         cfg = policy.cfg
         out = torch.zeros(len(episodes), cfg.horizon, cfg.action_dim)  # (B, H, A) normalised
-        for b, key in enumerate(episodes):
-            if key is None:
+        for b, gen in enumerate(self.generators.for_batch(episodes)):
+            if gen is None:
                 continue
-            gen = self.generators.setdefault(key, episode_generator(key))
             prefix = policy.encode_prefix(policy.preprocess(take_obs(obs, [b])))  # (1, ...)
             sample = sample_chain(policy, self.noise, prefix, batch=1, n_exec=int(cfg.n_exec),
                                   train_step=ex.train_step, stochastic_steps=ex.stochastic_steps, generator=gen)
