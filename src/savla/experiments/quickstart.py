@@ -55,10 +55,10 @@ class QuickstartConfig:
                                                               "val_every=500", "ckpt_every=500", "final_eval_episodes=0"])
     """From scratch: a fused SFT run stopped at a third of its schedule: a policy that solves some starts, not all."""
     rl_preset: str = "configs/rl/scan_dense.yaml"
-    rl_overrides: list[str] = field(default_factory=lambda: ["iterations=25", "rollout.num_envs=48", "rollout.max_steps=100",
+    rl_overrides: list[str] = field(default_factory=lambda: ["iterations=35", "rollout.num_envs=48", "rollout.max_steps=100",
                                                              "ppo.lr_policy=1.0e-4"])
-    """25 iterations of 48 envs x 100 steps (about 20 s each on 2 cores), at a larger step than the preset's 3e-5:
-    measured +21.5 points on the training starts from the shipped policy (docs/results/rl.md)."""
+    """35 iterations of 48 envs x 100 steps (about 14 s each on 2 quiet cores), at a larger step than the preset's 3e-5:
+    on a fresh clone 25 of them gave +18.1 points on the training starts (docs/results/rl.md)."""
     rl_perturb: list[str] = field(default_factory=lambda: ["none"])  # training cells of the RL starts
     train_starts: int = 12  # pinned RL starts per task and cell
     plays: int = 3  # evaluation plays of every training start (each with its own flow noise)
