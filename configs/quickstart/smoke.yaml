@@ -1,6 +1,6 @@
 # Seconds-scale wiring check of the whole main job from scratch (used by the tests): every stage
 # runs, none learns anything useful. The real main job is `savla quickstart` with its defaults.
-policy: ""
+sft_policy: ""
 tasks: [left-cube-plate]
 demo_episodes: 4
 spatial_overrides: [steps=2, data.train_samples=8, data.test_samples=4, batch_size=4, ckpt_every=1]

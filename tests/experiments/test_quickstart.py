@@ -51,12 +51,12 @@ def test_exported_policy_is_used_hash_checked_and_tampering_is_refused(tmp_path)
     assert prov["command"].startswith("savla quickstart") and "--export-policy" in prov["command"]
     assert {"sft", "spatial", "demos", "seed", "files", "code"} <= set(prov) and len(prov["demos"]["sha256"]) == 64
     assert "model.safetensors" in prov["files"] and any(f.startswith("spatial/") for f in prov["files"])
-    summary, log = _run(tmp_path / "b", f"policy={ship}")
+    summary, log = _run(tmp_path / "b", f"sft_policy={ship}")
     assert summary["policy"] == str(ship)
     assert "[sft]" not in log and "[demos]" not in log and "[rl] done" in log
     with open(ship / "norm_stats.json", "a") as f:
         f.write(" ")
     cmd = [sys.executable, "-m", "savla.cli.main", "quickstart", "--config", str(ROOT / "configs/quickstart/smoke.yaml"),
-           f"out_dir={tmp_path / 'c'}", f"policy={ship}"]
+           f"out_dir={tmp_path / 'c'}", f"sft_policy={ship}"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=dict(os.environ, OMP_NUM_THREADS="1"))
     assert proc.returncode == 2 and "do not match their hashes" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1

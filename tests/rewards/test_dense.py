@@ -74,16 +74,18 @@ def test_closed_form_shaping_and_clip():
     obj, dest = [0.0, 0.0, 0.0], [1.0, 0.0, 0.0]
     start = _geom([0.2, 0, 0], obj, dest, 1.0)
     steps = [_geom([0.1, 0, 0], obj, dest, 1.0), _geom([0.3, 0, 0], obj, dest, 1.0), _geom([0.15, 0, 0], obj, dest, 1.0)]
-    rewards, _, infos = run([start, *steps])
+    rewards, _, infos = run([start, *steps], DenseRewardConfig(clip=None))
     # reach progress p = 1 - clip(d_ro / 0.2, 0, 1): 0 -> 0.5 -> 0 (clipped at 1.5) -> 0.25
     np.testing.assert_allclose(rewards, [0.15, -0.15, 0.075], atol=1e-6)
     np.testing.assert_allclose([i["progress"] for i in infos], [0.5, 0.0, 0.25], atol=1e-6)
     clipped, _, _ = run([start, *steps], DenseRewardConfig(clip=0.1))
     np.testing.assert_allclose(clipped, [0.1, -0.1, 0.075], atol=1e-6)
-    scaled, _, _ = run([start, *steps], DenseRewardConfig(lambda_=1.0))
+    default, _, _ = run([start, *steps])  # the method's clip of 0.1 is the default
+    np.testing.assert_allclose(default, clipped, atol=1e-9)
+    scaled, _, _ = run([start, *steps], DenseRewardConfig(lambda_=1.0, clip=None))
     np.testing.assert_allclose(scaled, [0.5, -0.5, 0.25], atol=1e-6)
     # a start closer than min_ref is normalised by min_ref: 0.01 -> 0 is half of the phase
-    near, _, _ = run([_geom([0.01, 0, 0], obj, dest, 1.0), _geom([0.0, 0, 0], obj, dest, 1.0)])
+    near, _, _ = run([_geom([0.01, 0, 0], obj, dest, 1.0), _geom([0.0, 0, 0], obj, dest, 1.0)], DenseRewardConfig(clip=None))
     np.testing.assert_allclose(near, [0.15], atol=1e-6)
 
 

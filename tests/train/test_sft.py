@@ -124,9 +124,12 @@ def test_bf16_run_fills_the_instruction_cache_in_fp32(demo_file: Path, tmp_path:
 def test_precision_auto_is_fp32_off_cpu_and_explicit_values_stay() -> None:
     from savla.train.sft import step_precision
 
-    assert step_precision(_cfg("precision=auto", "device=cuda")) == "fp32"
-    assert step_precision(_cfg("precision=bf16")) == "bf16" and step_precision(_cfg("precision=fp32")) == "fp32"
-    assert step_precision(_cfg("precision=auto")) in ("fp32", "bf16")
+    cpu, cuda, meta = torch.device("cpu"), torch.device("cuda"), torch.device("meta")
+    assert step_precision(_cfg("precision=auto"), meta) == "fp32"
+    if not torch.cuda.is_available():
+        assert step_precision(_cfg("precision=auto"), cuda) == "fp32"  # no GPU to ask: the safe choice
+    assert step_precision(_cfg("precision=bf16"), cpu) == "bf16" and step_precision(_cfg("precision=fp32"), cuda) == "fp32"
+    assert step_precision(_cfg("precision=auto"), cpu) in ("fp32", "bf16")
     with pytest.raises(SavlaError, match="precision"):
         _cfg("precision=fp16")
 

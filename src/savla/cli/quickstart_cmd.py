@@ -26,7 +26,7 @@ def run(args: argparse.Namespace) -> int:
 
     if args.export_policy and not args.from_scratch:
         raise SavlaError("--export-policy exports a policy trained here: add --from-scratch")
-    overrides = [*args.overrides, "policy="] if args.from_scratch else args.overrides
+    overrides = [*args.overrides, "sft_policy="] if args.from_scratch else args.overrides
     cfg = config_lib.resolve(QuickstartConfig, args.config, overrides)
     result = run_quickstart(cfg, export=args.export_policy)
     print(open(result["report"]).read())

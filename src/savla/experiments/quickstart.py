@@ -43,7 +43,7 @@ class QuickstartConfig:
     out_dir: str = "runs/quickstart"  # report and stage folders go here
     tasks: list[str] = field(default_factory=lambda: ["left-cube-plate", "right-cube-tray", "between-cube-plate", "can-left-plate"])
     image_size: int = 64
-    policy: str = "assets/quickstart/policy"
+    sft_policy: str = "assets/quickstart/policy"
     """SFT policy RL starts from: a folder with PROVENANCE.json (relative paths: from the working
     directory, else from the repository); empty = train it here (``--from-scratch``)."""
     demo_episodes: int = 240  # from scratch: scripted-expert episodes, spread evenly over the tasks
@@ -183,8 +183,8 @@ def run_quickstart(cfg: QuickstartConfig, export: str | Path | None = None) -> d
     stages = Stages(root / "stages")  # a reused stage reports the wall time it was computed in
 
     # 1. the fused SFT policy: shipped (hash-checked) or trained here ---------------------------
-    if cfg.policy and export is None:
-        sft_ckpt, provenance = shipped_policy(cfg.policy)
+    if cfg.sft_policy and export is None:
+        sft_ckpt, provenance = shipped_policy(cfg.sft_policy)
     else:
         sft_ckpt, provenance = trained_policy(cfg, stages)
         if export is not None:

@@ -300,7 +300,7 @@ def step_precision(cfg: SFTConfig, device: torch.device) -> str:
     if cfg.precision != "auto":
         return cfg.precision
     if device.type == "cuda":
-        return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
+        return "bf16" if torch.cuda.is_available() and torch.cuda.is_bf16_supported() else "fp32"
     if device.type != "cpu":
         return "fp32"
     try:
