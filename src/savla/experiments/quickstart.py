@@ -16,7 +16,6 @@ checked before it is used.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import shutil
@@ -29,6 +28,7 @@ from typing import Any
 from savla import config as config_lib
 from savla.errors import SavlaError
 from savla.experiments.cache import Stages
+from savla.models.spatial.source import file_sha256
 
 log = logging.getLogger(__name__)
 
@@ -87,7 +87,7 @@ def file_hashes(folder: Path) -> dict[str, str]:
     """sha256 of every file under ``folder`` (but the provenance record), by relative path."""
     out = {}
     for f in sorted(p for p in folder.rglob("*") if p.is_file() and p.name != PROVENANCE):
-        out[str(f.relative_to(folder))] = hashlib.sha256(f.read_bytes()).hexdigest()
+        out[str(f.relative_to(folder))] = file_sha256(f)
     return out
 
 
@@ -136,7 +136,7 @@ def trained_policy(cfg: QuickstartConfig, stages: Stages) -> tuple[str, dict[str
         "sft": config_lib.to_dict(sft_cfg),
         "spatial": config_lib.to_dict(sp_cfg),
         "seed": sft_cfg.seed,
-        "demos": {**demo_payload, "sha256": hashlib.sha256(demo_file.read_bytes()).hexdigest(),
+        "demos": {**demo_payload, "sha256": file_sha256(demo_file),
                   "expert_success_rate": demos.get("success_rate")},
         "spatial_encoder": {k: spatial.get(k) for k in ("abs_rel", "abs_rel_baseline") if k in spatial},
         "sft_result": {k: sft.get(k) for k in ("final_loss", "val_loss", "steps") if k in sft},
