@@ -154,6 +154,9 @@ def test_iteration_line_with_and_without_ended_episodes() -> None:
     ended = iteration_line(4, {"rollout/episodes": 3.0, "rollout/success_rate": 1 / 3, "rollout/return_mean": 2.5,
                                "rollout/dropped_episodes": 1.0, "train/approx_kl": 0.01, "train/nonfinite_skipped": 0.0})
     assert ended == "iter 4 success 0.333 return 2.500 (3 episodes) dropped 1 kl 0.0100"
+    with_starts = iteration_line(4, {"rollout/episodes": 3.0, "rollout/success_rate": 2 / 3, "rollout/start_success_rate": 0.5,
+                                     "rollout/return_mean": 2.5})
+    assert with_starts == "iter 4 start success 0.500, success 0.667 return 2.500 (3 episodes)"
     none = iteration_line(0, {"rollout/episodes": 0.0, "rollout/success_rate": math.nan, "rollout/return_mean": math.nan,
                               "rollout/success_any": 0.5})
     assert "nan" not in none and "no episode ended" in none and "success seen 0.500" in none

@@ -360,8 +360,12 @@ def iteration_line(it: int, metrics: dict[str, float]) -> str:
     """The log line of one iteration; a rollout in which no episode ended says so instead of 'nan'."""
     episodes = int(metrics.get("rollout/episodes", 0))
     if episodes:
-        line = (f"iter {it} success {metrics['rollout/success_rate']:.3f} return {metrics['rollout/return_mean']:.3f} "
-                f"({episodes} episodes)")
+        # success of every worker's first episode (one per start) first: the all-episodes rate counts a
+        # start that succeeds early several times in one iteration, so it reads higher than evaluations
+        start = metrics.get("rollout/start_success_rate", math.nan)
+        line = f"iter {it} " + (f"start success {start:.3f}, " if not math.isnan(start) else "")
+        line += (f"success {metrics['rollout/success_rate']:.3f} return {metrics['rollout/return_mean']:.3f} "
+                 f"({episodes} episodes)")
     else:
         line = f"iter {it} no episode ended, success seen {metrics.get('rollout/success_any', 0.0):.3f}"  # e.g. chunks_per_iter short of one
     if metrics.get("rollout/dropped_episodes"):
