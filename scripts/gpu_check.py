@@ -84,12 +84,8 @@ def rl_stage(policy: Any, envs: int, steps: int, device: torch.device) -> dict[s
     from savla.rl.ppo import PPO, PPOConfig
 
     policy.freeze_for_rl()
-    if hasattr(policy, "feat_dim"):  # pi0.5: the expert's features and the VLM's pooled tokens differ in width
-        feat, pooled = int(policy.feat_dim), int(policy.width)
-    else:
-        feat = pooled = int(policy.cfg.width)
-    noise = ExplorationNoise(NoiseConfig(mode="scan"), feat, policy.cfg.action_dim).to(device)
-    value = ValueHead(pooled).to(device)
+    noise = ExplorationNoise(NoiseConfig(mode="scan"), policy.feature_width, policy.cfg.action_dim).to(device)
+    value = ValueHead(policy.pooled_width).to(device)
     ppo = PPO(policy, noise, value, PPOConfig(update_epochs=1, num_minibatches=2), n_exec=policy.cfg.n_exec)
     gen, update_gen = torch.Generator().manual_seed(0), torch.Generator(device=device).manual_seed(1)
     observations = [fake_obs(policy, envs, seed) for seed in range(2)]

@@ -22,7 +22,7 @@ OPTIONAL_ROOTS = frozenset({
 # savla modules that import ray or lerobot at their top
 OPTIONAL_SAVLA = frozenset({
     "savla.rl.engines.cluster", "savla.rl.engines.learners", "savla.rl.engines.rollout_actor",
-    "savla.rl.engines.ray_engine", "savla.models.pi05.policy", "savla.models.pi05.checkpoint",
+    "savla.rl.engines.ray_engine", "savla.models.pi05.policy",
 })
 # torch must load after the CLI's passive_openmp_waits(), and the CLI imports this module first
 ORDERED = {"savla/utils/threads.py": frozenset({"torch"})}

@@ -39,6 +39,8 @@ class DoublePrefix:
 class DoublePolicy(nn.Module):
     """v = MLP(x_t, t, pooled obs) per action; each of the S chunk queries is independent."""
 
+    bf16_prefix = True  # encode_prefix takes bf16, as FlowMatchingPolicy's
+
     def __init__(self, cfg: DoubleConfig | None = None) -> None:
         super().__init__()
         self.cfg = cfg or DoubleConfig()

@@ -1,8 +1,9 @@
-"""Policy checkpoints: one folder, written atomically, loaded strictly.
+"""Policy checkpoints of every policy kind: one folder, written atomically, loaded strictly.
 
 Layout::
 
     DIR/config.json          {"format": ..., "policy": PolicyConfig as a dict, "env": EnvConfig as a dict}
+                             (pi0.5: "format": "savla-pi05-v1", "pi05": Pi05Config as a dict)
     DIR/model.safetensors    every weight except the frozen pretrained encoders
     DIR/norm_stats.json      action / proprio statistics (savla.data.stats)
     DIR/spatial/             fusion on: the frozen spatial encoder's own checkpoint folder
@@ -20,6 +21,12 @@ or mismatched is a one-line :class:`SavlaError`.
 ``env`` is the env settings the policy was trained with (:class:`savla.envs.EnvConfig`), so RL
 and evaluation play the env it expects (:func:`read_env_config`; folders from before it was
 recorded: the tabletop suite at ``policy.image_size``).
+
+The format names the policy's kind (:data:`FORMATS`): :func:`load_policy` builds the small
+:class:`~savla.models.policy.FlowMatchingPolicy` or LeRobot's pi0.5
+(:class:`~savla.models.pi05.policy.Pi05FlowPolicy`, which needs lerobot, a separate install) from
+it; a format it does not know is a one-line error, never a guess. A pi0.5 folder holds every
+weight the policy has now (``pi05.weights``, the released model it started from, is not re-read).
 """
 
 from __future__ import annotations
@@ -37,6 +44,7 @@ from savla.config import from_dict, to_dict
 from savla.data.stats import NormStats
 from savla.envs.config import EnvConfig
 from savla.errors import SavlaError
+from savla.models.pi05.config import Pi05Config
 from savla.models.policy import FlowMatchingPolicy, FlowPolicyBase, PolicyConfig
 from savla.models.spatial.source import SpatialSource, load_record, load_verified, save_record
 from savla.utils.atomic import atomic_dir
@@ -44,20 +52,24 @@ from savla.utils.weights import check_state_dict
 
 log = logging.getLogger(__name__)
 
-FORMAT = "savla-policy-v1"
+FORMAT = "savla-policy-v1"  # the small policy
+PI05_FORMAT = "savla-pi05-v1"
+FORMATS = {"small": (FORMAT, "policy"), "pi05": (PI05_FORMAT, "pi05")}  # policy kind -> (format, config key)
 CONFIG_FILE, WEIGHTS_FILE, STATS_FILE = "config.json", "model.safetensors", "norm_stats.json"
 _WARNED: set[str] = set()  # legacy fused checkpoints already warned about (once per folder and process)
 
 
 def save_policy(
-    policy: FlowMatchingPolicy, path: str | Path, extra_files: dict[str, bytes] | None = None, env: EnvConfig | None = None
+    policy: FlowPolicyBase, path: str | Path, extra_files: dict[str, bytes] | None = None, env: EnvConfig | None = None
 ) -> Path:
-    """Write the checkpoint folder ``path`` atomically (replacing an older version); returns ``path``.
+    """Write the checkpoint folder ``path`` of a policy of any kind atomically (replacing an older
+    version); returns ``path``.
 
     ``env``: the settings of the env the policy was trained in (None: not recorded; readers then
     take the tabletop suite at ``policy.image_size``)."""
     path = Path(path)
-    meta: dict[str, Any] = {"format": FORMAT, "policy": to_dict(policy.cfg)}
+    fmt, key = FORMATS[policy.kind]
+    meta: dict[str, Any] = {"format": fmt, key: to_dict(policy.cfg)}
     if env is not None:
         if env.image_size != policy.cfg.image_size:
             raise SavlaError(f"env image_size={env.image_size} but the policy takes {policy.cfg.image_size}-pixel images")
@@ -87,28 +99,45 @@ def read_policy_config(path: str | Path) -> PolicyConfig:
 
 
 def read_env_config(path: str | Path) -> EnvConfig:
-    """The env settings a checkpoint's policy was trained with (see :func:`save_policy`)."""
-    meta = read_checkpoint_meta(Path(path))
+    """The env settings a checkpoint's policy (of any kind) was trained with (see :func:`save_policy`)."""
+    kind, meta = read_policy_meta(Path(path))
     if "env" in meta:
         return from_dict(EnvConfig, meta["env"], prefix="env.")
-    return EnvConfig(image_size=read_policy_config(path).image_size)  # recorded before env settings were
+    image_size = meta[FORMATS[kind][1]].get("image_size", EnvConfig().image_size)
+    return EnvConfig(image_size=int(image_size))  # recorded before env settings were
+
+
+def _read_config_json(path: Path, kind: str) -> Any:
+    if not path.is_dir():
+        raise SavlaError(f"{kind} checkpoint '{path}' does not exist (expected a folder with {CONFIG_FILE})")
+    try:
+        return json.loads((path / CONFIG_FILE).read_text())
+    except FileNotFoundError:
+        raise SavlaError(f"{kind} checkpoint '{path}' has no {CONFIG_FILE}; it is not a savla policy folder") from None
+    except json.JSONDecodeError:
+        raise SavlaError(f"{kind} checkpoint '{path}' has a corrupt {CONFIG_FILE}; re-save or retrain it") from None
 
 
 def read_checkpoint_meta(path: Path, fmt: str = FORMAT, key: str = "policy", kind: str = "policy") -> dict[str, Any]:
     """A checkpoint folder's config.json, checked to be in ``fmt`` with its config under ``key``;
     anything else is a one-line error naming the ``kind`` of checkpoint (``policy``, ``pi0.5``)."""
-    if not path.is_dir():
-        raise SavlaError(f"{kind} checkpoint '{path}' does not exist (expected a folder with {CONFIG_FILE})")
-    cfg_file = path / CONFIG_FILE
-    try:
-        meta = json.loads(cfg_file.read_text())
-    except FileNotFoundError:
-        raise SavlaError(f"{kind} checkpoint '{path}' has no {CONFIG_FILE}; it is not a savla policy folder") from None
-    except json.JSONDecodeError:
-        raise SavlaError(f"{kind} checkpoint '{path}' has a corrupt {CONFIG_FILE}; re-save or retrain it") from None
+    meta = _read_config_json(path, kind)
     if not isinstance(meta, dict) or meta.get("format") != fmt or not isinstance(meta.get(key), dict):
         raise SavlaError(f"{kind} checkpoint '{path}' is not in format {fmt}; re-save it with this version of savla")
     return meta
+
+
+def read_policy_meta(path: Path) -> tuple[str, dict[str, Any]]:
+    """(policy kind, config.json) of a checkpoint folder of any kind; a format this version does
+    not know is a one-line error naming the ones it does."""
+    meta = _read_config_json(path, "policy")
+    fmt = meta.get("format") if isinstance(meta, dict) else None
+    kind = next((k for k, (f, _) in FORMATS.items() if f == fmt), None)
+    if kind is None:
+        known = ", ".join(f"{f} ({k})" for k, (f, _) in FORMATS.items())
+        raise SavlaError(f"policy checkpoint '{path}' has format {fmt!r}, which this version of savla does not know "
+                         f"(known: {known}); re-save it with this version of savla")
+    return kind, read_checkpoint_meta(path, *FORMATS[kind], kind="policy" if kind == "small" else "pi0.5")
 
 
 def read_weights(path: Path, kind: str = "policy") -> dict[str, torch.Tensor]:
@@ -122,16 +151,44 @@ def read_weights(path: Path, kind: str = "policy") -> dict[str, torch.Tensor]:
         raise SavlaError(f"{kind} checkpoint '{path}' has a corrupt {WEIGHTS_FILE} ({exc}); re-save or retrain it") from None
 
 
-def load_policy(path: str | Path, device: str | torch.device = "cpu") -> FlowMatchingPolicy:
-    """Re-build a policy from its folder; every saved weight must match exactly (strict)."""
+def build_policy(cfg: PolicyConfig | Pi05Config, stats: NormStats | None = None, spatial_encoder: Any = None,
+                 spatial_source: SpatialSource | None = None, load_weights: bool = True) -> Any:
+    """A fresh policy of the kind ``cfg`` configures (the small one, or pi0.5 when lerobot is
+    installed). ``load_weights=False``: pi0.5 skips ``pi05.weights`` (the caller brings weights)."""
+    if isinstance(cfg, PolicyConfig):
+        return FlowMatchingPolicy(cfg, stats, spatial_encoder, spatial_source)
+    from savla.models.pi05.policy import Pi05FlowPolicy  # lerobot: the pi0.5 extra; a SavlaError saying how to install it
+
+    return Pi05FlowPolicy(cfg, stats, spatial_encoder, spatial_source, load_weights=load_weights)
+
+
+def load_policy(path: str | Path, device: str | torch.device = "cpu") -> Any:
+    """Re-build a policy of the kind its folder records; every saved weight must match exactly (strict)."""
     path = Path(path)
-    meta = read_checkpoint_meta(path)
-    cfg = from_dict(PolicyConfig, meta["policy"], prefix="policy.")
+    kind, meta = read_policy_meta(path)
     stats = NormStats.load(path / STATS_FILE)
+    if kind == "pi05":
+        return _load_pi05(path, meta, stats).to(device).eval()
+    cfg = from_dict(PolicyConfig, meta["policy"], prefix="policy.")
     state = read_weights(path)
     policy = FlowMatchingPolicy(cfg, stats, *_spatial_of(cfg, meta, path))
     load_weights_strict(policy, state, str(path))
     return policy.to(device).eval()
+
+
+def _load_pi05(path: Path, meta: dict[str, Any], stats: NormStats) -> Any:
+    cfg = from_dict(Pi05Config, meta["pi05"], prefix="pi05.")
+    state = read_weights(path, "pi0.5")
+    encoder, source = None, None
+    if cfg.fusion == "on":
+        source = load_record(meta.get("spatial"), path)
+        encoder = load_verified(source, f"pi0.5 checkpoint '{path}'")
+    policy = build_policy(cfg, stats, encoder, source, load_weights=False)
+    dtypes = {k: v.dtype for k, v in policy.saved_state_dict().items()}
+    if any(v.dtype != dtypes.get(k, v.dtype) for k, v in state.items()):
+        raise SavlaError(f"pi0.5 checkpoint '{path}' holds weights of another dtype than pi05.dtype={cfg.dtype}")
+    load_weights_strict(policy, state, str(path), kind="pi0.5", hint="it was saved by another pi0.5 configuration")
+    return policy
 
 
 def _spatial_of(cfg: PolicyConfig, meta: dict[str, Any], path: Path) -> tuple[Any, SpatialSource | None]:
@@ -154,17 +211,18 @@ def _spatial_of(cfg: PolicyConfig, meta: dict[str, Any], path: Path) -> tuple[An
     return load_verified(source, f"policy checkpoint '{path}'"), source
 
 
-def check_same_spatial(policy: FlowMatchingPolicy, path: str | Path) -> None:
+def check_same_spatial(policy: FlowPolicyBase, path: str | Path) -> None:
     """Fail unless ``policy`` runs on the spatial encoder stored in checkpoint ``path`` (a resumed
     run must not continue on an encoder retrained in place since it started)."""
     path = Path(path)
-    meta = read_checkpoint_meta(path)
+    kind, meta = read_policy_meta(path)
     if policy.spatial is None or "spatial" not in meta:
         return
     stored = load_verified(load_record(meta["spatial"], path), f"policy checkpoint '{path}'").state_dict()
     own = policy.spatial.state_dict()
     if stored.keys() != own.keys() or not all(torch.equal(stored[k], own[k].cpu()) for k in own):
-        raise SavlaError(f"the spatial encoder at policy.spatial_checkpoint={policy.cfg.spatial_checkpoint} is not the one "
+        key = FORMATS[kind][1]
+        raise SavlaError(f"the spatial encoder at {key}.spatial_checkpoint={policy.cfg.spatial_checkpoint} is not the one "
                          f"checkpoint '{path}' was trained on; restore it (a copy is in {path / 'spatial'}) or start a new run")
 
 

@@ -21,7 +21,7 @@ import logging
 from collections.abc import Sequence
 from dataclasses import dataclass, field, fields
 from functools import lru_cache
-from typing import TYPE_CHECKING, Any, Literal, TypeVar
+from typing import TYPE_CHECKING, Any, ClassVar, Literal, TypeVar
 
 import numpy as np
 import torch
@@ -158,12 +158,29 @@ class FlowPolicyBase(nn.Module):
     """What every savla policy (this one, pi0.5) shares around its own prefix and expert: action
     and state normalisation, which weights are saved and trained, observation batching, ``act``.
 
-    A subclass sets ``cfg`` (views, action/proprio dims and norms), ``spatial`` (or None) and
-    implements ``frozen_pretrained_prefixes``, ``trainable_expert_parameters``, ``encode_prefix``,
-    ``sample`` and the ``device`` property."""
+    A subclass sets ``kind`` (the name checkpoints record, :mod:`savla.models.checkpoint`), ``cfg``
+    (views, action/proprio dims and norms), ``spatial`` (or None) and implements
+    ``frozen_pretrained_prefixes``, ``trainable_expert_parameters``, ``encode_prefix``, ``sample``
+    and the ``device``, ``pooled_width`` and ``feature_width`` properties."""
 
+    kind: ClassVar[str]
+    bf16_prefix: ClassVar[bool] = False
+    """``encode_prefix(batch, bf16=True)`` runs the frozen prefix under bfloat16 (RL rollouts)."""
     cfg: Any
     spatial: nn.Module | None
+
+    @property
+    def pooled_width(self) -> int:
+        """Width of ``Prefix.pooled``, what the value head reads (sizes it in RL, eval, resume)."""
+        raise NotImplementedError
+
+    @property
+    def feature_width(self) -> int:
+        """Width of the expert features ``expert_velocity`` returns, what learned noise heads read."""
+        raise NotImplementedError
+
+    def cache_instructions(self, instructions: list[str]) -> None:
+        """Precompute whatever the prefix derives from instruction text alone (default: nothing)."""
 
     def set_norm_stats(self, stats: NormStats) -> None:
         """Use ``stats`` (saved with the checkpoint) to normalise actions and proprio."""
@@ -226,6 +243,9 @@ class FlowPolicyBase(nn.Module):
 class FlowMatchingPolicy(FlowPolicyBase):
     """Flow-matching VLA: ``encode_prefix`` once per observation, ``expert_velocity`` per chunk/step."""
 
+    kind = "small"
+    bf16_prefix = True
+
     def __init__(
         self,
         cfg: PolicyConfig,
@@ -276,6 +296,21 @@ class FlowMatchingPolicy(FlowPolicyBase):
     @property
     def device(self) -> torch.device:
         return self.vis_proj.weight.device
+
+    @property
+    def pooled_width(self) -> int:
+        """D: the prefix transformer's width (its masked mean is the value head's input)."""
+        return int(self.cfg.width)
+
+    @property
+    def feature_width(self) -> int:
+        """D: the action expert runs at the prefix's width."""
+        return int(self.cfg.width)
+
+    def cache_instructions(self, instructions: list[str]) -> None:
+        """Embed ``instructions`` with the frozen MiniLM into its shared cache (in float32, so
+        call it outside an autocast)."""
+        self.language(instructions)
 
     def frozen_pretrained_prefixes(self) -> tuple[str, ...]:
         """State-dict key prefixes of modules re-loaded from packages/checkpoints, not saved."""

@@ -77,8 +77,8 @@ def rollout_rate(policy: Any, specs: list[Any], num_envs: int, iterations: int, 
                                   env=EnvConfig(image_size=image_size)) for k in sizes]
     cfg = RolloutConfig(num_envs=num_envs, chunks_per_iter=chunks_per_iter, asynchronous=asynchronous, pipeline=pipeline,
                         policy_threads=policy_threads)
-    head = ExplorationNoise(NoiseConfig(mode=noise), int(policy.cfg.width), int(policy.cfg.action_dim))
-    value = ValueHead(int(policy.cfg.width))
+    head = ExplorationNoise(NoiseConfig(mode=noise), policy.feature_width, int(policy.cfg.action_dim))
+    value = ValueHead(policy.pooled_width)
     collector = RolloutCollector(vecs, policy, head, value, [make_reward("dense", k) for k in sizes], specs, cfg,
                                  seed=0, episode_steps=chunks_per_iter * n_exec)
     try:

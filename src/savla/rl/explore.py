@@ -90,7 +90,7 @@ def read_exploration(checkpoint: str | Path, policy: Any, noise_run: str | Path 
     noise, steps, seed = _run_noise(Path(noise_run))
     with torch.random.fork_rng():  # the head as the trainer builds it: right after torch.manual_seed(cfg.seed)
         torch.manual_seed(seed)
-        fresh = ExplorationNoise(noise, int(policy.cfg.width), int(policy.cfg.action_dim))
+        fresh = ExplorationNoise(noise, policy.feature_width, int(policy.cfg.action_dim))
     head = {k: v.numpy() for k, v in fresh.state_dict().items()}
     return Exploration(noise, head, 0, steps, f"{noise_run} at its start (iteration 0)")
 
@@ -102,7 +102,7 @@ class ExplorationActor:
     def __init__(self, policy: Any, exploration: Exploration) -> None:
         self.policy = policy
         self.exploration = exploration
-        self.noise = ExplorationNoise(exploration.noise, int(policy.cfg.width), int(policy.cfg.action_dim))
+        self.noise = ExplorationNoise(exploration.noise, policy.feature_width, int(policy.cfg.action_dim))
         self.noise.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in exploration.head.items()}, strict=True)
         self.noise.eval()
         self.generators = EpisodeGenerators()

@@ -81,7 +81,8 @@ class RolloutConfig:
     """Precision of the frozen prefix at rollout: bf16 runs the spatial encoder, fusion and prefix
     transformer under bfloat16 autocast (the vision backbone, the expert, values and every log-prob
     stay float32; the update reads the same cached prefix, so its log-probs match the stored ones);
-    auto = bf16 on CPUs with AMX (``amx_bf16``), where it halves their CPU time, else fp32."""
+    auto = bf16 on CPUs with AMX (``amx_bf16``), where it halves their CPU time, else fp32. The small
+    policy only: pi0.5's prefix runs at ``pi05.dtype`` (its ``bf16_prefix`` is False)."""
 
     def __post_init__(self) -> None:
         if self.train_subset < 1:
@@ -346,7 +347,7 @@ class RolloutCollector:
         self.rng = np.random.default_rng(seed)  # which training episode a worker plays next
         self.episodes_started = 0  # env seed of an episode = seed * 1_000_003 + its index
         device = next(iter(policy.parameters())).device
-        self.prefix_bf16 = prefix_in_bf16(cfg.prefix_precision, device)
+        self.prefix_bf16 = policy.bf16_prefix and prefix_in_bf16(cfg.prefix_precision, device)  # pi0.5: never
         log.info("rollout prefix precision: %s", "bf16" if self.prefix_bf16 else "fp32")
 
     # ------------------------------------------------------------------ state for resume

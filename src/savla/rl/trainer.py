@@ -156,9 +156,8 @@ def build(cfg: RLConfig, policy: Any, specs: list[Any], steps_per_episode: int, 
     policy.to(cfg.device)
     policy.freeze_for_rl()
     policy.eval()
-    width = int(policy.cfg.width)
-    noise = ExplorationNoise(cfg.noise, width, int(policy.cfg.action_dim)).to(cfg.device)
-    value = ValueHead(width, cfg.value).to(cfg.device)
+    noise = ExplorationNoise(cfg.noise, policy.feature_width, int(policy.cfg.action_dim)).to(cfg.device)  # reads expert features
+    value = ValueHead(policy.pooled_width, cfg.value).to(cfg.device)  # reads the pooled prefix
     ppo = make_learner(cfg, policy, noise, value)  # engine.num_learners: in this process or learner actors
     collector = make_collector(cfg, policy, noise, value, specs, steps_per_episode, env)  # engine: local | ray
     update_gen = torch.Generator().manual_seed(cfg.seed + 1)

@@ -1,4 +1,8 @@
-"""Supervised fine-tuning of the flow-matching policy on demonstrations (``savla train sft``).
+"""Supervised fine-tuning of a flow-matching policy on demonstrations (``savla train sft``).
+
+``policy_kind`` picks the policy: the small one (``policy``, :class:`PolicyConfig`) or LeRobot's
+pi0.5 (``pi05``, :class:`~savla.models.pi05.config.Pi05Config`; needs the pi0.5 install). Both
+train through the same loop; the checkpoint records the kind, so RL and evaluation load it as is.
 
 Read top to bottom: config -> data (+ cached frozen features) -> optimiser/schedule/EMA -> loop
 (loss, clip, step, log, validate, evaluate, checkpoint) -> final checkpoint + evaluation.
@@ -36,12 +40,14 @@ from savla.models.checkpoint import (
     STATS_FILE,
     WEIGHTS_FILE,
     check_same_spatial,
+    build_policy,
     load_policy,
     load_weights_strict,
     read_policy_config,
     save_policy,
 )
-from savla.models.policy import FlowMatchingPolicy, PolicyConfig
+from savla.models.pi05.config import Pi05Config
+from savla.models.policy import FlowPolicyBase, PolicyConfig
 from savla.train.sft_eval import evaluate_success
 from savla.utils.atomic import atomic_write_bytes
 from savla.utils.device import check_device, cpu_has_amx_bf16, resolve_device, to_device
@@ -57,7 +63,11 @@ TRAIN_STATE = "train_state.pt"
 class SFTConfig:
     """Everything an SFT run needs besides the demo files; saved as RUN/config.yaml."""
 
-    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    policy_kind: Literal["small", "pi05"] = "small"  # which policy trains: the small one (`policy`) or pi0.5 (`pi05`; `make pi05`)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)  # the small policy's architecture (policy_kind=small)
+    # pi0.5's settings (policy_kind=pi05): pi05.variant=pi05 with pi05.weights / pi05.tokenizer (local folders),
+    # or pi05.variant=tiny, the same layout at small random widths, for tests
+    pi05: Pi05Config = field(default_factory=Pi05Config)
     steps: int = 20_000  # optimiser steps
     stop_after: int = 0  # end the run after this many steps with its final (EMA) policy, the LR schedule still set by
     # `steps`: a deliberately under-trained policy that a longer run passes through (0 = run all `steps`)
@@ -102,13 +112,21 @@ class SFTConfig:
         check_device(self.device)
         if self.precision not in ("auto", "fp32", "bf16"):
             raise ValueError(f"precision must be auto, fp32 or bf16, got {self.precision!r}")
+        if self.policy_kind not in ("small", "pi05"):
+            raise ValueError(f"policy_kind must be small or pi05, got {self.policy_kind!r}")
+        if self.policy_kind == "pi05" and self.init_checkpoint:
+            raise ValueError("init_checkpoint applies to policy_kind=small; pi0.5 starts from pi05.weights (a local folder)")
+
+    def model(self) -> PolicyConfig | Pi05Config:
+        """The configuration of the policy ``policy_kind`` names."""
+        return self.pi05 if self.policy_kind == "pi05" else self.policy
 
 
 # ----------------------------------------------------------------------------- data
 class DemoBatches:
     """Training / validation batches from a :class:`ChunkDataset`, with frozen features cached once."""
 
-    def __init__(self, dataset: ChunkDataset, policy: FlowMatchingPolicy, cfg: SFTConfig, data_paths: list[str]) -> None:
+    def __init__(self, dataset: ChunkDataset, policy: FlowPolicyBase, cfg: SFTConfig, data_paths: list[str]) -> None:
         self.ds = dataset
         self.views = policy.cfg.views
         n_ep = dataset.num_episodes
@@ -126,10 +144,10 @@ class DemoBatches:
         spatial_cached = policy.fusion is None or "spatial_grid" in self.cache
         self.need_images = not (vision_cached and spatial_cached)
 
-    def _load_or_build_cache(self, policy: FlowMatchingPolicy, cfg: SFTConfig, data_paths: list[str]) -> None:
+    def _load_or_build_cache(self, policy: FlowPolicyBase, cfg: SFTConfig, data_paths: list[str]) -> None:
         """One cache entry per frozen encoder, keyed by the demo files and the encoder's identity."""
         groups: dict[str, dict[str, Any]] = {}
-        if policy.cfg.vision == "efficientnet":
+        if policy.kind == "small" and policy.cfg.vision == "efficientnet":  # pi0.5's SigLIP tower runs on images
             groups["vision"] = {"backbone": "efficientnet-lite0", "stride": policy.cfg.vision_stride}
         if policy.fusion is not None:
             ckpt = Path(str(policy.cfg.spatial_checkpoint)).resolve()
@@ -158,7 +176,7 @@ class DemoBatches:
             self.cache.update(tables)
 
     @torch.no_grad()
-    def _compute(self, policy: FlowMatchingPolicy, group: str, chunk: int = 256) -> dict[str, torch.Tensor]:
+    def _compute(self, policy: FlowPolicyBase, group: str, chunk: int = 256) -> dict[str, torch.Tensor]:
         t0 = time.perf_counter()
         parts: dict[str, list[torch.Tensor]] = {}
         for start in tqdm(range(0, len(self.ds), chunk), desc=f"caching {group} features", mininterval=30):
@@ -240,7 +258,7 @@ def warn_stale_demos(paths: list[str]) -> None:
                         "re-collect them with `savla demos collect`", path, len(stale), ", ".join(stale[:3]))
 
 
-def init_from_checkpoint(policy: FlowMatchingPolicy, path: str | Path) -> list[str]:
+def init_from_checkpoint(policy: FlowPolicyBase, path: str | Path) -> list[str]:
     """Copy every weight of the policy checkpoint ``path`` into ``policy``; returns the keys it lacked.
 
     The checkpoint may lack whole new modules (Spatial Token Fusion added to a trained policy: its
@@ -337,7 +355,7 @@ def _set_rng_state(state: dict[str, Any], gen: torch.Generator) -> None:
 
 # ----------------------------------------------------------------------------- the run
 @torch.no_grad()
-def validation_loss(policy: FlowMatchingPolicy, data: DemoBatches, batch_size: int, max_batches: int = 8) -> float | None:
+def validation_loss(policy: FlowPolicyBase, data: DemoBatches, batch_size: int, max_batches: int = 8) -> float | None:
     """Mean flow-matching loss on held-out demos with fixed noise (comparable across steps and runs)."""
     if len(data.val_idx) == 0:
         return None
@@ -373,14 +391,15 @@ def run_sft(
     random.seed(cfg.seed)
 
     warn_stale_demos(data_paths)
-    dataset = ChunkDataset(data_paths, horizon=cfg.policy.horizon, image_size=cfg.policy.image_size, tasks=cfg.tasks or None)
+    arch = cfg.model()
+    dataset = ChunkDataset(data_paths, horizon=arch.horizon, image_size=arch.image_size, tasks=cfg.tasks or None)
     stats = NormStats.load(Path(cfg.init_checkpoint) / STATS_FILE) if cfg.init_checkpoint else dataset.compute_stats()
-    policy = FlowMatchingPolicy(cfg.policy, stats).to(device)
+    policy = build_policy(arch, stats).to(device)
     if cfg.init_checkpoint and not resume:
         new = init_from_checkpoint(policy, cfg.init_checkpoint)
         log.info("initialised from %s; %d new tensors keep their fresh init", cfg.init_checkpoint, len(new))
     data = DemoBatches(dataset, policy, cfg, data_paths)
-    env = demo_env(data_paths, cfg.policy.image_size)  # recorded in every checkpoint
+    env = demo_env(data_paths, arch.image_size)  # recorded in every checkpoint
     prepare_run_dir(out, cfg)  # only now: unreadable demos or checkpoints leave no run folder behind
     log.info("%d train / %d val steps from %d demos", len(data.train_idx), len(data.val_idx), dataset.num_episodes)
     trained = {id(p) for p in policy.sft_parameters()}  # the policy says what SFT trains; the names key the EMA
@@ -404,7 +423,7 @@ def run_sft(
         eval_tasks = cfg.eval_tasks or sorted(set(dataset.tasks))
         precision = step_precision(cfg, device)
         log.info("training step precision: %s", precision)
-        policy.language(sorted(set(dataset.instructions)))  # the shared instruction cache is filled in fp32, outside autocast
+        policy.cache_instructions(sorted(set(dataset.instructions)))  # filled in fp32, outside autocast
 
         policy.train()
         loss_avg = float("nan")
@@ -488,7 +507,7 @@ def _with_ema(ema: EMA | None, params: dict[str, torch.nn.Parameter], fn):  # no
         ema.swap(params)
 
 
-def _log_val(policy: FlowMatchingPolicy, data: DemoBatches, cfg: SFTConfig, metrics: MetricsLogger, step: int) -> float | None:
+def _log_val(policy: FlowPolicyBase, data: DemoBatches, cfg: SFTConfig, metrics: MetricsLogger, step: int) -> float | None:
     val = validation_loss(policy, data, cfg.batch_size)
     if val is not None:
         metrics.log(step, {"val/loss": val})

@@ -23,7 +23,7 @@ from savla.envs import EnvConfig, list_tasks, parse_perturb
 from savla.envs.eval_sets import EpisodeSpec
 from savla.eval.evaluate import evaluate
 from savla.models.checkpoint import load_policy
-from savla.models.policy import FlowMatchingPolicy
+from savla.models.policy import FlowPolicyBase
 
 log = logging.getLogger(__name__)
 
@@ -55,7 +55,7 @@ class SharedNoiseActor:
     """``act(obs, episodes)`` with x_1 drawn from one generator for the running episodes, in order
     (idle workers get zero chunks and draw nothing)."""
 
-    def __init__(self, policy: FlowMatchingPolicy, noise_seed: int) -> None:
+    def __init__(self, policy: FlowPolicyBase, noise_seed: int) -> None:
         self.policy = policy
         self.gen = torch.Generator().manual_seed(noise_seed)
 
@@ -73,7 +73,7 @@ class SharedNoiseActor:
 
 @torch.no_grad()
 def evaluate_success(
-    policy: FlowMatchingPolicy,
+    policy: FlowPolicyBase,
     tasks: list[str],
     episodes_per_task: int,
     *,

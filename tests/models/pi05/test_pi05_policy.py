@@ -16,7 +16,8 @@ from safetensors.torch import load_file, save_file  # noqa: E402
 
 from savla.errors import SavlaError  # noqa: E402
 from savla.models.noise import ExplorationNoise, NoiseConfig  # noqa: E402
-from savla.models.pi05 import Pi05Config, Pi05FlowPolicy, load_pi05_policy, save_pi05_policy  # noqa: E402
+from savla.models.checkpoint import load_policy, save_policy  # noqa: E402
+from savla.models.pi05 import Pi05Config, Pi05FlowPolicy  # noqa: E402
 from savla.models.value import ValueHead, ValueHeadConfig  # noqa: E402
 from savla.rl.buffer import RolloutBuffer  # noqa: E402
 from savla.rl.chain import chain_log_prob, sample_chain  # noqa: E402
@@ -96,7 +97,7 @@ def test_one_sft_step_trains_vlm_and_expert_not_the_vision_tower() -> None:
 # ------------------------------------------------------------------ chain + PPO
 @pytest.mark.parametrize("steps", ["all", "one"])
 def test_chain_log_probs_rescore_to_the_sampled_values(policy, steps: str) -> None:
-    noise = ExplorationNoise(NoiseConfig(mode="scan"), policy.feat_dim, 7)
+    noise = ExplorationNoise(NoiseConfig(mode="scan"), policy.feature_width, 7)
     with torch.no_grad():
         prefix = policy.encode_prefix(policy.preprocess(fake_obs(3)))
     s = sample_chain(policy, noise, prefix, batch=3, n_exec=policy.cfg.n_exec, train_step=0, stochastic_steps=steps,
@@ -111,8 +112,8 @@ def test_chain_log_probs_rescore_to_the_sampled_values(policy, steps: str) -> No
 def test_one_ppo_update_moves_only_expert_noise_and_value() -> None:
     pol = make_policy()
     pol.freeze_for_rl()
-    noise = ExplorationNoise(NoiseConfig(mode="flow_noise"), pol.feat_dim, 7)
-    value = ValueHead(pol.width, ValueHeadConfig(hidden=16, layers=1))
+    noise = ExplorationNoise(NoiseConfig(mode="flow_noise"), pol.feature_width, 7)
+    value = ValueHead(pol.pooled_width, ValueHeadConfig(hidden=16, layers=1))
     gen = torch.Generator().manual_seed(0)
     buf = RolloutBuffer(num_envs=2)
     for t in range(2):
@@ -135,8 +136,8 @@ def test_one_ppo_update_moves_only_expert_noise_and_value() -> None:
 # ------------------------------------------------------------------ checkpoints and weights
 def test_save_load_round_trip_is_exact(tmp_path: Path) -> None:
     pol = make_policy(seed=5).eval()
-    save_pi05_policy(pol, tmp_path / "ckpt")
-    back = load_pi05_policy(tmp_path / "ckpt")
+    save_policy(pol, tmp_path / "ckpt")
+    back = load_policy(tmp_path / "ckpt")
     ours, theirs = pol.state_dict(), back.state_dict()
     assert ours.keys() == theirs.keys() and all(torch.equal(ours[k], theirs[k]) for k in ours)
     noise = torch.randn(2, pol.cfg.horizon, 7, generator=torch.Generator().manual_seed(0))
@@ -145,12 +146,12 @@ def test_save_load_round_trip_is_exact(tmp_path: Path) -> None:
 
 
 def test_checkpoint_of_another_configuration_fails_in_one_line(tmp_path: Path) -> None:
-    save_pi05_policy(make_policy(), tmp_path / "ckpt")
+    save_policy(make_policy(), tmp_path / "ckpt")
     meta = json.loads((tmp_path / "ckpt" / "config.json").read_text())
     meta["pi05"]["tiny"]["width"] = 48
     (tmp_path / "ckpt" / "config.json").write_text(json.dumps(meta))
     with pytest.raises(SavlaError, match="another pi0.5 configuration"):
-        load_pi05_policy(tmp_path / "ckpt")
+        load_policy(tmp_path / "ckpt")
 
 
 def test_lerobot_weights_load_strictly_from_a_local_folder(tmp_path: Path) -> None:

@@ -14,7 +14,7 @@ from conftest import VIEWS, fake_obs, make_policy  # noqa: E402
 from lerobot.policies.pi05.modeling_pi05 import get_gemma_config  # noqa: E402
 
 from savla.models.fusion import SpatialTokenFusion  # noqa: E402
-from savla.models.pi05 import load_pi05_policy, save_pi05_policy  # noqa: E402
+from savla.models.checkpoint import load_policy, save_policy  # noqa: E402
 from savla.models.spatial import VGGTAggregator, VGGTConfig, VGGTSpatialEncoder  # noqa: E402
 
 SIZES = {"img_size": 32, "patch_size": 8, "embed_dim": 16, "depth": 2, "num_heads": 2, "num_register_tokens": 4,
@@ -59,8 +59,8 @@ def test_vggt_last_layer_tokens_feed_the_fusion(tmp_path: Path) -> None:
 
 def test_fused_policy_round_trips_with_its_vggt_encoder(tmp_path: Path) -> None:
     pol = make_policy(seed=3, fusion="on", spatial_checkpoint=str(_vggt_folder(tmp_path))).eval()
-    save_pi05_policy(pol, tmp_path / "ckpt")
-    back = load_pi05_policy(tmp_path / "ckpt")
+    save_policy(pol, tmp_path / "ckpt")
+    back = load_policy(tmp_path / "ckpt")
     noise = torch.randn(2, pol.cfg.horizon, 7, generator=torch.Generator().manual_seed(0))
     obs = fake_obs(2)
     assert (back.act(obs, noise=noise) == pol.act(obs, noise=noise)).all()

@@ -34,8 +34,8 @@ try:
     from lerobot.policies.pi05.modeling_pi05 import GemmaConfig, PaliGemmaWithExpertModel, PI05Policy
     from lerobot.policies.pi_gemma import PaliGemmaForConditionalGenerationWithPiGemma, PiGemmaForCausalLM
 except ImportError as exc:  # the main venv has no lerobot: say how to get it
-    raise SavlaError(f"the pi0.5 backbone needs lerobot[pi]==0.6.1 ({exc}); run `bash scripts/install_pi05.sh` "
-                     "and use .venv-pi05/bin/python") from None
+    raise SavlaError(f"the pi0.5 policy needs lerobot[pi]==0.6.1, which does not import here ({exc}); install it with "
+                     "`bash scripts/install_pi05.sh` (or `make pi05`) and run savla with .venv-pi05/bin/python") from None
 
 WEIGHTS_FILE = "model.safetensors"
 

@@ -65,6 +65,8 @@ class Pi05Prefix(BatchRows):
 class Pi05FlowPolicy(FlowPolicyBase):
     """LeRobot's pi0.5 with savla's prefix / expert / chain interface and optional Spatial Token Fusion."""
 
+    kind = "pi05"
+
     def __init__(
         self,
         cfg: Pi05Config,
@@ -110,8 +112,13 @@ class Pi05FlowPolicy(FlowPolicyBase):
         return int(self.lerobot.model.paligemma_with_expert.paligemma.config.text_config.hidden_size)
 
     @property
-    def feat_dim(self) -> int:
-        """Width of the expert features the learned noise heads read."""
+    def pooled_width(self) -> int:
+        """The VLM's width: the value head reads the masked mean of its last hidden states."""
+        return self.width
+
+    @property
+    def feature_width(self) -> int:
+        """The expert Gemma's width: the learned noise heads read the input of ``action_out_proj``."""
         return int(self.lerobot.model.action_out_proj.in_features)
 
     @property
@@ -198,6 +205,10 @@ class Pi05FlowPolicy(FlowPolicyBase):
         return hidden, kv
 
     def encode_prefix(self, batch: dict[str, Any]) -> Pi05Prefix:
+        """Prefix of a batch (see :meth:`prefix_embeddings`). No bfloat16 autocast here
+        (``bf16_prefix`` is False): PPO's update rebuilds the VLM's KV cache from the stored
+        embeddings, and the rollout's chain must run on that same cache for its log-probs to
+        match; ``pi05.dtype=bfloat16`` is pi0.5's precision switch."""
         embs, mask = self.prefix_embeddings(batch)
         hidden, kv = self._vlm(embs, mask)
         w = mask.to(hidden.dtype)[..., None]  # (B, T, 1)

@@ -55,9 +55,8 @@ class LearnerActor:
         self.rank, self.world, self.cfg = rank, world, cfg
         self.policy = unpack_policy(policy_pack, cfg.device)
         self.policy.freeze_for_rl()
-        width, action_dim = int(self.policy.cfg.width), int(self.policy.cfg.action_dim)
-        self.noise = ExplorationNoise(cfg.noise, width, action_dim).to(cfg.device)
-        self.value = ValueHead(width, cfg.value).to(cfg.device)
+        self.noise = ExplorationNoise(cfg.noise, self.policy.feature_width, int(self.policy.cfg.action_dim)).to(cfg.device)
+        self.value = ValueHead(self.policy.pooled_width, cfg.value).to(cfg.device)
         load_heads(self.noise, self.value, heads_pack)
         self.ppo: Any = None
 

@@ -57,9 +57,8 @@ class RolloutWorker:
             torch.set_num_threads(cfg.torch_threads)
         self.policy = unpack_policy(policy_pack, cfg.device)
         self.policy.freeze_for_rl()  # as in the learner: the same parameters are trainable, so the same ones travel
-        width, action_dim = int(self.policy.cfg.width), int(self.policy.cfg.action_dim)
-        self.noise = ExplorationNoise(cfg.noise, width, action_dim).to(cfg.device)
-        self.value = ValueHead(width, cfg.value).to(cfg.device)
+        self.noise = ExplorationNoise(cfg.noise, self.policy.feature_width, int(self.policy.cfg.action_dim)).to(cfg.device)
+        self.value = ValueHead(self.policy.pooled_width, cfg.value).to(cfg.device)
         load_heads(self.noise, self.value, heads_pack)
         inner = dataclasses.replace(cfg, engine=dataclasses.replace(cfg.engine, placement="colocated"))
         self.collector = build_local_collector(inner, self.policy, self.noise, self.value, specs, steps, env, worker_specs)

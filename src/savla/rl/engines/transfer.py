@@ -3,10 +3,10 @@
 Pickling an ``nn.Module`` sends every tensor through ``torch.load`` on the receiving side and
 all pretrained encoder weights with it (minutes on a loaded 2-core machine). A package holds
 only the config, the normalisation statistics and the weights a checkpoint saves, as numpy
-arrays that Ray's object store hands over without copying; the actor builds the policy from
-its config (pretrained encoders come from the installed packages, as in ``load_policy``; a fused
-policy's spatial encoder from the files it was loaded from, checked against their hashes) and
-loads them strictly.
+arrays that Ray's object store hands over without copying; the actor builds a policy of the
+config's kind (small or pi0.5; pretrained encoders come from the installed packages, as in
+``load_policy``; a fused policy's spatial encoder from the files it was loaded from, checked
+against their hashes) and loads them strictly.
 """
 
 from __future__ import annotations
@@ -16,8 +16,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from savla.models.checkpoint import load_weights_strict
-from savla.models.policy import FlowMatchingPolicy
+from savla.models.checkpoint import build_policy, load_weights_strict
 from savla.models.spatial.source import load_verified
 
 
@@ -38,7 +37,7 @@ def pack_policy(policy: Any) -> dict[str, Any]:
 def unpack_policy(pack: dict[str, Any], device: str = "cpu") -> Any:
     source = pack.get("spatial")
     encoder = load_verified(source, "policy sent by the learner") if source is not None else None
-    policy = FlowMatchingPolicy(pack["cfg"], pack["stats"], encoder, source)
+    policy = build_policy(pack["cfg"], pack["stats"], encoder, source, load_weights=False)  # its kind: the config's type
     load_weights_strict(policy, _torch(pack["weights"]), "sent by the learner")
     return policy.to(device).eval()
 
