@@ -157,18 +157,23 @@ def build_policy(cfg: PolicyConfig | Pi05Config, stats: NormStats | None = None,
     installed). ``load_weights=False``: pi0.5 skips ``pi05.weights`` (the caller brings weights)."""
     if isinstance(cfg, PolicyConfig):
         return FlowMatchingPolicy(cfg, stats, spatial_encoder, spatial_source)
-    from savla.models.pi05.policy import Pi05FlowPolicy  # lerobot: the pi0.5 extra; a SavlaError saying how to install it
+    return require_pi05()(cfg, stats, spatial_encoder, spatial_source, load_weights=load_weights)
 
-    return Pi05FlowPolicy(cfg, stats, spatial_encoder, spatial_source, load_weights=load_weights)
+
+def require_pi05() -> type:
+    """``Pi05FlowPolicy``; without lerobot, the backbone's one-line SavlaError saying how to install it."""
+    from savla.models.pi05.policy import Pi05FlowPolicy  # the pi0.5 extra (.venv-pi05)
+
+    return Pi05FlowPolicy
 
 
 def load_policy(path: str | Path, device: str | torch.device = "cpu") -> Any:
     """Re-build a policy of the kind its folder records; every saved weight must match exactly (strict)."""
     path = Path(path)
     kind, meta = read_policy_meta(path)
-    stats = NormStats.load(path / STATS_FILE)
     if kind == "pi05":
-        return _load_pi05(path, meta, stats).to(device).eval()
+        return _load_pi05(path, meta).to(device).eval()
+    stats = NormStats.load(path / STATS_FILE)
     cfg = from_dict(PolicyConfig, meta["policy"], prefix="policy.")
     state = read_weights(path)
     policy = FlowMatchingPolicy(cfg, stats, *_spatial_of(cfg, meta, path))
@@ -176,8 +181,10 @@ def load_policy(path: str | Path, device: str | torch.device = "cpu") -> Any:
     return policy.to(device).eval()
 
 
-def _load_pi05(path: Path, meta: dict[str, Any], stats: NormStats) -> Any:
+def _load_pi05(path: Path, meta: dict[str, Any]) -> Any:
+    require_pi05()  # without lerobot: say how to install it before reading anything else
     cfg = from_dict(Pi05Config, meta["pi05"], prefix="pi05.")
+    stats = NormStats.load(path / STATS_FILE)
     state = read_weights(path, "pi0.5")
     encoder, source = None, None
     if cfg.fusion == "on":

@@ -44,6 +44,7 @@ from savla.models.checkpoint import (
     load_policy,
     load_weights_strict,
     read_policy_config,
+    require_pi05,
     save_policy,
 )
 from savla.models.pi05.config import Pi05Config
@@ -386,6 +387,8 @@ def run_sft(
     if not resume and (last / TRAIN_STATE).is_file():
         raise SavlaError(f"run folder '{out}' already holds a checkpoint; pass --resume or another --out")
     device = resolve_device(cfg.device)  # a bad device fails before the run folder is written
+    if cfg.policy_kind == "pi05":
+        require_pi05()  # no lerobot: say how to install it before the demos are read
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     random.seed(cfg.seed)
