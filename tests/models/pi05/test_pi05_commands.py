@@ -1,5 +1,6 @@
 """The tiny pi0.5 through the commands on the tabletop suite: `savla train sft` -> `savla train rl`
--> `savla eval`, and a resumed pi0.5 RL run that replays the uninterrupted one."""
+-> `savla eval`, a resumed pi0.5 RL run that replays the uninterrupted one, and a learner actor
+(what `engine.num_learners` starts) rebuilding pi0.5 and its heads from the trainer's pack."""
 
 from __future__ import annotations
 
@@ -23,7 +24,11 @@ from savla.config import resolve  # noqa: E402
 from savla.data.episode import Episode  # noqa: E402
 from savla.data.hdf5 import write_demos  # noqa: E402
 from savla.models.checkpoint import PI05_FORMAT, load_policy  # noqa: E402
+from savla.models.noise import ExplorationNoise  # noqa: E402
 from savla.models.pi05 import Pi05FlowPolicy  # noqa: E402
+from savla.models.value import ValueHead  # noqa: E402
+from savla.rl.engines.learners import LearnerActor  # noqa: E402  (ray: installed beside lerobot)
+from savla.rl.engines.transfer import pack_heads, pack_policy  # noqa: E402
 from savla.rl.trainer import RLConfig, train_rl  # noqa: E402
 from savla.train.sft import SFTConfig, run_sft  # noqa: E402
 from savla.utils.run_dir import read_metrics  # noqa: E402
@@ -114,3 +119,17 @@ def test_resumed_pi05_rl_run_replays_the_uninterrupted_one(sft_policy: Path, tmp
     ha = load_file(str(Path(full["checkpoint"]) / "heads.safetensors"))
     hb = load_file(str(Path(resumed["checkpoint"]) / "heads.safetensors"))
     assert ha.keys() == hb.keys() and all(torch.equal(ha[k], hb[k]) for k in ha)
+
+
+def test_a_learner_actor_rebuilds_pi05_from_its_pack_with_its_head_widths(sft_policy: Path) -> None:
+    cfg = resolve(RLConfig, ROOT / "configs" / "rl" / "smoke.yaml", ["device=cpu"])  # as the trainer resolves it
+    policy = load_policy(sft_policy)
+    noise = ExplorationNoise(cfg.noise, policy.feature_width, 7)
+    value = ValueHead(policy.pooled_width, cfg.value)
+    actor = LearnerActor(0, 1, cfg, pack_policy(policy), pack_heads(noise, value))  # the class itself, in this process
+    assert isinstance(actor.policy, Pi05FlowPolicy)
+    a, b = policy.saved_state_dict(), actor.policy.saved_state_dict()
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k].cpu()) for k in a)
+    for mine, theirs in ((noise, actor.noise), (value, actor.value)):
+        ours = mine.state_dict()
+        assert all(torch.equal(ours[k], v) for k, v in theirs.state_dict().items())  # same shapes, loaded strictly
