@@ -1,5 +1,5 @@
 """The tiny pi0.5 through the commands on the tabletop suite: `savla train sft` -> `savla train rl`
--> `savla eval`, a resumed pi0.5 RL run that replays the uninterrupted one, and a learner actor
+-> `savla eval`, resumed pi0.5 SFT and RL runs that replay the uninterrupted ones, and a learner actor
 (what `engine.num_learners` starts) rebuilding pi0.5 and its heads from the trainer's pack."""
 
 from __future__ import annotations
@@ -119,6 +119,18 @@ def test_resumed_pi05_rl_run_replays_the_uninterrupted_one(sft_policy: Path, tmp
     ha = load_file(str(Path(full["checkpoint"]) / "heads.safetensors"))
     hb = load_file(str(Path(resumed["checkpoint"]) / "heads.safetensors"))
     assert ha.keys() == hb.keys() and all(torch.equal(ha[k], hb[k]) for k in ha)
+
+
+def test_pi05_sft_resume_continues_exactly(demos: Path, tmp_path: Path) -> None:
+    cfg = resolve(SFTConfig, None, [*SFT, "steps=4", "ckpt_every=2", "lr=0.003"])
+    straight = run_sft(cfg, [str(demos)], tmp_path / "a")
+    assert run_sft(cfg, [str(demos)], tmp_path / "b", stop_at=2)["steps"] == 2
+    resumed = run_sft(cfg, [str(demos)], tmp_path / "b", resume=True)
+    wa = load_file(str(Path(straight["checkpoint"]) / "model.safetensors"))
+    wb = load_file(str(Path(resumed["checkpoint"]) / "model.safetensors"))
+    assert resumed["steps"] == 4 and wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
+    untimed = lambda run: [{k: v for k, v in m.items() if not k.startswith("time/")} for m in read_metrics(run)]  # noqa: E731
+    assert untimed(tmp_path / "a") == untimed(tmp_path / "b")
 
 
 def test_a_learner_actor_rebuilds_pi05_from_its_pack_with_its_head_widths(sft_policy: Path) -> None:
