@@ -103,8 +103,9 @@ def read_env_config(path: str | Path) -> EnvConfig:
     kind, meta = read_policy_meta(Path(path))
     if "env" in meta:
         return from_dict(EnvConfig, meta["env"], prefix="env.")
-    image_size = meta[FORMATS[kind][1]].get("image_size", EnvConfig().image_size)
-    return EnvConfig(image_size=int(image_size))  # recorded before env settings were
+    key = FORMATS[kind][1]
+    cfg = from_dict(PolicyConfig if kind == "small" else Pi05Config, meta[key], prefix=f"{key}.")
+    return EnvConfig(image_size=cfg.image_size)  # recorded before env settings were
 
 
 def _read_config_json(path: Path, kind: str) -> Any:
@@ -137,7 +138,9 @@ def read_policy_meta(path: Path) -> tuple[str, dict[str, Any]]:
         known = ", ".join(f"{f} ({k})" for k, (f, _) in FORMATS.items())
         raise SavlaError(f"policy checkpoint '{path}' has format {fmt!r}, which this version of savla does not know "
                          f"(known: {known}); re-save it with this version of savla")
-    return kind, read_checkpoint_meta(path, *FORMATS[kind], kind="policy" if kind == "small" else "pi0.5")
+    if not isinstance(meta.get(FORMATS[kind][1]), dict):
+        raise SavlaError(f"policy checkpoint '{path}' has no {FORMATS[kind][1]} settings in its {CONFIG_FILE}; re-save or retrain it")
+    return kind, meta
 
 
 def read_weights(path: Path, kind: str = "policy") -> dict[str, torch.Tensor]:

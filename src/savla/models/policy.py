@@ -165,7 +165,8 @@ class FlowPolicyBase(nn.Module):
 
     kind: ClassVar[str]
     bf16_prefix: ClassVar[bool] = False
-    """``encode_prefix(batch, bf16=True)`` runs the frozen prefix under bfloat16 (RL rollouts)."""
+    """True: ``encode_prefix`` takes ``bf16=True`` (the frozen prefix under bfloat16 autocast, for
+    RL rollouts, ``rollout.prefix_precision``); False: the prefix always runs at its own precision."""
     cfg: Any
     spatial: nn.Module | None
 

@@ -39,8 +39,8 @@ from savla.envs import EnvConfig, make_env
 from savla.models.checkpoint import (
     STATS_FILE,
     WEIGHTS_FILE,
-    check_same_spatial,
     build_policy,
+    check_same_spatial,
     load_policy,
     load_weights_strict,
     read_policy_config,
