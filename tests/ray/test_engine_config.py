@@ -48,3 +48,19 @@ def test_split_deals_contiguous_near_equal_shares() -> None:
     shares = split(64, 6)
     assert shares[0][0] == 0 and shares[-1][1] == 64 and all(a[1] == b[0] for a, b in itertools.pairwise(shares))
     assert {hi - lo for lo, hi in shares} == {10, 11}
+
+
+def test_every_actor_kind_of_a_run_counts_toward_the_cluster_check(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Learners, the rollout actor and env workers live at once: a 2-CPU cluster cannot hold one of each
+    (checked one kind at a time, that run used to wait for ever)."""
+    pytest.importorskip("ray")
+    from savla.rl.engines import cluster
+
+    e = EngineConfig(kind="ray", placement="disaggregated", num_env_workers=1, num_learners=1)
+    assert e.ray_cpus() == {"env workers": 1.0, "rollout actor": 1.0, "learner actors": 1.0}
+    assert EngineConfig(kind="ray", num_env_workers=3).ray_cpus() == {"env workers": 3.0}  # colocated, no learners
+    monkeypatch.setattr(cluster.ray, "cluster_resources", lambda: {"CPU": 2.0})
+    monkeypatch.setattr(cluster._Session, "started", True)  # a private cluster: it will never grow
+    with pytest.raises(SavlaError, match=r"ask for 3 Ray CPUs \(env workers 1, rollout actor 1, learner actors 1\) but the cluster has 2"):
+        cluster.check_cpus(e)
+    cluster.check_cpus(EngineConfig(kind="ray", placement="disaggregated", num_env_workers=1))  # 2 fit 2

@@ -49,8 +49,7 @@ def make_env_groups(engine: EngineConfig, firsts: Sequence[Sequence[Any]], n_exe
     require_ray()
     from savla.rl.engines.ray_engine import make_ray_env_groups
 
-    extra = engine.cpus_per_rollout_worker if engine.placement == "disaggregated" else 0.0
-    return make_ray_env_groups(engine, firsts, n_exec, env, extra_cpus=extra)
+    return make_ray_env_groups(engine, firsts, n_exec, env)
 
 
 def make_collector(cfg: Any, policy: Any, noise: Any, value: Any, specs: list[Any], steps_per_episode: int,

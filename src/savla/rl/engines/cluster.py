@@ -64,13 +64,16 @@ acquire_cluster = _Session.acquire
 release_cluster = _Session.release
 
 
-def check_cpus(needed: float, what: str) -> None:
-    """Fail fast when a private cluster can never host the actors (Ray would wait for ever)."""
+def check_cpus(engine: EngineConfig) -> None:
+    """Fail fast when a private cluster can never host all of the run's actors at once (Ray would wait for ever)."""
+    parts = engine.ray_cpus()
+    needed = sum(parts.values())
     total = float(ray.cluster_resources().get("CPU", 0.0))
     if needed <= total:
         return
-    msg = (f"{what} ask for {needed:g} Ray CPUs but the cluster has {total:g}; lower engine.cpus_per_env_worker / "
-           "cpus_per_rollout_worker or engine.num_env_workers, or add nodes")
+    listed = ", ".join(f"{name} {cpus:g}" for name, cpus in parts.items())
+    msg = (f"the run's actors ask for {needed:g} Ray CPUs ({listed}) but the cluster has {total:g}; lower "
+           "engine.num_env_workers or engine.cpus_per_env_worker / cpus_per_rollout_worker / cpus_per_learner, or add nodes")
     if _Session.started:
         raise SavlaError(msg)
     log.warning("%s (waiting for the cluster to grow)", msg)

@@ -60,3 +60,14 @@ class EngineConfig:
             raise ValueError("engine.cpus_per_env_worker, cpus_per_rollout_worker and cpus_per_learner must be >= 0")
         if self.num_cpus is not None and self.num_cpus < 1:
             raise ValueError("engine.num_cpus must be >= 1 (or null = every core)")
+
+    def ray_cpus(self) -> dict[str, float]:
+        """Ray CPUs each kind of actor of one RL run asks for. They all live at the same time, so a
+        cluster must fit their sum: checking one kind at a time let a run whose learners and env
+        workers together overfill the cluster wait for ever."""
+        parts = {"env workers": self.num_env_workers * self.cpus_per_env_worker}
+        if self.placement == "disaggregated":
+            parts["rollout actor"] = self.cpus_per_rollout_worker
+        if self.num_learners:
+            parts["learner actors"] = self.num_learners * self.cpus_per_learner
+        return parts

@@ -103,7 +103,7 @@ class RemoteLearners:
         e = cfg.engine
         acquire_cluster(e)
         try:
-            check_cpus(e.num_learners * e.cpus_per_learner, f"{e.num_learners} learner actors")
+            check_cpus(e)
             self.actors: list[Any] = []
             self._spawn()
         except BaseException:

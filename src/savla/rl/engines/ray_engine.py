@@ -200,18 +200,14 @@ class RayEnvGroup:
         release_cluster()
 
 
-def make_ray_env_groups(cfg: EngineConfig, firsts: Sequence[Sequence[Any]], n_exec: int, env: EnvConfig,
-                        extra_cpus: float = 0.0) -> list[RayEnvGroup]:
-    """Deal ``cfg.num_env_workers`` actors over the collector's groups (one group unless pipelining).
-
-    ``extra_cpus``: CPUs other actors of the run hold (the rollout actor), for the capacity check.
-    """
+def make_ray_env_groups(cfg: EngineConfig, firsts: Sequence[Sequence[Any]], n_exec: int, env: EnvConfig) -> list[RayEnvGroup]:
+    """Deal ``cfg.num_env_workers`` actors over the collector's groups (one group unless pipelining)."""
     G, W = len(firsts), cfg.num_env_workers
     if W < G:
         raise SavlaError(f"engine.num_env_workers={W} is fewer than the {G} env groups; raise it or set rollout.pipeline=false")
     acquire_cluster(cfg)
     try:
-        check_cpus(W * cfg.cpus_per_env_worker + extra_cpus, f"{W} env workers" + (" and the rollout actor" if extra_cpus else ""))
+        check_cpus(cfg)
     finally:
         release_cluster()
     groups: list[RayEnvGroup] = []

@@ -90,7 +90,7 @@ class RemoteCollector:
         acquire_cluster(cfg.engine)
         e = cfg.engine
         try:
-            check_cpus(e.num_env_workers * e.cpus_per_env_worker + e.cpus_per_rollout_worker, f"{e.num_env_workers} env workers and the rollout actor")
+            check_cpus(e)
         except BaseException:
             release_cluster()
             raise
@@ -131,7 +131,7 @@ class ShardedCollector:
                              "each worker does both in one process: set rollout.pipeline=false")
         acquire_cluster(e)
         try:
-            check_cpus(e.num_env_workers * e.cpus_per_env_worker, f"{e.num_env_workers} env workers (with inference)")
+            check_cpus(e)
         except BaseException:
             release_cluster()
             raise
