@@ -1,5 +1,6 @@
-"""``savla plot phases`` (one scripted-expert episode's dense reward) and ``savla plot fusion`` (what a fused
-policy's Spatial Token Fusion reads and adds on one observation)."""
+"""``savla plot phases`` (one scripted-expert episode's dense reward), ``savla plot fusion`` (what a fused
+policy's Spatial Token Fusion reads and adds on one observation) and ``savla plot spatial`` (the
+spatial encoder's predicted depth, point map and camera poses on one observation against the truth)."""
 
 from __future__ import annotations
 
@@ -30,6 +31,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     fusion.add_argument("--device", default="cpu", help="torch device of the policy (cpu, cuda, cuda:N)")
     fusion.add_argument("--out", required=True, help="output image, e.g. fusion.png")
     fusion.set_defaults(func=run_fusion)
+    spatial = plot_sub.add_parser("spatial", help="a spatial pretraining checkpoint's depth, point map and camera poses on one observation")
+    spatial.add_argument("--checkpoint", required=True, help="pretraining checkpoint folder (runs/spatial/<preset>/checkpoint)")
+    spatial.add_argument("--task", default=None, help="tabletop task (default: the first one)")
+    spatial.add_argument("--azimuth", type=float, default=0.0, help="agentview azimuth offset, degrees")
+    spatial.add_argument("--elevation", type=float, default=0.0, help="agentview elevation offset, degrees")
+    spatial.add_argument("--seed", type=int, default=0, help="reset seed")
+    spatial.add_argument("--sample", type=int, default=0, help="perturbation sample")
+    spatial.add_argument("--device", default="cpu", help="torch device of the model (cpu, cuda, cuda:N)")
+    spatial.add_argument("--out", required=True, help="output image, e.g. spatial.png")
+    spatial.set_defaults(func=run_spatial)
 
 
 def run_phases(args: argparse.Namespace) -> int:
@@ -49,5 +60,15 @@ def run_fusion(args: argparse.Namespace) -> int:
 
     result = plot_fusion(args.checkpoint, args.task, args.out, perturb=args.perturb, seed=args.seed,
                          sample=args.sample, device=str(resolve_device(args.device)))
+    print(json.dumps(result))
+    return 0
+
+
+def run_spatial(args: argparse.Namespace) -> int:
+    from savla.eval.spatial_view import plot_spatial
+    from savla.utils.device import resolve_device
+
+    result = plot_spatial(args.checkpoint, args.task, args.out, azimuth=args.azimuth, elevation=args.elevation,
+                          seed=args.seed, sample=args.sample, device=str(resolve_device(args.device)))
     print(json.dumps(result))
     return 0

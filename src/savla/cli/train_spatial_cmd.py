@@ -8,6 +8,15 @@ from pathlib import Path
 
 from savla import config as config_lib
 
+# the last line the command prints: each held-out test metric beside its baseline
+SUMMARY_KEYS = (
+    "abs_rel", "abs_rel_baseline", "ratio",
+    "rot_err_median_deg", "rot_err_median_deg_baseline", "rot_err_p95_deg", "rot_err_p95_deg_baseline",
+    "trans_err_m", "trans_err_m_baseline",
+    "pointmap_err_m", "pointmap_depth_pose_err_m", "pointmap_err_m_baseline",
+    "checkpoint",
+)
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     parser = sub.add_parser("spatial", help="pretrain the spatial encoder (depth, point map, relative pose)")
@@ -29,6 +38,5 @@ def run(args: argparse.Namespace) -> int:
         result = evaluate_run(cfg, out, progress=not args.no_progress)
     else:
         result = pretrain(cfg, out, resume=args.resume, progress=not args.no_progress)
-    keys = ("abs_rel", "abs_rel_baseline", "ratio", "checkpoint")
-    print(json.dumps({k: result[k] for k in keys}))
+    print(json.dumps({k: result[k] for k in SUMMARY_KEYS}))
     return 0

@@ -40,7 +40,13 @@ from savla.models.spatial import (
     spatial_losses,
     write_spatial,
 )
-from savla.models.spatial.geometry import pointmap_in_first_view, relative_pose, rotation_angle
+from savla.models.spatial.geometry import (
+    pointmap_in_first_view,
+    relative_pose,
+    rotation_angle,
+    transform_points,
+    unproject,
+)
 from savla.utils.atomic import atomic_dir, atomic_write_bytes, atomic_write_text
 from savla.utils.cache_dir import cache_location
 from savla.utils.device import autocast, check_device, resolve_device, to_device
@@ -158,6 +164,8 @@ class SpatialPretrainConfig:
     """Weight of the point-map L1 (metres) in the loss."""
     w_pose: float = 1.0
     """Weight of the relative-pose loss."""
+    w_world: float = 1.0
+    """Weight of the world-pose loss of each camera (``heads.pose_head: world`` only)."""
     log_every: int = 10
     """Steps between metric lines."""
     eval_every: int = 200
@@ -187,8 +195,8 @@ class SpatialPretrainConfig:
             raise ValueError("lr must be > 0, weight_decay >= 0, min_lr_ratio in [0, 1]")
         if self.warmup_steps < 0 or self.grad_clip <= 0:
             raise ValueError("warmup_steps must be >= 0 and grad_clip > 0")
-        if self.w_points < 0 or self.w_pose < 0:
-            raise ValueError("w_points and w_pose must be >= 0")
+        if self.w_points < 0 or self.w_pose < 0 or self.w_world < 0:
+            raise ValueError("w_points, w_pose and w_world must be >= 0")
         if self.log_every < 1 or self.eval_every < 0 or self.ckpt_every < 1:
             raise ValueError("log_every and ckpt_every must be >= 1, eval_every >= 0")
         if self.num_threads < 0:
@@ -412,7 +420,10 @@ def make_batch(
     depth = torch.where(valid, depth, torch.ones_like(depth))
     points = pointmap_in_first_view(depth.double(), k, t).float()  # (B, V, H, W, 3)
     rel = relative_pose(t[:, :1], t).float()  # (B, V, 4, 4)
-    tgt = SpatialTargets(depth=depth, valid=valid, points=points, rel_rot=rel[..., :3, :3], rel_trans=rel[..., :3, 3])
+    tgt = SpatialTargets(
+        depth=depth, valid=valid, points=points, rel_rot=rel[..., :3, :3], rel_trans=rel[..., :3, 3],
+        cam_rot=t[..., :3, :3].float(), cam_trans=t[..., :3, 3].float(),
+    )
     if device is None or device.type == "cpu":
         return images, tgt
     moved = to_device({"images": images, **{f.name: getattr(tgt, f.name) for f in dataclasses.fields(tgt)}}, device)
@@ -453,44 +464,76 @@ def fit_baselines(train: SpatialDataset, max_depth: float) -> Baselines:
     )
 
 
+def _pose_summary(prefix: str, rot_deg: np.ndarray, trans_m: np.ndarray) -> dict[str, float]:
+    """Mean, median and 95th percentile of per-pair rotation errors and the mean translation error."""
+    return {
+        f"rot_err_deg{prefix}": float(rot_deg.mean()),
+        f"rot_err_median_deg{prefix}": float(np.median(rot_deg)),
+        f"rot_err_p95_deg{prefix}": float(np.percentile(rot_deg, 95)),
+        f"trans_err_m{prefix}": float(trans_m.mean()),
+        f"trans_err_median_m{prefix}": float(np.median(trans_m)),
+    }
+
+
 @torch.no_grad()
 def evaluate(model: SpatialPretrainModel, data: SpatialDataset, base: Baselines, cfg: SpatialPretrainConfig) -> dict[str, float]:
     """Depth AbsRel of the model and of the mean-depth baseline, per view and overall (averaged over
-    all valid pixels), point-map error, and view 2's relative pose error beside the mean-pose baseline."""
+    all valid pixels); the relative pose of views 2.. in view 1's frame (rotation: mean, median and
+    95th percentile over pairs; translation) beside the mean-pose baseline; and the point-map error
+    in view 1's frame (mean over samples of the mean point distance) of the point head, of the
+    model's depth placed with its own relative pose (``pointmap_depth_pose_err_m``, with the
+    cameras' intrinsics) and of the baseline (mean depth placed with the mean pose)."""
     was_training = model.training
     model.eval()
     device = next(model.parameters()).device
     v = len(VIEW_KEYS)
     err, err_base, count = np.zeros(v), np.zeros(v), np.zeros(v)
-    sums = dict.fromkeys(("point_err_m", "rot_err_deg", "trans_err_m", "rot_err_deg_baseline", "trans_err_m_baseline"), 0.0)
+    per_pair: dict[str, list[np.ndarray]] = {k: [] for k in ("rot", "trans", "rot_base", "trans_base")}
+    per_sample: dict[str, list[np.ndarray]] = {k: [] for k in ("points", "points_depth_pose", "points_base")}
     depth_base = torch.from_numpy(base.depth).to(device)  # (V, H, W)
     rot_base, trans_base = base.rel_rot.to(device), base.rel_trans.to(device)
     for start in range(0, len(data), cfg.eval_batch_size):
         idx = np.arange(start, min(start + cfg.eval_batch_size, len(data)))
         images, tgt = make_batch(data, idx, cfg.data.max_depth, device)
+        k = torch.from_numpy(data.K[idx]).to(device)  # (B, V, 3, 3)
         pred = model(images)
+        depth_pred = torch.exp(pred.log_depth)  # (B, V, H, W)
         m = tgt.valid.double()  # (B, V, H, W)
-        rel = (torch.exp(pred.log_depth) - tgt.depth).abs() / tgt.depth  # (B, V, H, W)
+        rel = (depth_pred - tgt.depth).abs() / tgt.depth  # (B, V, H, W)
         rel_base = (depth_base - tgt.depth).abs() / tgt.depth
         err += (rel * m).sum((0, 2, 3)).cpu().numpy()
         err_base += (rel_base * m).sum((0, 2, 3)).cpu().numpy()
         count += m.sum((0, 2, 3)).cpu().numpy()
-        pts = ((pred.points - tgt.points).norm(dim=-1) * m).sum((1, 2, 3)) / m.sum((1, 2, 3)).clamp_min(1.0)  # (B,)
+
+        def point_err(points: torch.Tensor) -> np.ndarray:
+            dist = (points - tgt.points).norm(dim=-1)  # (B, V, H, W)
+            return ((dist * m).sum((1, 2, 3)) / m.sum((1, 2, 3)).clamp_min(1.0)).cpu().numpy()  # (B,)
+
+        b = len(idx)
+        eye = torch.eye(4, device=device).expand(b, v, 4, 4).clone()
+        pose_pred, pose_base = eye.clone(), eye.clone()  # (B, V, 4, 4) view v -> view 1
+        pose_pred[..., :3, :3], pose_pred[..., :3, 3] = pred.rel_rot, pred.rel_trans
+        pose_base[:, 1:, :3, :3], pose_base[:, 1:, :3, 3] = rot_base, trans_base
+        per_sample["points"].append(point_err(pred.points))
+        per_sample["points_depth_pose"].append(point_err(transform_points(pose_pred, unproject(depth_pred, k))))
+        per_sample["points_base"].append(point_err(transform_points(pose_base, unproject(depth_base.expand_as(depth_pred), k))))
         rot_true, trans_true = tgt.rel_rot[:, 1:], tgt.rel_trans[:, 1:]  # views 2.. in view 1's frame
-        sums["point_err_m"] += float(pts.sum())
-        sums["rot_err_deg"] += float(torch.rad2deg(rotation_angle(pred.rel_rot[:, 1:], rot_true)).sum())
-        sums["trans_err_m"] += float((pred.rel_trans[:, 1:] - trans_true).norm(dim=-1).sum())
-        sums["rot_err_deg_baseline"] += float(torch.rad2deg(rotation_angle(rot_base.expand_as(rot_true), rot_true)).sum())
-        sums["trans_err_m_baseline"] += float((trans_base - trans_true).norm(dim=-1).sum())
+        per_pair["rot"].append(torch.rad2deg(rotation_angle(pred.rel_rot[:, 1:], rot_true)).flatten().cpu().numpy())
+        per_pair["trans"].append((pred.rel_trans[:, 1:] - trans_true).norm(dim=-1).flatten().cpu().numpy())
+        per_pair["rot_base"].append(torch.rad2deg(rotation_angle(rot_base.expand_as(rot_true), rot_true)).flatten().cpu().numpy())
+        per_pair["trans_base"].append((trans_base - trans_true).norm(dim=-1).flatten().cpu().numpy())
     model.train(was_training)
     out = {"abs_rel": float(err.sum() / count.sum()), "abs_rel_baseline": float(err_base.sum() / count.sum())}
     out["ratio"] = out["abs_rel"] / max(out["abs_rel_baseline"], 1e-12)
     for j, key in enumerate(VIEW_KEYS):
         out[f"abs_rel_{key}"] = float(err[j] / max(count[j], 1))
         out[f"abs_rel_baseline_{key}"] = float(err_base[j] / max(count[j], 1))
-    n = len(data)
-    for k, total in sums.items():
-        out[k] = total / (n if k == "point_err_m" else n * (v - 1))
+    pairs = {k: np.concatenate(x) for k, x in per_pair.items()}
+    out.update(_pose_summary("", pairs["rot"], pairs["trans"]))
+    out.update(_pose_summary("_baseline", pairs["rot_base"], pairs["trans_base"]))
+    out["pointmap_err_m"] = float(np.concatenate(per_sample["points"]).mean())
+    out["pointmap_depth_pose_err_m"] = float(np.concatenate(per_sample["points_depth_pose"]).mean())
+    out["pointmap_err_m_baseline"] = float(np.concatenate(per_sample["points_base"]).mean())
     return out
 
 
@@ -617,7 +660,7 @@ def _pretrain(cfg: SpatialPretrainConfig, out: Path, resume: bool, progress: boo
                 group["lr"] = lr
             images, tgt = make_batch(train, _batch_indices(cfg, step, len(train)), cfg.data.max_depth, device)
             with autocast(device, cfg.bf16):
-                loss, parts = spatial_losses(model(images), tgt, w_points=cfg.w_points, w_pose=cfg.w_pose)
+                loss, parts = spatial_losses(model(images), tgt, w_points=cfg.w_points, w_pose=cfg.w_pose, w_world=cfg.w_world)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)

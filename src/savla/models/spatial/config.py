@@ -6,6 +6,9 @@ Saved as ``config.json`` beside the weights, so a checkpoint rebuilds the exact 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
+
+from savla.config import check_choices
 
 
 @dataclass
@@ -66,12 +69,22 @@ class SpatialHeadsConfig:
     hook_blocks: int = 4
     """How many global-block outputs (evenly spaced, last included) the dense heads read."""
     pose_hidden: int = 128
-    """Hidden width of the pose MLP on the camera token."""
+    """Hidden width of the pose MLP."""
+    pose_head: Literal["token", "world"] = "token"
+    """``token``: an MLP on each view's camera token predicts its pose in view 1's frame directly
+    (VGGT's layout; it learns rotation very slowly at this scale, see docs/results/spatial_encoder.md).
+    ``world``: an MLP on each view's camera token *and* its patch grid (reduced to ``pose_grid_dim``
+    channels, so where things are in the image is kept) predicts that camera's pose in the
+    simulator's world (table) frame; the relative pose is composed from the two, so it is a
+    function of two single-view problems. Checkpoints written before this field read as ``token``."""
+    pose_grid_dim: int = 8
+    """Channels per patch token fed to the ``world`` pose head."""
 
     def __post_init__(self) -> None:
         if self.head_dim < 8 or self.head_dim % 4:
             raise ValueError("head_dim must be a multiple of 4 and >= 8")
         if self.hook_blocks < 1:
             raise ValueError("hook_blocks must be >= 1")
-        if self.pose_hidden < 1:
-            raise ValueError("pose_hidden must be >= 1")
+        if self.pose_hidden < 1 or self.pose_grid_dim < 1:
+            raise ValueError("pose_hidden and pose_grid_dim must be >= 1")
+        check_choices(self)

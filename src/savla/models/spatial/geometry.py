@@ -29,6 +29,16 @@ def relative_pose(t_ref: torch.Tensor, t_other: torch.Tensor) -> torch.Tensor:
     return torch.linalg.inv(t_ref) @ t_other
 
 
+def compose_relative(cam_rot: torch.Tensor, cam_trans: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Camera-to-world poses of V views -> each view's pose in view 0's frame, the same
+    ``inv(T_0) @ T_v`` as :func:`relative_pose`, from rotation and translation parts.
+    cam_rot (B, V, 3, 3), cam_trans (B, V, 3) -> rotation (B, V, 3, 3), translation (B, V, 3)."""
+    r0_inv = cam_rot[:, :1].transpose(-1, -2)  # (B, 1, 3, 3)
+    rel_rot = r0_inv @ cam_rot  # (B, V, 3, 3)
+    rel_trans = (r0_inv @ (cam_trans - cam_trans[:, :1]).unsqueeze(-1)).squeeze(-1)  # (B, V, 3)
+    return rel_rot, rel_trans
+
+
 def unproject(depth: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
     """Per-pixel 3D points in the camera frame. depth (..., H, W), K (..., 3, 3) -> (..., H, W, 3)."""
     h, w = depth.shape[-2:]

@@ -14,7 +14,9 @@ from torch import nn
 
 from savla.models.spatial.config import SpatialEncoderConfig, SpatialHeadsConfig
 from savla.models.spatial.encoder import SpatialEncoder
-from savla.models.spatial.geometry import rotation_from_6d
+from savla.models.spatial.geometry import compose_relative, rotation_from_6d
+
+_IDENTITY_6D = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0)
 
 
 def _conv_block(c_in: int, c_out: int) -> nn.Sequential:
@@ -52,12 +54,41 @@ class DPTLiteHead(nn.Module):
         return F.interpolate(x, size=image_hw, mode="bilinear", align_corners=False)
 
 
+class WorldPoseHead(nn.Module):
+    """Camera-to-world pose of each view from its camera token and its patch grid.
+
+    The grid is kept as a flat vector of reduced tokens, so the head sees *where* the table and the
+    robot are in the image (what tells a camera left of the table from one on the right), which a
+    single pooled token gives it only after the attention has learned to carry it there. The first
+    view and the others get their own MLP (an agent camera and a wrist camera see different things).
+    """
+
+    def __init__(self, dim: int, num_patches: int, grid_dim: int, hidden: int) -> None:
+        super().__init__()
+        self.norm = nn.LayerNorm(dim)
+        self.reduce = nn.Linear(dim, grid_dim)
+        width = dim + num_patches * grid_dim
+
+        def mlp() -> nn.Sequential:
+            return nn.Sequential(nn.Linear(width, hidden), nn.GELU(), nn.Linear(hidden, hidden), nn.GELU(), nn.Linear(hidden, 9))
+
+        self.mlps = nn.ModuleList([mlp(), mlp()])  # reference view, other views
+
+    def forward(self, tokens: torch.Tensor, num_global: int) -> torch.Tensor:
+        """tokens (B, V, T, D) of the last block -> (B, V, 9): world translation (3) + 6D rotation residual (6)."""
+        x = self.norm(tokens)
+        feats = torch.cat([x[:, :, 0], self.reduce(x[:, :, num_global:]).flatten(2)], dim=-1)  # (B, V, D + N*grid_dim)
+        return torch.stack([self.mlps[min(j, 1)](feats[:, j]) for j in range(x.shape[1])], dim=1)
+
+
 @dataclass
 class SpatialPredictions:
     log_depth: torch.Tensor  # (B, V, H, W) natural log of metric depth
     points: torch.Tensor  # (B, V, H, W, 3) in view 0's camera frame, metres
     rel_rot: torch.Tensor  # (B, V, 3, 3) rotation of view v's camera in view 0's frame
     rel_trans: torch.Tensor  # (B, V, 3) position of view v's camera in view 0's frame
+    cam_rot: torch.Tensor | None = None  # (B, V, 3, 3) camera-to-world rotation (``world`` pose head only)
+    cam_trans: torch.Tensor | None = None  # (B, V, 3) camera position in the world frame (``world`` only)
 
 
 class SpatialPretrainModel(nn.Module):
@@ -75,9 +106,16 @@ class SpatialPretrainModel(nn.Module):
             {
                 "depth": DPTLiteHead(d, enc_cfg.patch, len(self.hook_ids), head_cfg.head_dim, 1),
                 "points": DPTLiteHead(d, enc_cfg.patch, len(self.hook_ids), head_cfg.head_dim, 3),
-                "pose": nn.Sequential(nn.LayerNorm(d), nn.Linear(d, head_cfg.pose_hidden), nn.GELU(), nn.Linear(head_cfg.pose_hidden, 9)),
+                "pose": self._pose_head(enc_cfg, head_cfg),
             }
         )
+
+    @staticmethod
+    def _pose_head(enc_cfg: SpatialEncoderConfig, head_cfg: SpatialHeadsConfig) -> nn.Module:
+        if head_cfg.pose_head == "world":
+            return WorldPoseHead(enc_cfg.dim, enc_cfg.grid_size**2, head_cfg.pose_grid_dim, head_cfg.pose_hidden)
+        d = enc_cfg.dim
+        return nn.Sequential(nn.LayerNorm(d), nn.Linear(d, head_cfg.pose_hidden), nn.GELU(), nn.Linear(head_cfg.pose_hidden, 9))
 
     def forward(self, images: torch.Tensor) -> SpatialPredictions:
         """images (B, V, 3, H, W) in [0, 1] -> depth, point map and relative pose of every view."""
@@ -87,8 +125,14 @@ class SpatialPretrainModel(nn.Module):
         hooked = [layers[i][:, :, g:].flatten(0, 1) for i in self.hook_ids]  # each (B*V, N, D)
         log_depth = self.heads["depth"](hooked, hw, (h, w)).view(b, v, h, w)
         points = self.heads["points"](hooked, hw, (h, w)).view(b, v, 3, h, w).permute(0, 1, 3, 4, 2)
+        identity6 = torch.tensor(_IDENTITY_6D, device=images.device)
+        if self.head_cfg.pose_head == "world":
+            pose = self.heads["pose"](layers[-1], g)  # (B, V, 9) camera-to-world
+            cam_rot = rotation_from_6d(pose[..., 3:] + identity6)  # (B, V, 3, 3)
+            cam_trans = pose[..., :3]  # (B, V, 3)
+            rel_rot, rel_trans = compose_relative(cam_rot, cam_trans)
+            return SpatialPredictions(log_depth, points, rel_rot, rel_trans, cam_rot=cam_rot, cam_trans=cam_trans)
         cam = self.encoder.norm(layers[-1][:, :, 0])  # (B, V, D) camera tokens
         pose = self.heads["pose"](cam)  # (B, V, 9): translation (3) + 6D rotation residual (6)
-        identity6 = torch.tensor([1.0, 0.0, 0.0, 0.0, 1.0, 0.0], device=images.device)
         rel_rot = rotation_from_6d(pose[..., 3:] + identity6)  # (B, V, 3, 3), starts near identity
         return SpatialPredictions(log_depth=log_depth, points=points, rel_rot=rel_rot, rel_trans=pose[..., :3])
