@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -13,7 +14,9 @@ import pytest
 import torch
 
 from savla import config as config_lib
+from savla.cli.train_spatial_cmd import SUMMARY_KEYS
 from savla.errors import SavlaError
+from savla.models.spatial import SpatialPredictions
 from savla.models.spatial import load_spatial_encoder
 from savla.train.spatial import (
     SpatialDataConfig,
@@ -21,10 +24,12 @@ from savla.train.spatial import (
     SpatialPretrainConfig,
     cache_path,
     draw_camera,
+    evaluate,
     evaluate_run,
     fit_baselines,
     is_heldout_azimuth,
     load_or_generate,
+    make_batch,
     mean_depth_map,
     pretrain,
 )
@@ -112,6 +117,52 @@ def test_pose_baseline_is_the_mean_pose():
     assert torch.allclose(base.rel_trans, torch.from_numpy(data.T[:, 1, :3, 3].mean(0)), atol=1e-6)
 
 
+class _Oracle(torch.nn.Module):
+    """Predicts the truth (or the mean-pose baseline's pose) of whichever sample of ``data`` it is shown."""
+
+    def __init__(self, data: SpatialDataset, rel_rot: torch.Tensor | None = None) -> None:
+        super().__init__()
+        self.data, self.rel_rot = data, rel_rot
+        self.anchor = torch.nn.Parameter(torch.zeros(1))  # evaluate() reads the device from a parameter
+
+    def forward(self, images: torch.Tensor) -> SpatialPredictions:
+        shown = (images * 255).round().to(torch.uint8).permute(0, 1, 3, 4, 2).numpy()  # (B, V, H, W, 3)
+        idx = np.array([int(np.flatnonzero((self.data.images == im).all(axis=(1, 2, 3, 4)))[0]) for im in shown])
+        _, tgt = make_batch(self.data, idx, max_depth=10.0)
+        rel_rot = tgt.rel_rot.clone()
+        if self.rel_rot is not None:
+            rel_rot[:, 1:] = self.rel_rot
+        return SpatialPredictions(torch.log(tgt.depth), tgt.points, rel_rot, tgt.rel_trans)
+
+
+def _distinct_synthetic(n: int, seed: int) -> SpatialDataset:
+    """:func:`_synthetic` with view 2 also turned about a random axis and every image unique."""
+    data = _synthetic(n, seed)
+    rng = np.random.default_rng(seed + 100)
+    for i in range(n):
+        axis = rng.normal(size=3)
+        r = torch.linalg.matrix_exp(torch.tensor(np.cross(np.eye(3), axis / np.linalg.norm(axis) * rng.uniform(0.2, 1.5))))
+        data.T[i, 1, :3, :3] = r.numpy()
+        data.images[i, :, 0, 0, 0] = i  # tells the samples apart
+    return data
+
+
+def test_evaluation_of_a_perfect_model_is_zero_and_of_the_baseline_pose_is_the_baseline():
+    train, test = _distinct_synthetic(12, 0), _distinct_synthetic(10, 1)
+    cfg = config_lib.resolve(SpatialPretrainConfig, None, [*TINY, "eval_batch_size=4"])
+    base = fit_baselines(train, max_depth=10.0)
+    out = evaluate(_Oracle(test), test, base, cfg)
+    assert out["abs_rel"] < 1e-6 and out["trans_err_m"] < 1e-5
+    assert out["rot_err_median_deg"] < 0.2 and out["rot_err_p95_deg"] < 0.2  # acos is clamped just below 1
+    assert out["pointmap_err_m"] < 1e-6 and out["pointmap_depth_pose_err_m"] < 1e-4
+    assert out["rot_err_median_deg_baseline"] > 10 and out["pointmap_err_m_baseline"] > 0.01
+    assert out["rot_err_p95_deg_baseline"] >= out["rot_err_median_deg_baseline"]
+    as_base = evaluate(_Oracle(test, rel_rot=base.rel_rot), test, base, cfg)
+    for key in ("rot_err_deg", "rot_err_median_deg", "rot_err_p95_deg"):
+        assert as_base[key] == pytest.approx(as_base[f"{key}_baseline"], abs=1e-3)
+    assert as_base["pointmap_depth_pose_err_m"] > 0.01  # a wrong pose misplaces view 2's points
+
+
 def test_config_validation():
     with pytest.raises(SavlaError, match="image_size"):
         config_lib.resolve(SpatialPretrainConfig, None, ["data.image_size=32"])
@@ -190,7 +241,10 @@ def test_cli_prints_result_json_last(tmp_path):
     proc = _cli("--config", str(ROOT / "configs/spatial/quick.yaml"), "--out", str(tmp_path / "run"), "--no-progress", *overrides, cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     last = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert set(last) == {"abs_rel", "abs_rel_baseline", "ratio", "checkpoint"}
+    assert set(last) == set(SUMMARY_KEYS)
+    assert {"rot_err_median_deg", "rot_err_p95_deg", "trans_err_m", "pointmap_err_m"} <= set(last)
+    for key in ("abs_rel", "rot_err_median_deg", "rot_err_p95_deg", "trans_err_m", "pointmap_err_m"):
+        assert f"{key}_baseline" in last and math.isfinite(last[key]) and last[f"{key}_baseline"] > 0
     assert Path(last["checkpoint"], "model.safetensors").is_file()
     quick = config_lib.resolve(SpatialPretrainConfig, ROOT / "configs/spatial/quick.yaml", overrides)
     again = evaluate_run(quick, tmp_path / "run", progress=False)  # what --eval-only runs
