@@ -1,5 +1,5 @@
 # Spatial-encoder pretraining, the preset whose checkpoint the policy loads
-# (runs/spatial/default/checkpoint). About 55 min on one CPU thread at 64x64 (3-4 min of it rendering).
+# (runs/spatial/default/checkpoint). About 50 min on one CPU thread at 64x64 (5 min of it rendering).
 # Unlisted keys keep the defaults of SpatialPretrainConfig (src/savla/train/spatial.py).
 encoder:
   image_size: 64
@@ -11,12 +11,14 @@ encoder:
 heads:
   pose_head: world    # each camera's world pose from its camera token + patch grid, composed to relative
 data:
-  train_samples: 6000 # each a fresh scene + camera pose; rendering takes about 3 min
-  test_samples: 300   # other scenes and held-out azimuth bands
-steps: 1300
+  train_samples: 10000 # each a fresh scene + camera pose; rendering all splits takes about 5 min
+  test_samples: 300    # other scenes and held-out azimuth bands
+  azimuth_deg: 105     # +-105 deg, past the +-75 of the camera perturbations; the held-out bands
+                       # [-60, -45), [0, 15), [60, 75) then lie inside the trained range
+steps: 2800
 batch_size: 16
 lr: 1.0e-3
 warmup_steps: 50
-eval_every: 650
+eval_every: 700
 ckpt_every: 100
 num_threads: 1        # the machine is shared; raise it on a free one
