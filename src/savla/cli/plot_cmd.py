@@ -65,7 +65,7 @@ def run_fusion(args: argparse.Namespace) -> int:
 
 
 def run_spatial(args: argparse.Namespace) -> int:
-    from savla.eval.spatial_view import plot_spatial
+    from savla.train.spatial_view import plot_spatial
     from savla.utils.device import resolve_device
 
     result = plot_spatial(args.checkpoint, args.task, args.out, azimuth=args.azimuth, elevation=args.elevation,

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from savla.eval.spatial_view import SpatialView, plot_spatial_view, predict_view
+from savla.train.spatial_view import SpatialView, plot_spatial_view, predict_view
 from savla.models.spatial import SpatialEncoderConfig, SpatialHeadsConfig, SpatialPretrainModel, save_spatial
 from savla.train.spatial import SpatialDataset
 

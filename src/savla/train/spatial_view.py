@@ -1,6 +1,7 @@
 """What the pretrained spatial encoder's heads predict on one observation, drawn beside the truth.
 
-Behind ``savla plot spatial``. One tabletop observation (depth and camera parameters on) goes
+Behind ``savla plot spatial``; it lives beside the pretraining (which owns the data layout and the
+heads) and draws with ``savla.eval.plots``. One tabletop observation (depth and camera parameters on) goes
 through a pretraining checkpoint (encoder + heads, ``savla train spatial``'s ``checkpoint``); the
 figure shows, per view, the image, the true and predicted depth, and, in the first camera's frame
 seen from above, the true and predicted point maps and camera poses. A wrong relative pose shows
