@@ -64,6 +64,7 @@ class ChainEval:
     terms: torch.Tensor  # (B, K, n_exec, A) per-dimension log-densities (0 on deterministic steps)
     entropy: torch.Tensor  # (B,) Gaussian entropy of the stochastic steps' executed part
     std: torch.Tensor  # (B, K, H, A)
+    mean: torch.Tensor  # (B, K, H, A) each evaluated step's Gaussian mean (0 on steps not evaluated)
 
     @property
     def log_prob(self) -> torch.Tensor:
@@ -200,7 +201,7 @@ def chain_log_prob(
     v, feats = policy.expert_velocity(prefix, x_t, t)  # (B, K, H, A), (B, K, H, D)
     mu, std = step_gaussians(noise, x_t, v, feats, t, dt, train_step, stochastic)
     terms = gaussian_log_prob_terms(chain[:, 1:], mu, std, stochastic, n_exec)
-    return ChainEval(terms=terms, entropy=gaussian_entropy(std, stochastic, n_exec), std=std)
+    return ChainEval(terms=terms, entropy=gaussian_entropy(std, stochastic, n_exec), std=std, mean=mu)
 
 
 def _rescore_single_step(
@@ -226,4 +227,4 @@ def _rescore_single_step(
     mu, std1 = step_gaussians(noise, x_t, v, feats, t, 1.0 / K, train_step, one)
     terms1 = gaussian_log_prob_terms(x_next, mu, std1, one, n_exec)  # (B, 1, n_exec, A)
     place = stochastic[:, :, None, None].to(terms1.dtype)  # (B, K, 1, 1) one-hot over steps
-    return ChainEval(terms=terms1 * place, entropy=gaussian_entropy(std1, one, n_exec), std=std1 * place)
+    return ChainEval(terms=terms1 * place, entropy=gaussian_entropy(std1, one, n_exec), std=std1 * place, mean=mu * place)

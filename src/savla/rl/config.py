@@ -74,6 +74,8 @@ class RLConfig:
             raise ValueError("checkpoint_every and keep_checkpoints must be >= 1")
         if self.max_nonfinite_iterations < 1:
             raise ValueError("max_nonfinite_iterations must be >= 1")
+        if self.ppo.ref_kl_coef > 0 and self.engine.num_learners:
+            raise ValueError("ppo.ref_kl_coef runs in the trainer's own update; set engine.num_learners=0 (or ppo.ref_kl_coef=0)")
         if self.ppo.advantage == "group" and not self.rollout.grouped_starts:
             raise ValueError("ppo.advantage=group needs rollout.grouped_starts=true (the plays of one start form its group)")
         if self.noise.mode == "ode":

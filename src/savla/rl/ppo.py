@@ -24,6 +24,7 @@ would have taken on the whole minibatch.
 
 from __future__ import annotations
 
+import copy
 import logging
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -33,6 +34,7 @@ import torch.distributed as dist
 from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 
+from savla.errors import SavlaError
 from savla.models.noise import ExplorationNoise
 from savla.models.value import ValueHead
 from savla.rl.advantages import normalize
@@ -110,6 +112,12 @@ class PPOConfig:
     critic_warmup_iterations: int = 0
     """Train only the value head for this many first iterations: a fresh critic's advantages are
     noise, and PPO steps on them move a pretrained expert away from its demos for nothing."""
+    ref_kl_coef: float = 0.0
+    """Weight of an anchor to the policy the run started from (the SFT policy): the KL of each
+    stochastic step's Gaussian from the same step of the frozen starting expert (same x_t, t and
+    std, so it is the squared mean gap over 2 std^2, summed over the executed dimensions, per
+    decision). One shared expert serves every task; without an anchor the steps that help some
+    tasks can undo a task whose starts already succeed (their advantages are near zero). 0 = off."""
 
     def __post_init__(self) -> None:
         if not 0 < self.gamma <= 1 or not 0 <= self.gae_lambda <= 1:
@@ -137,6 +145,8 @@ class PPOConfig:
             raise ValueError(f"ppo.advantage must be gae or group, got {self.advantage!r}")
         if self.critic_warmup_iterations < 0:
             raise ValueError("critic_warmup_iterations must be >= 0")
+        if self.ref_kl_coef < 0:
+            raise ValueError("ppo.ref_kl_coef must be >= 0 (0 = no anchor to the starting policy)")
 
 
 # ====================================================================== loss
@@ -207,9 +217,11 @@ def ppo_loss(
 class PPOObjective(nn.Module):
     """The PPO loss of (a share of) one minibatch as a module's forward, so DDP can wrap it."""
 
-    def __init__(self, policy: nn.Module, noise: ExplorationNoise, value: ValueHead, cfg: PPOConfig, n_exec: int) -> None:
+    def __init__(self, policy: nn.Module, noise: ExplorationNoise, value: ValueHead, cfg: PPOConfig, n_exec: int,
+                 reference: nn.Module | None = None) -> None:
         super().__init__()
         self.policy, self.noise, self.value, self.cfg, self.n_exec = policy, noise, value, cfg, n_exec
+        self.reference = reference  # the frozen starting policy of ``ppo.ref_kl_coef`` (None: no anchor)
 
     def forward(self, prefix: Any, chain: torch.Tensor, stochastic: torch.Tensor, old_terms: torch.Tensor,
                 advantages: torch.Tensor, old_values: torch.Tensor, returns: torch.Tensor,
@@ -228,7 +240,36 @@ class PPOObjective(nn.Module):
         loss, stats = ppo_loss(new_lp, old_lp, advantages, new_values, old_values, returns, entropy,
                                self.cfg, normalize_advantages=False, mask=mask)
         stats["std_mean"] = ev.std[stochastic].mean().detach() if stochastic.any() else torch.tensor(0.0)
+        if self.reference is not None and self.cfg.ref_kl_coef > 0:
+            with torch.no_grad():
+                ref = chain_log_prob(self.reference, self.noise, prefix, chain, stochastic, n_exec=self.n_exec, train_step=train_step)
+            ref_kl = reference_kl(ev.mean, ref.mean, ev.std, stochastic, self.n_exec)  # (M,)
+            loss = loss + self.cfg.ref_kl_coef * ref_kl.mean()
+            stats["ref_kl"] = ref_kl.mean().detach()
         return loss, stats
+
+
+def reference_kl(mean: torch.Tensor, ref_mean: torch.Tensor, std: torch.Tensor, stochastic: torch.Tensor, n_exec: int) -> torch.Tensor:
+    """Per decision KL(N(mean, std^2) || N(ref_mean, std^2)) over the executed part of the stochastic
+    steps: (M,). The std is the policy's own and is held fixed, so the anchor pulls the mean back and
+    cannot be met by widening the noise."""
+    live = stochastic[:, :, None, None]  # (M, K, 1, 1)
+    safe_std = torch.where(live, std, torch.ones_like(std)).detach()
+    gap = ((mean - ref_mean) / safe_std)[:, :, :n_exec] * live  # (M, K, n_exec, A)
+    return 0.5 * (gap**2).sum(dim=(1, 2, 3))
+
+
+def reference_policy(policy: nn.Module) -> nn.Module:
+    """A frozen copy of ``policy``'s action expert behind the policy's own interface (prefix, keys,
+    velocity): the starting point that ``ppo.ref_kl_coef`` anchors to. Frozen encoders are shared, not
+    copied; only the expert, the part RL trains, is duplicated."""
+    if not isinstance(getattr(policy, "expert", None), nn.Module):
+        raise SavlaError(f"ppo.ref_kl_coef needs a policy whose RL-trained part is its `expert` module; "
+                         f"{type(policy).__name__} has none: set ppo.ref_kl_coef=0")
+    ref = copy.copy(policy)  # shares every submodule ...
+    ref._modules = dict(policy._modules)  # ... through its own table, so replacing one leaves the policy alone
+    ref._modules["expert"] = copy.deepcopy(policy.expert).requires_grad_(False).eval()
+    return ref
 
 
 def ratio_factors(terms: torch.Tensor, stochastic: torch.Tensor, level: str) -> tuple[torch.Tensor, torch.Tensor]:
@@ -253,7 +294,8 @@ class PPO:
 
     _MAX_STATS = ("ratio_max_dev",)  # monitors combined over ranks by max, not by mean
 
-    def __init__(self, policy: nn.Module, noise: ExplorationNoise, value: ValueHead, cfg: PPOConfig, n_exec: int) -> None:
+    def __init__(self, policy: nn.Module, noise: ExplorationNoise, value: ValueHead, cfg: PPOConfig, n_exec: int,
+                 reference: nn.Module | None = None) -> None:
         self.policy, self.noise, self.value, self.cfg, self.n_exec = policy, noise, value, cfg, n_exec
         self.policy_params = [p for p in policy.parameters() if p.requires_grad]
         if not self.policy_params:
@@ -267,7 +309,7 @@ class PPO:
         self.lr_scale = 1.0  # adaptive_kl's factor on every policy-side lr; 1 under the constant schedule
         self.value_opt = torch.optim.Adam(value.parameters(), lr=cfg.lr_value, eps=1e-5)
         self.rank, self.world = _distributed_world()
-        objective = PPOObjective(policy, noise, value, cfg, n_exec)
+        objective = PPOObjective(policy, noise, value, cfg, n_exec, reference)
         self.objective: nn.Module = objective if self.world == 1 else _ddp(objective)
 
     def update(self, data: Transitions, train_step: int, generator: torch.Generator) -> dict[str, float]:

@@ -48,6 +48,7 @@ from savla.models.value import ValueHead
 from savla.rl.checkpoint import latest_checkpoint, load_head, load_rl_checkpoint, save_rl_checkpoint, set_global_rng_state
 from savla.rl.config import RLConfig
 from savla.rl.engines import make_collector, make_learner
+from savla.rl.ppo import reference_policy
 from savla.rl.rollout import RolloutCollector, RolloutConfig, partition_specs
 from savla.utils.cpu_time import tree_cpu_s
 from savla.utils.device import resolve_device
@@ -145,6 +146,14 @@ class RLParts:
     ppo: Any  # savla.rl.ppo.PPO, or RemoteLearners (engine.num_learners >= 1) with its interface
     collector: RolloutCollector
     update_gen: torch.Generator
+    reference: Any = None  # the frozen starting policy that ppo.ref_kl_coef anchors to (None: off)
+
+    def heads(self) -> dict[str, torch.nn.Module]:
+        """What a checkpoint stores beside the policy: the noise and value heads (and the anchor's expert)."""
+        out: dict[str, torch.nn.Module] = {"noise": self.noise, "value": self.value}
+        if self.reference is not None:
+            out["reference"] = self.reference.expert
+        return out
 
 
 def build(cfg: RLConfig, policy: Any, specs: list[Any], steps_per_episode: int, env: EnvConfig) -> RLParts:
@@ -158,10 +167,12 @@ def build(cfg: RLConfig, policy: Any, specs: list[Any], steps_per_episode: int, 
     policy.eval()
     noise = ExplorationNoise(cfg.noise, policy.feature_width, int(policy.cfg.action_dim)).to(cfg.device)  # reads expert features
     value = ValueHead(policy.pooled_width, cfg.value).to(cfg.device)  # reads the pooled prefix
-    ppo = make_learner(cfg, policy, noise, value)  # engine.num_learners: in this process or learner actors
+    # the anchor's starting point; a resumed run loads the saved one over it (_load_heads)
+    reference = reference_policy(policy) if cfg.ppo.ref_kl_coef > 0 else None
+    ppo = make_learner(cfg, policy, noise, value, reference)  # engine.num_learners: in this process or learner actors
     collector = make_collector(cfg, policy, noise, value, specs, steps_per_episode, env)  # engine: local | ray
     update_gen = torch.Generator().manual_seed(cfg.seed + 1)
-    return RLParts(policy, noise, value, ppo, collector, update_gen)
+    return RLParts(policy, noise, value, ppo, collector, update_gen, reference)
 
 
 @dataclass
@@ -218,8 +229,11 @@ def start_run(cfg: RLConfig, saved_cfg: RLConfig, init: str | Path | None, out: 
 
 
 def _load_heads(parts: RLParts, heads: dict[str, torch.Tensor]) -> None:
-    load_head(parts.noise, heads, "noise")
-    load_head(parts.value, heads, "value")
+    for name, module in parts.heads().items():
+        if name == "reference" and not any(k.startswith("reference.") for k in heads):
+            raise SavlaError("this checkpoint was written without ppo.ref_kl_coef, so it holds no starting policy to "
+                             "anchor to; resume with ppo.ref_kl_coef=0, or start a new run")
+        load_head(module, heads, name)
 
 
 def _load_trainer_state(parts: RLParts, state: dict[str, Any]) -> None:
@@ -334,7 +348,7 @@ def train_rl(cfg: RLConfig, init: str | Path | None, out: str | Path, resume: bo
                 raise SavlaError(nonfinite_message(nonfinite_streak, latest_checkpoint(ckpt_root), out))
             if learnt and (it % cfg.checkpoint_every == 0 or it == cfg.iterations):
                 ckpt_path = save_rl_checkpoint(
-                    ckpt_root, it, parts.policy, {"noise": parts.noise, "value": parts.value},
+                    ckpt_root, it, parts.policy, parts.heads(),
                     _trainer_state(parts), _public(metrics), cfg.keep_checkpoints, run.env,
                 )
     finally:
