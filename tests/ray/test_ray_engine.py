@@ -107,7 +107,11 @@ def _assert_close_to(reference: list[dict[str, Any]], run: list[dict[str, Any]],
         for key, va in a.items():
             if isinstance(va, float):
                 assert math.isfinite(b[key]), key
-                assert b[key] == pytest.approx(va, rel=1e-3, abs=abs_tol), key
+                # a gradient norm sums the squares of every weight's gradient, each rounded differently when
+                # scored in half batches, and its iteration-3 value follows two updated policies: seen
+                # 1.05e-3 apart in one of several runs. A learner that skipped the all-reduce would be ~2x off.
+                rel = 1e-2 if key.startswith("train/grad_norm") else 1e-3
+                assert b[key] == pytest.approx(va, rel=rel, abs=abs_tol), key
             else:
                 assert b[key] == va, key
 
