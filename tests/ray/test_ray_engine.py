@@ -109,7 +109,7 @@ def _assert_close_to(reference: list[dict[str, Any]], run: list[dict[str, Any]],
                 assert math.isfinite(b[key]), key
                 # a gradient norm sums the squares of every weight's gradient, each rounded differently when
                 # scored in half batches, and its iteration-3 value follows two updated policies: seen
-                # 1.05e-3 apart in one of several runs. A learner that skipped the all-reduce would be ~2x off.
+                # 1.05e-3 apart in one of several runs; the losses, KL and ratios keep 1e-3.
                 rel = 1e-2 if key.startswith("train/grad_norm") else 1e-3
                 assert b[key] == pytest.approx(va, rel=rel, abs=abs_tol), key
             else:
