@@ -94,8 +94,11 @@ def write_policy_dir(path: Path, policy: Any, meta: dict[str, Any], extra_files:
 
 
 def read_policy_config(path: str | Path) -> PolicyConfig:
-    """The :class:`PolicyConfig` stored in a checkpoint folder."""
-    return from_dict(PolicyConfig, read_checkpoint_meta(Path(path))["policy"], prefix="policy.")
+    """The :class:`PolicyConfig` stored in a checkpoint folder of the small policy."""
+    kind, meta = read_policy_meta(Path(path))
+    if kind != "small":
+        raise SavlaError(f"policy checkpoint '{path}' is a {kind} policy; this needs the small policy ({FORMAT})")
+    return from_dict(PolicyConfig, meta["policy"], prefix="policy.")
 
 
 def read_env_config(path: str | Path) -> EnvConfig:
@@ -108,30 +111,21 @@ def read_env_config(path: str | Path) -> EnvConfig:
     return EnvConfig(image_size=cfg.image_size)  # recorded before env settings were
 
 
-def _read_config_json(path: Path, kind: str) -> Any:
+def _read_config_json(path: Path) -> Any:
     if not path.is_dir():
-        raise SavlaError(f"{kind} checkpoint '{path}' does not exist (expected a folder with {CONFIG_FILE})")
+        raise SavlaError(f"policy checkpoint '{path}' does not exist (expected a folder with {CONFIG_FILE})")
     try:
         return json.loads((path / CONFIG_FILE).read_text())
     except FileNotFoundError:
-        raise SavlaError(f"{kind} checkpoint '{path}' has no {CONFIG_FILE}; it is not a savla policy folder") from None
+        raise SavlaError(f"policy checkpoint '{path}' has no {CONFIG_FILE}; it is not a savla policy folder") from None
     except json.JSONDecodeError:
-        raise SavlaError(f"{kind} checkpoint '{path}' has a corrupt {CONFIG_FILE}; re-save or retrain it") from None
-
-
-def read_checkpoint_meta(path: Path, fmt: str = FORMAT, key: str = "policy", kind: str = "policy") -> dict[str, Any]:
-    """A checkpoint folder's config.json, checked to be in ``fmt`` with its config under ``key``;
-    anything else is a one-line error naming the ``kind`` of checkpoint (``policy``, ``pi0.5``)."""
-    meta = _read_config_json(path, kind)
-    if not isinstance(meta, dict) or meta.get("format") != fmt or not isinstance(meta.get(key), dict):
-        raise SavlaError(f"{kind} checkpoint '{path}' is not in format {fmt}; re-save it with this version of savla")
-    return meta
+        raise SavlaError(f"policy checkpoint '{path}' has a corrupt {CONFIG_FILE}; re-save or retrain it") from None
 
 
 def read_policy_meta(path: Path) -> tuple[str, dict[str, Any]]:
     """(policy kind, config.json) of a checkpoint folder of any kind; a format this version does
     not know is a one-line error naming the ones it does."""
-    meta = _read_config_json(path, "policy")
+    meta = _read_config_json(path)
     fmt = meta.get("format") if isinstance(meta, dict) else None
     kind = next((k for k, (f, _) in FORMATS.items() if f == fmt), None)
     if kind is None:
