@@ -170,9 +170,26 @@ def build(cfg: RLConfig, policy: Any, specs: list[Any], steps_per_episode: int, 
     # the anchor's starting point; a resumed run loads the saved one over it (_load_heads)
     reference = reference_policy(policy) if cfg.ppo.ref_kl_coef > 0 else None
     ppo = make_learner(cfg, policy, noise, value, reference)  # engine.num_learners: in this process or learner actors
-    collector = make_collector(cfg, policy, noise, value, specs, steps_per_episode, env)  # engine: local | ray
+    try:
+        collector = make_collector(cfg, policy, noise, value, specs, steps_per_episode, env)  # engine: local | ray
+    except BaseException:
+        _close_learner(ppo)  # learner actors (and their Ray cluster) must not outlive a failed set-up
+        raise
     update_gen = torch.Generator().manual_seed(cfg.seed + 1)
     return RLParts(policy, noise, value, ppo, collector, update_gen, reference)
+
+
+def _close_learner(ppo: Any) -> None:
+    if hasattr(ppo, "close"):  # RemoteLearners own actors; the in-process PPO owns nothing to close
+        ppo.close()
+
+
+def close_parts(parts: RLParts) -> None:
+    """Stop the collector's env workers and the learner's actors (the learner even if the collector fails to close)."""
+    try:
+        parts.collector.close()
+    finally:
+        _close_learner(parts.ppo)
 
 
 @dataclass
@@ -312,9 +329,13 @@ def train_rl(cfg: RLConfig, init: str | Path | None, out: str | Path, resume: bo
     # ---- setup: policy, heads, optimisers, collector (and the resumed state)
     run = start_run(cfg, saved_cfg, init, out, resume)
     parts = build(cfg, run.policy, run.specs, run.steps_per_episode, run.env)
-    if run.state is not None:
-        _load_heads(parts, run.heads)
-        _load_trainer_state(parts, run.state)
+    try:
+        if run.state is not None:
+            _load_heads(parts, run.heads)
+            _load_trainer_state(parts, run.state)
+    except BaseException:
+        close_parts(parts)  # env workers and actors of a run that cannot resume
+        raise
     logger = MetricsLogger(out, tensorboard=cfg.tensorboard)
     logger.truncate_after(run.iteration - 1)  # drop lines of iterations after the checkpoint (or of a run killed before its first)
     ckpt_path = run.checkpoint
@@ -354,9 +375,7 @@ def train_rl(cfg: RLConfig, init: str | Path | None, out: str | Path, resume: bo
     finally:
         bar.close()
         logger.close()
-        parts.collector.close()
-        if hasattr(parts.ppo, "close"):
-            parts.ppo.close()
+        close_parts(parts)
     return {"iterations": cfg.iterations, "checkpoint": str(ckpt_path) if ckpt_path else None, **_public(metrics)}
 
 
