@@ -16,6 +16,10 @@ business (:mod:`savla.rl.engines`): ``build`` asks it for a collector and a lear
 interfaces above. Setup helpers come first (what the run plays, fresh start or resume, the parts),
 then :func:`train_iteration`, then the loop :func:`train_rl`, then its logging helpers.
 
+With ``engine.overlap_update`` the update of iteration k runs in a background thread while
+iteration k+1's rollout plays with an acting copy of the trained parts (:mod:`savla.rl.overlap`,
+:func:`overlapped_iteration`); the pipeline drains at checkpoint iterations.
+
 A resumed run restores weights, optimisers, every RNG and the env seed counter from the newest
 checkpoint, truncates the metrics log back to it and re-plays the following iterations exactly as
 an uninterrupted run would (iterations start on fresh episodes, see :mod:`savla.rl.rollout`).
@@ -48,6 +52,7 @@ from savla.models.value import ValueHead
 from savla.rl.checkpoint import latest_checkpoint, load_head, load_rl_checkpoint, save_rl_checkpoint, set_global_rng_state
 from savla.rl.config import RLConfig
 from savla.rl.engines import make_collector, make_learner
+from savla.rl.overlap import ActingCopy, UpdateOverlap
 from savla.rl.ppo import reference_policy
 from savla.rl.rollout import RolloutCollector, RolloutConfig, partition_specs
 from savla.utils.cpu_time import tree_cpu_s
@@ -147,6 +152,7 @@ class RLParts:
     collector: RolloutCollector
     update_gen: torch.Generator
     reference: Any = None  # the frozen starting policy that ppo.ref_kl_coef anchors to (None: off)
+    overlap: UpdateOverlap | None = None  # engine.overlap_update: the update thread and the collector's acting copy
 
     def heads(self) -> dict[str, torch.nn.Module]:
         """What a checkpoint stores beside the policy: the noise and value heads (and the anchor's expert)."""
@@ -170,13 +176,16 @@ def build(cfg: RLConfig, policy: Any, specs: list[Any], steps_per_episode: int, 
     # the anchor's starting point; a resumed run loads the saved one over it (_load_heads)
     reference = reference_policy(policy) if cfg.ppo.ref_kl_coef > 0 else None
     ppo = make_learner(cfg, policy, noise, value, reference)  # engine.num_learners: in this process or learner actors
+    overlap = UpdateOverlap(ActingCopy(policy, noise, value), cfg.torch_threads) if cfg.engine.overlap_update else None
+    # what the collector acts with: the acting copy beside a running update, else the learner's own parts
+    actor = (overlap.acting.policy, overlap.acting.noise, overlap.acting.value) if overlap else (policy, noise, value)
     try:
-        collector = make_collector(cfg, policy, noise, value, specs, steps_per_episode, env)  # engine: local | ray
+        collector = make_collector(cfg, *actor, specs, steps_per_episode, env)  # engine: local | ray
     except BaseException:
         _close_learner(ppo)  # learner actors (and their Ray cluster) must not outlive a failed set-up
         raise
     update_gen = torch.Generator().manual_seed(cfg.seed + 1)
-    return RLParts(policy, noise, value, ppo, collector, update_gen, reference)
+    return RLParts(policy, noise, value, ppo, collector, update_gen, reference, overlap)
 
 
 def _close_learner(ppo: Any) -> None:
@@ -185,8 +194,11 @@ def _close_learner(ppo: Any) -> None:
 
 
 def close_parts(parts: RLParts) -> None:
-    """Stop the collector's env workers and the learner's actors (the learner even if the collector fails to close)."""
+    """Stop the update thread, the collector's env workers and the learner's actors (the learner
+    even if the collector fails to close)."""
     try:
+        if parts.overlap is not None:
+            parts.overlap.close()
         parts.collector.close()
     finally:
         _close_learner(parts.ppo)
@@ -254,11 +266,14 @@ def _load_heads(parts: RLParts, heads: dict[str, torch.Tensor]) -> None:
 
 
 def _load_trainer_state(parts: RLParts, state: dict[str, Any]) -> None:
-    """Optimisers, the collector's RNGs and episode counter, the update's generator, the global RNGs."""
+    """Optimisers, the collector's RNGs and episode counter, the update's generator, the global RNGs;
+    the acting copy (``engine.overlap_update``) takes the loaded weights, as it does after an update."""
     parts.ppo.load_state_dict(state["ppo"])
     parts.collector.load_state_dict(state["collector"])
     parts.update_gen.set_state(state["update_gen"])
     set_global_rng_state(state["global_rng"])
+    if parts.overlap is not None:
+        parts.overlap.acting.sync()
 
 
 def _trainer_state(parts: RLParts) -> dict[str, Any]:
@@ -307,8 +322,49 @@ def train_iteration(collector: Any, ppo: Any, iteration: int, generator: torch.G
     # ---- loss + update: minibatches over the cached prefixes
     train_stats = ppo.update(data, train_step=iteration, generator=generator)
     t2 = time.perf_counter()
-    return {**rollout_stats, **train_stats, "train/advantage_mean": float(data.advantages.mean()),
-            "train/return_mean": float(data.returns.mean()), "time/advantages_s": t1 - t0, "time/update_s": t2 - t1}
+    return {**rollout_stats, **train_stats, **_data_stats(data), "time/advantages_s": t1 - t0, "time/update_s": t2 - t1}
+
+
+Rollout = tuple[Any, dict[str, float]]  # a collector's (buffer, rollout metrics)
+
+
+def overlapped_iteration(collector: Any, ppo: Any, iteration: int, generator: torch.Generator, overlap: UpdateOverlap,
+                         ahead: Rollout | None, play_next: bool) -> tuple[dict[str, float], Rollout | None]:
+    """One PPO iteration with ``engine.overlap_update``: its update runs in the update thread while
+    the next iteration's rollout plays here with the acting copy (the weights of before this update).
+
+    ``ahead``: this iteration's rollout if it was played beside the previous update (else it plays
+    now, with the acting copy at the learner's current weights). ``play_next`` False drains the
+    pipeline (checkpoint iterations, the last): the next rollout then waits for this update.
+    Returns the iteration's metrics, as :func:`train_iteration`'s, and the next iteration's
+    rollout (None when drained). Extra wall times: ``time/next_rollout_s`` (the rollout played
+    beside the update), ``time/update_overlap_s`` (seconds both ran), ``time/rollout_ahead`` (1 when
+    this iteration's ``time/rollout_s`` was spent in the previous iteration).
+    """
+    # ---- rollout: played beside the previous update, or now
+    buffer, rollout_stats = ahead if ahead is not None else collector.collect(iteration)
+    # ---- advantages
+    t0 = time.perf_counter()
+    data = buffer.finish(ppo.cfg.gamma, ppo.cfg.gae_lambda, ppo.cfg.advantage)
+    t1 = time.perf_counter()
+    # ---- update (the learner's parts, update thread) beside the next rollout (the acting copy, here)
+    side = overlap.run(lambda: ppo.update(data, train_step=iteration, generator=generator),
+                       (lambda: collector.collect(iteration + 1)) if play_next else None)
+    times = {"time/advantages_s": t1 - t0, "time/update_s": side.update_s, "time/next_rollout_s": side.rollout_s,
+             "time/update_overlap_s": side.overlap_s, "time/rollout_ahead": float(ahead is not None)}
+    return {**rollout_stats, **side.train_stats, **_data_stats(data), **times}, side.rollout
+
+
+def _data_stats(data: Any) -> dict[str, float]:
+    return {"train/advantage_mean": float(data.advantages.mean()), "train/return_mean": float(data.returns.mean())}
+
+
+def drains(iteration: int, cfg: RLConfig) -> bool:
+    """Whether ``engine.overlap_update`` plays no rollout beside iteration ``iteration``'s update: after
+    it a checkpoint may be written (the last iteration always), and a checkpoint must hold no rollout
+    played ahead, so a resumed run plays the next one just as the uninterrupted run did."""
+    done = iteration + 1
+    return done >= cfg.iterations or done % cfg.checkpoint_every == 0
 
 
 # ====================================================================== the loop
@@ -346,13 +402,18 @@ def train_rl(cfg: RLConfig, init: str | Path | None, out: str | Path, resume: bo
     startup: float | None = mark - called
     try:
         it = run.iteration
+        ahead: Rollout | None = None  # engine.overlap_update: the next iteration's rollout, played beside this update
         while it < cfg.iterations:
             # ---- rollout -> advantages -> update
             try:
-                metrics = train_iteration(parts.collector, parts.ppo, it, parts.update_gen)
+                if parts.overlap is None:
+                    metrics = train_iteration(parts.collector, parts.ppo, it, parts.update_gen)
+                else:
+                    metrics, ahead = overlapped_iteration(parts.collector, parts.ppo, it, parts.update_gen, parts.overlap,
+                                                          ahead, play_next=not drains(it, cfg))
             except LearnerLost as err:
                 recoveries += 1
-                it = recover(err, parts, cfg, out, logger, recoveries)
+                it, ahead = recover(err, parts, cfg, out, logger, recoveries), None
                 mark, cpu_mark = time.perf_counter(), tree_cpu_s()
                 continue
             # ---- log
@@ -420,15 +481,19 @@ def nonfinite_message(streak: int, checkpoint: Path | None, out: Path) -> str:
 
 def iteration_times(metrics: dict[str, float], wall: float, startup: float | None, cpu: float | None = None) -> dict[str, float]:
     """``time/*`` keys of one iteration of ``wall`` seconds: its end-to-end env rate and the part
-    spent outside the rollout and the update (advantages, logging, checkpoint, bookkeeping).
+    spent outside the rollout and the update (advantages, logging, checkpoint, bookkeeping; with
+    ``engine.overlap_update``, outside the stretches of rollout and update this iteration played).
 
     ``cpu``: CPU seconds the trainer and its env workers spent in the same span
     (:func:`savla.utils.cpu_time.tree_cpu_s`), logged as ``time/cpu_s`` and per env step as
     ``time/cpu_ms_per_step``: what other jobs on the machine disturb much less than wall time.
     """
     steps = metrics.get("rollout/env_steps", 0.0)
+    # engine.overlap_update: the rollout may have played in the previous iteration, the next one beside the update
+    rollout_here = 0.0 if metrics.get("time/rollout_ahead") else metrics.get("time/rollout_s", 0.0)
+    side_by_side = metrics.get("time/next_rollout_s", 0.0) - metrics.get("time/update_overlap_s", 0.0)
     out = {"time/iteration_s": wall,
-           "time/other_s": wall - metrics.get("time/rollout_s", 0.0) - metrics.get("time/update_s", 0.0),
+           "time/other_s": wall - rollout_here - metrics.get("time/update_s", 0.0) - side_by_side,
            "time/env_steps_per_s_total": steps / max(wall, 1e-9)}
     if cpu is not None:
         out["time/cpu_s"] = cpu

@@ -29,6 +29,15 @@ class EngineConfig:
     """0: the PPO update runs in the ``savla train rl`` process. 1: in a learner actor. >= 2: that
     many learner actors as torch.distributed (gloo) DDP ranks, each scoring a share of every
     minibatch; gradients all-reduced, so the step equals one learner's."""
+    overlap_update: bool = False
+    """Run iteration k's PPO update in a background thread of this process while iteration k+1's
+    rollout plays with an acting copy of the trained parts (the weights of before update k): an
+    iteration then takes about max(rollout, update) on two cores instead of their sum. A policy lag
+    of one: buffer k+1 stores that older policy's log-probs and PPO's ratio (and clip) is taken
+    against them. The pipeline drains at checkpoint iterations and the last one (the rollout after a
+    checkpointed update uses its weights), so ``--resume`` replays the uninterrupted run. The rollout's
+    inference then runs on one thread (``rollout.policy_threads=0``), the update on ``torch_threads``
+    (1 when 0). ``kind: local`` only (the update and the rollout share this process's parts)."""
     cpus_per_learner: float = 1.0
     """Ray CPU resource each learner actor asks for."""
     max_restarts: int = 3
@@ -52,6 +61,9 @@ class EngineConfig:
             raise ValueError("engine.num_learners must be >= 0 (0 = the update runs in the trainer process)")
         if self.num_learners and self.kind != "ray":
             raise ValueError("engine.num_learners >= 1 runs learner actors on Ray; set engine.kind=ray (or num_learners=0)")
+        if self.overlap_update and self.kind != "local":
+            raise ValueError("engine.overlap_update runs the update in a thread of the trainer beside a local rollout; "
+                             "set engine.kind=local (or engine.overlap_update=false)")
         if self.num_env_workers < 1:
             raise ValueError("engine.num_env_workers must be >= 1")
         if self.max_restarts < 0:
