@@ -13,6 +13,12 @@ The run starts from a freshly initialised policy saved by the normal checkpoint 
 the SFT baseline's architecture; ``fused``: with Spatial Token Fusion over a freshly initialised
 spatial encoder saved by the spatial-checkpoint code), so it needs no download and no earlier run;
 its actions are random-looking, which is fine for timing (episodes then mostly run to the limit).
+
+With ``engine.overlap_update=true`` an iteration's wall holds its update and the *next* rollout
+(played beside it), so the per-iteration means shift work between iterations; ``all_iterations_s``
+and ``env_steps_per_s_all`` (every iteration, the first included) compare runs with and without
+it. The pipeline drains at checkpoints: pass ``checkpoint_every`` above the iteration count, or
+every iteration checkpoints and nothing overlaps.
 """
 
 from __future__ import annotations
@@ -43,7 +49,8 @@ PolicyKind = Literal["plain", "fused"]
 # per-iteration stage times summed over the measured iterations (metrics.jsonl keys)
 _STAGES = {"iteration_s": "time/iteration_s", "rollout_s": "time/rollout_s", "env_wait_s": "time/env_wait_s",
            "policy_s": "time/policy_s", "update_s": "time/update_s", "other_s": "time/other_s",
-           "env_steps": "rollout/env_steps", "cpu_s": "time/cpu_s"}
+           "env_steps": "rollout/env_steps", "cpu_s": "time/cpu_s",
+           "update_overlap_s": "time/update_overlap_s", "next_rollout_s": "time/next_rollout_s"}  # engine.overlap_update
 
 
 def fresh_policy(kind: PolicyKind, folder: Path, image_size: int = 64, seed: int = 0) -> Path:
@@ -71,7 +78,10 @@ def summarize(metrics: list[dict[str, Any]]) -> dict[str, float]:
     sums = {name: float(sum(m.get(key, 0.0) for m in measured)) for name, key in _STAGES.items()}
     n = len(measured)
     out = {name: v / n for name, v in sums.items()}
+    every_s = float(sum(m["time/iteration_s"] for m in metrics))
     out.update(
+        all_iterations_s=every_s,  # the first included: with overlap_update the rollouts played ahead are in it
+        env_steps_per_s_all=float(sum(m.get("rollout/env_steps", 0.0) for m in metrics)) / max(every_s, 1e-9),
         iterations_measured=float(n),
         first_iteration_s=float(metrics[0]["time/iteration_s"]),
         startup_s=float(metrics[0]["time/startup_s"]),
@@ -88,6 +98,9 @@ def bench_setting(preset: str | Path | None, overrides: list[str], init: Path, n
     """One ``train_rl`` run at ``num_envs`` workers into ``out`` and the bare env rate beside it."""
     cfg = config_lib.resolve(RLConfig, preset, ["checkpoint_every=1", *overrides, f"rollout.num_envs={num_envs}",
                                                 f"iterations={iterations}"])
+    if cfg.engine.overlap_update and cfg.checkpoint_every < iterations:
+        log.warning("engine.overlap_update drains at every checkpoint (checkpoint_every=%d): pass checkpoint_every=%d "
+                    "to overlap every iteration but the last", cfg.checkpoint_every, iterations)
     specs = training_specs(cfg.rollout)
     env = rollout_env(cfg.rollout, read_env_config(init))  # the envs the run will play
     tasks = [specs[i % len(specs)].task for i in range(num_envs)]
@@ -136,13 +149,14 @@ def bench_rl(
 def format_table(result: dict[str, Any]) -> str:
     """The per-setting breakdown as a fixed-width table (seconds per iteration, rates per second)."""
     head = (f"{'envs':>5} {'iter s':>7} {'rollout s':>9} {'env wait':>8} {'policy':>7} {'update s':>8} {'other s':>7} "
-            f"{'steps/s':>8} {'bare/s':>7} {'update %':>8} {'startup s':>9} {'CPU ms/step':>11}")
+            f"{'steps/s':>8} {'bare/s':>7} {'update %':>8} {'startup s':>9} {'CPU ms/step':>11} {'overlap s':>9} "
+            f"{'all iter s':>10}")
     lines = [head]
     for r in result["settings"]:
         lines.append(f"{int(r['num_envs']):>5} {r['iteration_s']:>7.2f} {r['rollout_s']:>9.2f} {r['env_wait_s']:>8.2f} "
                      f"{r['policy_s']:>7.2f} {r['update_s']:>8.2f} {r['other_s']:>7.2f} {r['env_steps_per_s']:>8.1f} "
                      f"{r['bare_env_steps_per_s']:>7.1f} {100 * r['update_fraction']:>7.1f}% {r['startup_s']:>9.1f} "
-                     f"{r['cpu_ms_per_step']:>11.2f}")
+                     f"{r['cpu_ms_per_step']:>11.2f} {r['update_overlap_s']:>9.2f} {r['all_iterations_s']:>10.2f}")
     return "\n".join(lines)
 
 
