@@ -114,6 +114,7 @@ def test_without_the_switch_the_collector_plays_the_learners_own_parts(tiny_poli
 
 
 def test_overlapped_runs_repeat_exactly_and_differ_from_the_sequential_run(tiny_policy: Path, tmp_path: Path) -> None:
+    from savla.rl.bench_train import summarize
     from savla.rl.trainer import train_rl
 
     def run(name: str, *overrides: str) -> list[dict]:
@@ -124,6 +125,12 @@ def test_overlapped_runs_repeat_exactly_and_differ_from_the_sequential_run(tiny_
     assert _comparable(tmp_path / "a") == _comparable(tmp_path / "b")
     assert [m["time/rollout_ahead"] for m in a] == [0.0, 1.0, 1.0]  # rollouts 1 and 2 played beside updates 0 and 1
     assert all(m["time/update_overlap_s"] > 0 for m in a[:2]) and a[2]["time/update_overlap_s"] == 0.0  # the last drains
+    for m in a:  # the wall holds this iteration's own stretches: rollout (unless ahead), update and the next rollout
+        assert 0 < m["time/other_s"] < m["time/iteration_s"]
+        assert m["time/update_overlap_s"] <= min(m["time/update_s"], m["time/next_rollout_s"]) + 1e-9
+    row = summarize(a)
+    assert row["all_iterations_s"] == pytest.approx(sum(m["time/iteration_s"] for m in a))
+    assert row["update_overlap_s"] == pytest.approx((a[1]["time/update_overlap_s"] + 0.0) / 2)  # iterations 1-2
     seq = run("seq", "engine.overlap_update=false")
     rollout = lambda m: {k: v for k, v in m.items() if k.startswith("rollout/")}  # noqa: E731
     assert rollout(seq[0]) == rollout(a[0])  # the first rollout plays the same weights
