@@ -491,9 +491,9 @@ def iteration_times(metrics: dict[str, float], wall: float, startup: float | Non
     steps = metrics.get("rollout/env_steps", 0.0)
     # engine.overlap_update: the rollout may have played in the previous iteration, the next one beside the update
     rollout_here = 0.0 if metrics.get("time/rollout_ahead") else metrics.get("time/rollout_s", 0.0)
-    side_by_side = metrics.get("time/next_rollout_s", 0.0) - metrics.get("time/update_overlap_s", 0.0)
+    next_alone = metrics.get("time/next_rollout_s", 0.0) - metrics.get("time/update_overlap_s", 0.0)  # not under the update
     out = {"time/iteration_s": wall,
-           "time/other_s": wall - rollout_here - metrics.get("time/update_s", 0.0) - side_by_side,
+           "time/other_s": wall - rollout_here - metrics.get("time/update_s", 0.0) - next_alone,
            "time/env_steps_per_s_total": steps / max(wall, 1e-9)}
     if cpu is not None:
         out["time/cpu_s"] = cpu

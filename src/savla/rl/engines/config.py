@@ -37,7 +37,8 @@ class EngineConfig:
     against them. The pipeline drains at checkpoint iterations and the last one (the rollout after a
     checkpointed update uses its weights), so ``--resume`` replays the uninterrupted run. The rollout's
     inference then runs on one thread (``rollout.policy_threads=0``), the update on ``torch_threads``
-    (1 when 0). ``kind: local`` only (the update and the rollout share this process's parts)."""
+    (1 when 0). Costs one copy of the trained weights (the frozen encoders are shared). ``kind: local``
+    only (the update and the rollout share this process's parts)."""
     cpus_per_learner: float = 1.0
     """Ray CPU resource each learner actor asks for."""
     max_restarts: int = 3
