@@ -8,16 +8,14 @@ stores the log-probs of the weights of before it; seeded runs repeat exactly; ki
 from __future__ import annotations
 
 import os
-import signal
 import subprocess
-import time
 from pathlib import Path
 
 import pytest
 import torch
 
 from savla.utils.run_dir import read_metrics
-from test_train_rl import ROOT, SMOKE, _cmd, _comparable, _env
+from test_train_rl import ROOT, SMOKE, _cmd, _comparable, _env, kill_at_checkpoint
 
 OVERLAP = ["engine.overlap_update=true", "rollout.asynchronous=false"]
 
@@ -138,25 +136,9 @@ def test_overlapped_runs_repeat_exactly_and_differ_from_the_sequential_run(tiny_
 
 
 def test_kill_then_resume_with_overlap_replays_the_uninterrupted_run(tiny_policy: Path, tmp_path: Path) -> None:
-    common = ["--config", str(SMOKE), "--init", str(tiny_policy)]
-    overrides = ["iterations=4", "checkpoint_every=2", *OVERLAP]
     full, killed = tmp_path / "full", tmp_path / "killed"
-    victim = subprocess.Popen(_cmd(*common, "--out", str(killed), *overrides), cwd=ROOT, env=_env(),
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    ref = subprocess.Popen(_cmd(*common, "--out", str(full), *overrides), cwd=ROOT, env=_env(),
-                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    pointer = killed / "checkpoints" / "latest"
-    deadline = time.time() + 120
-    while time.time() < deadline and victim.poll() is None:
-        if pointer.is_file() and pointer.read_text().strip() == "iter_000002":
-            break
-        time.sleep(0.01)
-    assert victim.poll() is None, f"run ended before it could be killed: {victim.communicate()[1][-2000:]}"
-    os.kill(victim.pid, signal.SIGKILL)
-    victim.wait()
-    _, err = ref.communicate(timeout=180)
-    assert ref.returncode == 0, err[-3000:]
-
+    kill_at_checkpoint(["--config", str(SMOKE), "--init", str(tiny_policy), "iterations=4", "checkpoint_every=2", *OVERLAP],
+                       full, killed, "iter_000002")
     resumed = subprocess.run(_cmd("--out", str(killed), "--resume"), cwd=ROOT, env=_env(),
                              capture_output=True, text=True, timeout=180)
     assert resumed.returncode == 0, resumed.stderr[-3000:]

@@ -34,28 +34,33 @@ def _comparable(run: Path) -> list[dict]:
     return [{k: clean(v) for k, v in m.items() if not k.startswith("time/")} for m in read_metrics(run)]
 
 
-def test_train_rl_smoke_then_kill_and_resume_is_exact(tiny_policy: Path, tmp_path: Path) -> None:
-    common = ["--config", str(SMOKE), "--init", str(tiny_policy)]
-    overrides = ["iterations=3", "rollout.asynchronous=false"]
-    full, killed = tmp_path / "full", tmp_path / "killed"
+def kill_at_checkpoint(args: list[str], full: Path, killed: Path, checkpoint: str) -> tuple[str, str]:
+    """Start the same run twice; kill -9 the one into ``killed`` once it has written ``checkpoint``
+    and let the one into ``full`` finish. Returns the finished run's stdout and stderr."""
     # the interrupted run starts first; the uninterrupted one runs beside it
-    victim = subprocess.Popen(_cmd(*common, "--out", str(killed), *overrides), cwd=ROOT, env=_env(),
+    victim = subprocess.Popen(_cmd(*args, "--out", str(killed)), cwd=ROOT, env=_env(),
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    ref = subprocess.Popen(_cmd(*common, "--out", str(full), *overrides), cwd=ROOT, env=_env(),
+    ref = subprocess.Popen(_cmd(*args, "--out", str(full)), cwd=ROOT, env=_env(),
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     pointer = killed / "checkpoints" / "latest"
     deadline = time.time() + 120
     while time.time() < deadline and victim.poll() is None:
-        if pointer.is_file() and pointer.read_text().strip() == "iter_000001":
+        if pointer.is_file() and pointer.read_text().strip() == checkpoint:
             break
         time.sleep(0.01)
     assert victim.poll() is None, f"run ended before it could be killed: {victim.communicate()[1][-2000:]}"
     os.kill(victim.pid, signal.SIGKILL)
     victim.wait()
     assert victim.returncode == -signal.SIGKILL
-
     out, err = ref.communicate(timeout=180)
     assert ref.returncode == 0, err[-3000:]
+    return out, err
+
+
+def test_train_rl_smoke_then_kill_and_resume_is_exact(tiny_policy: Path, tmp_path: Path) -> None:
+    full, killed = tmp_path / "full", tmp_path / "killed"
+    out, _ = kill_at_checkpoint(["--config", str(SMOKE), "--init", str(tiny_policy), "iterations=3", "rollout.asynchronous=false"],
+                                full, killed, "iter_000001")
     result = json.loads(out.strip().splitlines()[-1])  # the smoke run: last line is the JSON summary
     assert result["iterations"] == 3 and Path(result["checkpoint"]).name == "iter_000003"
     from savla.models.checkpoint import load_policy
