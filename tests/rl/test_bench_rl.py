@@ -66,3 +66,24 @@ def test_bench_rl_bad_input_is_one_line(tmp_path: Path) -> None:
     assert r.returncode == 2 and r.stderr.strip().startswith("savla: error:") and len(r.stderr.strip().splitlines()) == 1
     r = _bench("--config", str(SMOKE), "--init", str(tmp_path / "missing"))
     assert r.returncode == 2 and "--init" in r.stderr
+
+
+def _iteration(steps: float, wall: float, ahead: float = 0.0, update: float = 1.0, overlap: float = 0.0) -> dict:
+    return {"rollout/env_steps": steps, "time/iteration_s": wall, "time/rollout_ahead": ahead, "time/update_s": update,
+            "time/update_overlap_s": overlap, "time/startup_s": 1.0}
+
+
+def test_summary_counts_each_rollout_in_the_iteration_that_played_it() -> None:
+    from savla.rl.bench_train import played_env_steps, summarize
+
+    sequential = [_iteration(100, 10), _iteration(100, 10), _iteration(100, 10)]
+    assert played_env_steps(sequential) == [100, 100, 100]
+    assert summarize(sequential)["env_steps_per_s"] == pytest.approx(10.0)
+    assert summarize(sequential)["update_fraction"] == pytest.approx(0.1)
+    # overlapped: rollouts 1 and 2 played beside updates 0 and 1; the last iteration drains (update only)
+    overlapped = [_iteration(100, 12, 0, overlap=1), _iteration(100, 6, 1, overlap=1), _iteration(100, 1, 1)]
+    assert played_env_steps(overlapped) == [200, 100, 0]
+    row = summarize(overlapped)  # iterations 1-2: one rollout's steps in 7 s, not two
+    assert row["env_steps_per_s"] == pytest.approx(100 / 7)
+    assert row["update_fraction"] == pytest.approx((2 - 1) / 7)  # only the update time no rollout ran beside
+    assert row["env_steps_per_s_all"] == pytest.approx(300 / 19)

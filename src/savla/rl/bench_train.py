@@ -70,12 +70,27 @@ def fresh_policy(kind: PolicyKind, folder: Path, image_size: int = 64, seed: int
     return save_policy(FlowMatchingPolicy(cfg), folder / "policy")
 
 
+def played_env_steps(metrics: list[dict[str, Any]]) -> list[float]:
+    """Env steps of the rollouts played within each iteration's wall time.
+
+    Sequentially that is the iteration's own rollout. With ``engine.overlap_update`` an iteration's
+    rollout may have been played in the previous iteration (``time/rollout_ahead`` 1), beside its
+    update, and it may play the next one: counting each rollout where its time was spent keeps
+    steps and seconds of a window of iterations together (a drained last iteration plays none).
+    """
+    steps = [float(m.get("rollout/env_steps", 0.0)) for m in metrics]
+    ahead = [bool(m.get("time/rollout_ahead", 0.0)) for m in metrics] + [False]
+    return [(0.0 if ahead[i] else steps[i]) + (steps[i + 1] if ahead[i + 1] else 0.0) for i in range(len(steps))]
+
+
 def summarize(metrics: list[dict[str, Any]]) -> dict[str, float]:
     """Mean per-iteration breakdown of one run's metrics (the first iteration left out when there are more)."""
     if not metrics:
         raise SavlaError("the benchmark run logged no iterations")
-    measured = metrics[1:] if len(metrics) > 1 else metrics
+    first = 1 if len(metrics) > 1 else 0
+    measured = metrics[first:]
     sums = {name: float(sum(m.get(key, 0.0) for m in measured)) for name, key in _STAGES.items()}
+    played = float(sum(played_env_steps(metrics)[first:]))
     n = len(measured)
     out = {name: v / n for name, v in sums.items()}
     every_s = float(sum(m["time/iteration_s"] for m in metrics))
@@ -85,10 +100,11 @@ def summarize(metrics: list[dict[str, Any]]) -> dict[str, float]:
         iterations_measured=float(n),
         first_iteration_s=float(metrics[0]["time/iteration_s"]),
         startup_s=float(metrics[0]["time/startup_s"]),
-        env_steps_per_s=sums["env_steps"] / max(sums["iteration_s"], 1e-9),  # end to end
-        cpu_ms_per_step=1e3 * sums["cpu_s"] / max(sums["env_steps"], 1.0),  # trainer + env workers
+        env_steps_per_s=played / max(sums["iteration_s"], 1e-9),  # end to end: steps played in those seconds
+        cpu_ms_per_step=1e3 * sums["cpu_s"] / max(played, 1.0),  # trainer + env workers
         rollout_env_steps_per_s=sums["env_steps"] / max(sums["rollout_s"], 1e-9),
-        update_fraction=sums["update_s"] / max(sums["iteration_s"], 1e-9),
+        # the share of wall time the update holds the run up: what of it no rollout ran beside
+        update_fraction=(sums["update_s"] - sums["update_overlap_s"]) / max(sums["iteration_s"], 1e-9),
     )
     return out
 
