@@ -15,9 +15,10 @@ spatial encoder saved by the spatial-checkpoint code), so it needs no download a
 its actions are random-looking, which is fine for timing (episodes then mostly run to the limit).
 
 With ``engine.overlap_update=true`` an iteration's wall holds its update and the *next* rollout
-(played beside it), so the per-iteration means shift work between iterations; ``all_iterations_s``
-and ``env_steps_per_s_all`` (every iteration, the first included) compare runs with and without
-it. The pipeline drains at checkpoints: pass ``checkpoint_every`` above the iteration count, or
+(played beside it), so the per-iteration stage means shift work between iterations; the end-to-end
+rate counts each rollout's env steps in the iteration that played it (:func:`played_env_steps`), so
+it compares runs with and without the overlap, as do ``all_iterations_s`` and
+``env_steps_per_s_all`` (every iteration, the first included). The pipeline drains at checkpoints: pass ``checkpoint_every`` above the iteration count, or
 every iteration checkpoints and nothing overlaps.
 """
 
