@@ -41,6 +41,7 @@ def test_reference_policy_is_a_frozen_copy_of_the_expert_sharing_the_rest(tiny_p
     from savla.models.checkpoint import load_policy
 
     policy = load_policy(tiny_policy)
+    policy.freeze_for_rl()  # as train_rl builds it: the expert is what RL trains
     ref = reference_policy(policy)
     assert ref.expert is not policy.expert and policy._modules["expert"] is policy.expert
     assert ref.backbone is policy.backbone and ref.prefix_blocks is policy.prefix_blocks  # frozen parts shared, not copied

@@ -26,34 +26,17 @@ from typing import Any, Generic, TypeVar
 import torch
 from torch import nn
 
+from savla.rl.trained_copy import trained_parts_copy
+
 T = TypeVar("T")
 
 
 # ====================================================================== the acting copy
-def acting_policy(policy: nn.Module) -> nn.Module:
-    """A copy of ``policy`` whose trainable parts are its own tensors and whose frozen parts are
-    the policy's own objects: the encoders (hundreds of MB in pi0.5) are shared, not duplicated.
-
-    ``copy.deepcopy`` with a memo that maps every frozen subtree and frozen parameter to itself:
-    the object graph (attributes that point at submodules included) is rebuilt around the
-    trainable tensors only. Buffers of trainable modules are copied, so nothing the learner writes
-    is read by the rollout while the update runs.
-    """
-    memo: dict[int, Any] = {}
-    for module in policy.modules():
-        if not any(p.requires_grad for p in module.parameters()):
-            memo[id(module)] = module  # a frozen subtree (or a stateless module): the same object
-    for p in policy.parameters():
-        if not p.requires_grad:
-            memo[id(p)] = p  # a frozen weight held by a module that also trains: the same tensor
-    return copy.deepcopy(policy, memo)
-
-
 class ActingCopy:
     """The policy, noise head and value head the collector acts with while the learner's train."""
 
     def __init__(self, policy: nn.Module, noise: nn.Module, value: nn.Module) -> None:
-        self.policy = acting_policy(policy)
+        self.policy = trained_parts_copy(policy)
         self.noise = copy.deepcopy(noise)
         self.value = copy.deepcopy(value)
         pairs = [(self.policy, policy), (self.noise, noise), (self.value, value)]

@@ -24,7 +24,6 @@ would have taken on the whole minibatch.
 
 from __future__ import annotations
 
-import copy
 import logging
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -38,6 +37,7 @@ from savla.errors import SavlaError
 from savla.models.noise import ExplorationNoise
 from savla.models.value import ValueHead
 from savla.rl.advantages import normalize
+from savla.rl.trained_copy import trained_parts_copy
 from savla.rl.buffer import Transitions
 from savla.rl.chain import chain_log_prob
 
@@ -260,15 +260,15 @@ def reference_kl(mean: torch.Tensor, ref_mean: torch.Tensor, std: torch.Tensor, 
 
 
 def reference_policy(policy: nn.Module) -> nn.Module:
-    """A frozen copy of ``policy``'s action expert behind the policy's own interface (prefix, keys,
-    velocity): the starting point that ``ppo.ref_kl_coef`` anchors to. Frozen encoders are shared, not
-    copied; only the expert, the part RL trains, is duplicated."""
+    """A frozen copy of the policy as RL trains it (after ``freeze_for_rl``: the action expert) behind
+    the policy's own interface (prefix, keys, velocity): the starting point that ``ppo.ref_kl_coef``
+    anchors to. Frozen encoders are shared, not copied (:func:`trained_parts_copy`); checkpoints keep
+    its ``expert``, so a policy without that module cannot be anchored."""
     if not isinstance(getattr(policy, "expert", None), nn.Module):
         raise SavlaError(f"ppo.ref_kl_coef needs a policy whose RL-trained part is its `expert` module; "
                          f"{type(policy).__name__} has none: set ppo.ref_kl_coef=0")
-    ref = copy.copy(policy)  # shares every submodule ...
-    ref._modules = dict(policy._modules)  # ... through its own table, so replacing one leaves the policy alone
-    ref._modules["expert"] = copy.deepcopy(policy.expert).requires_grad_(False).eval()
+    ref = trained_parts_copy(policy)
+    ref.expert.requires_grad_(False).eval()
     return ref
 
 

@@ -359,12 +359,16 @@ def _data_stats(data: Any) -> dict[str, float]:
     return {"train/advantage_mean": float(data.advantages.mean()), "train/return_mean": float(data.returns.mean())}
 
 
+def checkpoint_due(done: int, cfg: RLConfig) -> bool:
+    """Whether a checkpoint follows the iteration that brings the run to ``done`` iterations."""
+    return done % cfg.checkpoint_every == 0 or done >= cfg.iterations
+
+
 def drains(iteration: int, cfg: RLConfig) -> bool:
     """Whether ``engine.overlap_update`` plays no rollout beside iteration ``iteration``'s update: after
-    it a checkpoint may be written (the last iteration always), and a checkpoint must hold no rollout
-    played ahead, so a resumed run plays the next one just as the uninterrupted run did."""
-    done = iteration + 1
-    return done >= cfg.iterations or done % cfg.checkpoint_every == 0
+    it a checkpoint may be written, and a checkpoint must hold no rollout played ahead, so a resumed
+    run plays the next one just as the uninterrupted run did."""
+    return checkpoint_due(iteration + 1, cfg)
 
 
 # ====================================================================== the loop
@@ -428,7 +432,7 @@ def train_rl(cfg: RLConfig, init: str | Path | None, out: str | Path, resume: bo
             nonfinite_streak = 0 if learnt else nonfinite_streak + 1
             if nonfinite_streak >= cfg.max_nonfinite_iterations:
                 raise SavlaError(nonfinite_message(nonfinite_streak, latest_checkpoint(ckpt_root), out))
-            if learnt and (it % cfg.checkpoint_every == 0 or it == cfg.iterations):
+            if learnt and checkpoint_due(it, cfg):
                 ckpt_path = save_rl_checkpoint(
                     ckpt_root, it, parts.policy, parts.heads(),
                     _trainer_state(parts), _public(metrics), cfg.keep_checkpoints, run.env,
