@@ -133,6 +133,9 @@ def test_overlapped_runs_repeat_exactly_and_differ_from_the_sequential_run(tiny_
     rollout = lambda m: {k: v for k, v in m.items() if k.startswith("rollout/")}  # noqa: E731
     assert rollout(seq[0]) == rollout(a[0])  # the first rollout plays the same weights
     assert seq[1]["train/approx_kl"] != a[1]["train/approx_kl"]  # the lag: buffer 1 came from the weights before update 0
+    # ppo.proximal=auto: the lagged buffers are re-scored by the learner, the lag logged on its own
+    assert a[0]["train/lag_kl"] == pytest.approx(0.0, abs=1e-6)  # rollout 0 played the learner's own weights
+    assert all("train/lag_kl" in m for m in a) and not any("train/lag_kl" in m for m in seq)
 
 
 def test_kill_then_resume_with_overlap_replays_the_uninterrupted_run(tiny_policy: Path, tmp_path: Path) -> None:

@@ -10,7 +10,9 @@ so an update never re-runs the encoders.
 Loss (per minibatch), with r = exp(log pi_new(chain) - log pi_old(chain)):
     pg   = max(-A r, -A clip(r, 1 - eps, 1 + eps)); dual clip caps it at -A * c for A < 0
 (``ratio_level`` step|dim: one ratio per denoising step or per Gaussian dimension instead, each
-clipped on its own and averaged per decision, like per-token PPO; approx-KL stays chunk-level)
+clipped on its own and averaged per decision, like per-token PPO; approx-KL stays chunk-level;
+``proximal`` update_start: pi_old is the learner at the update's start and each factor's surrogate
+is weighted by pi_old / pi_behaviour, for buffers played by an older policy)
     v    = 0.5 * max((V - R)^2, (V_old + clip(V - V_old, -eps_v, eps_v) - R)^2)
     loss = pg - ent_coef * H + vf_coef * v
 The policy (expert + noise head) and the critic have separate optimisers and learning rates.
@@ -119,6 +121,18 @@ class PPOConfig:
     decision). One shared expert serves every task; without an anchor the steps that help some
     tasks can undo a task whose starts already succeed (their advantages are near zero). 0 = off."""
 
+    proximal: Literal["auto", "behaviour", "update_start"] = "auto"
+    """What the ratio, its clip and the approx-KL are taken against. ``behaviour``: the log-probs the
+    rollout stored (the policy that acted), as in PPO. ``update_start``: the learner's own weights at
+    the start of the update (the buffer re-scored once), each factor's advantage weighted by
+    pi_update_start / pi_behaviour (truncated at ``behaviour_weight_max``): decoupled PPO. Under a
+    policy lag (``engine.overlap_update``) the policy that acted is one update older than the learner,
+    so a ratio against it already holds the previous update's step, and the KL-adaptive step reads
+    that as its own and shrinks. ``auto``: ``update_start`` when the update has a lag, else ``behaviour``."""
+    behaviour_weight_max: float = 2.0
+    """``update_start``: the truncation of the importance weight pi_update_start / pi_behaviour of each
+    ratio factor (a lagged factor can weigh at most this many times its unlagged self)."""
+
     def __post_init__(self) -> None:
         if not 0 < self.gamma <= 1 or not 0 <= self.gae_lambda <= 1:
             raise ValueError("need 0 < gamma <= 1 and 0 <= gae_lambda <= 1")
@@ -147,6 +161,10 @@ class PPOConfig:
             raise ValueError("critic_warmup_iterations must be >= 0")
         if self.ref_kl_coef < 0:
             raise ValueError("ppo.ref_kl_coef must be >= 0 (0 = no anchor to the starting policy)")
+        if self.proximal not in ("auto", "behaviour", "update_start"):
+            raise ValueError(f"ppo.proximal must be auto, behaviour or update_start, got {self.proximal!r}")
+        if self.behaviour_weight_max < 1:
+            raise ValueError("ppo.behaviour_weight_max must be >= 1 (the weight of an unlagged factor)")
 
 
 # ====================================================================== loss
@@ -161,6 +179,7 @@ def ppo_loss(
     cfg: PPOConfig,
     normalize_advantages: bool | None = None,
     mask: torch.Tensor | None = None,  # (M, N) bool: which factors exist
+    weights: torch.Tensor | None = None,  # like new_log_prob: importance weights >= 0 of each ratio factor
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """The clipped PPO objective and its monitors (approx-KL, clip fraction, ratio).
 
@@ -168,7 +187,9 @@ def ppo_loss(
     (those where ``mask`` holds), each clipped on its own, their losses averaged per decision and
     then over decisions. approx-KL is always that of the decision (the factors' log-ratios summed).
     ``normalize_advantages`` (default ``cfg.norm_adv``): False when the caller normalised them
-    already, over a larger minibatch than these rows (the distributed update).
+    already, over a larger minibatch than these rows (the distributed update). ``weights`` scale each
+    factor's clipped surrogate (decoupled PPO: the old log-probs are then the proximal policy's and
+    the weights pi_proximal / pi_behaviour).
     """
     logratio = new_log_prob - old_log_prob
     factored = logratio.dim() == 2
@@ -192,6 +213,8 @@ def ppo_loss(
     pg_loss = torch.max(pg_loss1, pg_loss2)
     if cfg.dual_clip is not None:
         pg_loss = torch.where(adv < 0, torch.min(pg_loss, -cfg.dual_clip * adv), pg_loss)
+    if weights is not None:
+        pg_loss = pg_loss * weights.detach()
     if factored:
         m = mask.float()
         pg_loss = (pg_loss * m).sum(-1) / m.sum(-1).clamp(min=1.0)  # (M,) mean over the decision's factors
@@ -225,20 +248,30 @@ class PPOObjective(nn.Module):
 
     def forward(self, prefix: Any, chain: torch.Tensor, stochastic: torch.Tensor, old_terms: torch.Tensor,
                 advantages: torch.Tensor, old_values: torch.Tensor, returns: torch.Tensor,
-                train_step: int) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """``old_terms``: the rollout's per-dimension chain log-densities (M, K, n_exec, A)."""
+                train_step: int, proximal_terms: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """``old_terms``: the rollout's per-dimension chain log-densities (M, K, n_exec, A);
+        ``proximal_terms``: the same under the learner's weights at the update's start (``ppo.proximal``
+        update_start), then the ratio is taken against them and weighted by proximal / behaviour."""
         ev = chain_log_prob(self.policy, self.noise, prefix, chain, stochastic, n_exec=self.n_exec, train_step=train_step)
         new_values = self.value(prefix.pooled)  # (M,)
         level = self.cfg.ratio_level
+        anchor_terms = old_terms if proximal_terms is None else proximal_terms
         if level == "chunk":
-            new_lp, old_lp, mask = ev.log_prob, old_terms.sum(dim=(1, 2, 3)), None
+            new_lp, old_lp, mask = ev.log_prob, anchor_terms.sum(dim=(1, 2, 3)), None
+            behaviour_lp = old_terms.sum(dim=(1, 2, 3))
         else:
-            (new_lp, mask), (old_lp, _) = ratio_factors(ev.terms, stochastic, level), ratio_factors(old_terms, stochastic, level)
+            (new_lp, mask), (old_lp, _) = ratio_factors(ev.terms, stochastic, level), ratio_factors(anchor_terms, stochastic, level)
+            behaviour_lp = ratio_factors(old_terms, stochastic, level)[0]
+        weights = None
+        if proximal_terms is not None:  # decoupled PPO: pi_proximal / pi_behaviour per factor, truncated
+            weights = (old_lp - behaviour_lp).exp().clamp(max=self.cfg.behaviour_weight_max)
         entropy = ev.entropy  # (M,) summed over the decision's Gaussian dimensions: the chunk ratio's scale
         if mask is not None:  # factored ratios average the policy loss over factors: the entropy too
             entropy = entropy / mask.float().sum(-1).clamp(min=1.0)
         loss, stats = ppo_loss(new_lp, old_lp, advantages, new_values, old_values, returns, entropy,
-                               self.cfg, normalize_advantages=False, mask=mask)
+                               self.cfg, normalize_advantages=False, mask=mask, weights=weights)
+        if weights is not None:
+            stats["behaviour_weight_mean"] = (weights[mask] if mask is not None else weights).mean().detach()
         stats["std_mean"] = ev.std[stochastic].mean().detach() if stochastic.any() else torch.tensor(0.0)
         if self.reference is not None and self.cfg.ref_kl_coef > 0:
             with torch.no_grad():
@@ -295,8 +328,11 @@ class PPO:
     _MAX_STATS = ("ratio_max_dev",)  # monitors combined over ranks by max, not by mean
 
     def __init__(self, policy: nn.Module, noise: ExplorationNoise, value: ValueHead, cfg: PPOConfig, n_exec: int,
-                 reference: nn.Module | None = None) -> None:
+                 reference: nn.Module | None = None, lagged: bool = False) -> None:
+        """``lagged``: the buffers this PPO updates on were played by weights one update older than
+        the learner's (``engine.overlap_update``); ``ppo.proximal=auto`` then re-scores them first."""
         self.policy, self.noise, self.value, self.cfg, self.n_exec = policy, noise, value, cfg, n_exec
+        self.use_proximal = cfg.proximal == "update_start" or (cfg.proximal == "auto" and lagged)
         self.policy_params = [p for p in policy.parameters() if p.requires_grad]
         if not self.policy_params:
             raise ValueError("the policy has no trainable parameters; call freeze_for_rl() first")
@@ -324,6 +360,7 @@ class PPO:
         sums: dict[str, float] = {}
         count, first_ratio_dev, stopped, skipped = 0, None, False, 0
         critic_only = train_step < cfg.critic_warmup_iterations
+        proximal = self.proximal_terms(data, train_step, mb_size) if self.use_proximal else None
         for epoch in range(cfg.update_epochs):
             perm = torch.randperm(n, generator=generator, device=generator.device)
             for start in range(0, n - mb_size + 1, mb_size):
@@ -333,7 +370,7 @@ class PPO:
                 idx, adv = idx[mine], adv[mine]
                 loss, stats = self.objective(
                     data.prefix.index(idx), data.chain[idx], data.stochastic[idx], data.log_prob_terms[idx], adv,
-                    data.values[idx], data.returns[idx], train_step,
+                    data.values[idx], data.returns[idx], train_step, None if proximal is None else proximal[idx],
                 )
                 share = len(idx) * self.world / mb_size  # DDP averages over ranks: weight by rows held
                 self.policy_opt.zero_grad(set_to_none=True)
@@ -382,7 +419,22 @@ class PPO:
         out["train/critic_only"] = float(critic_only)
         out["train/lr_policy"] = float(self.policy_opt.param_groups[0]["lr"])
         out["train/lr_scale"] = float(self.lr_scale)
+        if proximal is not None:  # how far the learner already was from the policy that played the buffer
+            lag = proximal.sum(dim=(1, 2, 3)) - data.log_prob_terms.sum(dim=(1, 2, 3))
+            out["train/lag_kl"] = float((lag.exp() - 1 - lag).mean())  # k3 of KL(behaviour || learner), per decision
         return out
+
+    @torch.no_grad()
+    def proximal_terms(self, data: Transitions, train_step: int, rows: int) -> torch.Tensor:
+        """The buffer's per-dimension chain log-densities under the learner's current weights
+        (M, K, n_exec, A), scored ``rows`` at a time: ``ppo.proximal=update_start``'s anchor."""
+        parts = []
+        for start in range(0, len(data), rows):
+            idx = torch.arange(start, min(start + rows, len(data)), device=data.chain.device)
+            ev = chain_log_prob(self.policy, self.noise, data.prefix.index(idx), data.chain[idx], data.stochastic[idx],
+                                n_exec=self.n_exec, train_step=train_step)
+            parts.append(ev.terms)
+        return torch.cat(parts)
 
     def _adapt_lr(self, kl: float) -> None:
         """``adaptive_kl``: move every policy-side lr by one factor towards the KL band around ``desired_kl``."""

@@ -77,9 +77,11 @@ def make_collector(cfg: Any, policy: Any, noise: Any, value: Any, specs: list[An
 def make_learner(cfg: Any, policy: Any, noise: Any, value: Any, reference: Any = None) -> Any:
     """The PPO update of an :class:`~savla.rl.config.RLConfig` run: in this process
     (``engine.num_learners=0``) or in learner actors (DDP ranks when there are several).
-    ``reference``: the frozen starting policy of ``ppo.ref_kl_coef`` (this process only)."""
+    ``reference``: the frozen starting policy of ``ppo.ref_kl_coef`` (this process only). With
+    ``engine.overlap_update`` (this process only) the buffers lag the learner by one update."""
     if cfg.engine.num_learners == 0:
-        return PPO(policy, noise, value, cfg.ppo, n_exec=int(policy.cfg.n_exec), reference=reference)
+        return PPO(policy, noise, value, cfg.ppo, n_exec=int(policy.cfg.n_exec), reference=reference,
+                   lagged=cfg.engine.overlap_update)
     require_ray()
     from savla.rl.engines.learners import RemoteLearners
 
