@@ -71,8 +71,9 @@ def test_exported_policy_is_used_hash_checked_and_tampering_is_refused(tmp_path)
     assert prov["command"].startswith("savla quickstart") and "--export-policy" in prov["command"]
     assert {"sft", "spatial", "demos", "seed", "files", "code"} <= set(prov) and len(prov["demos"]["sha256"]) == 64
     assert "model.safetensors" in prov["files"] and any(f.startswith("spatial/") for f in prov["files"])
-    summary, log = _run(tmp_path / "b", f"sft_policy={ship}")
+    summary, log = _run(tmp_path / "b", f"sft_policy={ship}", "rl_checkpoint=best")
     assert summary["policy"] == str(ship)
+    assert "evaluating the best RL checkpoint: iteration 1" in log  # the smoke run's one iteration is its best
     assert "[sft]" not in log and "[demos]" not in log and "[rl] done" in log
     with open(ship / "norm_stats.json", "a") as f:
         f.write(" ")

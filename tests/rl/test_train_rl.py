@@ -80,6 +80,10 @@ def test_train_rl_smoke_then_kill_and_resume_is_exact(tiny_policy: Path, tmp_pat
         assert m["time/iteration_s"] >= m["time/rollout_s"] + m["time/update_s"] > 0
         assert m["time/env_steps_per_s_total"] == pytest.approx(m["rollout/env_steps"] / m["time/iteration_s"])
     assert "time/startup_s" in timed[0] and not any("time/startup_s" in m for m in timed[1:])
+    # the best checkpoint by training plays: named in the result, recorded alike by the resumed run
+    best = json.loads((full / "checkpoints" / "best.json").read_text())
+    assert result["best_checkpoint"] == str(full / "checkpoints" / best["name"]) and result["best_iteration"] == best["iteration"]
+    assert (killed / "checkpoints" / "best.json").read_text() == (full / "checkpoints" / "best.json").read_text()
 
 
 def test_resume_without_checkpoint_is_a_one_line_error(tmp_path: Path) -> None:

@@ -24,7 +24,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from savla import config as config_lib
 from savla.data.collect import collect_demos
@@ -75,6 +75,9 @@ class QuickstartConfig:
     })
     """Diff over ``rl_preset`` (an RLConfig mapping, e.g. ``rl.iterations=25``): 35 iterations of 48 envs x 100 steps
     (about 14 s each on 2 quiet cores) with the preset's KL-adaptive step (docs/results/rl.md)."""
+    rl_checkpoint: Literal["last", "best"] = "last"
+    """The RL policy evaluated "after": the run's last checkpoint, or its best one by the training plays
+    of each checkpoint's window of iterations (``rollout/start_success_rate``; never by an evaluation)."""
     rl_perturb: list[str] = field(default_factory=lambda: ["none"])  # training cells of the RL starts
     train_starts: int = 12  # pinned RL starts per task and cell
     plays: int = 3  # evaluation plays of every training start (each with its own flow noise)
@@ -97,6 +100,7 @@ class QuickstartConfig:
             raise ValueError("videos must be >= 0")
         if not self.rl_perturb:
             raise ValueError("rl_perturb must name at least one cell (e.g. [none])")
+        config_lib.check_choices(self)
 
 
 # ----------------------------------------------------------------------------- stage configs
@@ -217,7 +221,7 @@ def run_quickstart(cfg: QuickstartConfig, export: str | Path | None = None) -> d
     rl_cfg = rl_config(cfg)
     rl_dir, rl = stages("rl", "rl", {"cfg": config_lib.to_dict(rl_cfg), "init": checkpoint_id(sft_ckpt)},
                         lambda d: train_rl(rl_cfg, sft_ckpt, d / "run"))
-    rl_ckpt = rl["checkpoint"]
+    rl_ckpt = chosen_rl_checkpoint(rl, cfg.rl_checkpoint)
 
     # 3. both policies on the very same episodes ------------------------------------------------
     train_set = training_specs(rl_cfg.rollout)
@@ -253,6 +257,18 @@ def run_quickstart(cfg: QuickstartConfig, export: str | Path | None = None) -> d
         "held_out": evals["held-out starts"]["paired"],
         "policy": sft_ckpt,
     }
+
+
+def chosen_rl_checkpoint(rl: dict[str, Any], which: str) -> str:
+    """The RL stage's checkpoint that ``rl_checkpoint`` names (``last`` or ``best``)."""
+    if which == "last":
+        return str(rl["checkpoint"])
+    if not rl.get("best_checkpoint"):
+        raise SavlaError("this RL stage records no best checkpoint (computed by an older savla); delete its folder "
+                         "under OUT/stages/rl to rerun it, or set rl_checkpoint=last")
+    log.info("evaluating the best RL checkpoint: iteration %s (training-play success %s)",
+             rl.get("best_iteration"), rl.get("best_play_success"))
+    return str(rl["best_checkpoint"])
 
 
 def _eval_into(ev_cfg: Any, folder: Path, run_evaluation: Any, spec: dict[str, Any]) -> dict[str, Any]:

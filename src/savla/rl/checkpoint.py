@@ -8,6 +8,8 @@ Layout::
                                                  chain-noise and minibatch generators), env seed counter
     RUN/checkpoints/iter_000010/state.json      iteration count and the last metrics
     RUN/checkpoints/latest                      name of the newest complete checkpoint
+    RUN/checkpoints/best.json                   the checkpoint whose training plays succeeded most
+                                                 (name, iteration, score); never pruned while best
 
 A kill at any moment leaves either the previous or the new checkpoint, never a partial one: the
 folder is renamed into place, then ``latest`` is replaced.
@@ -17,6 +19,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import random
 import shutil
 from pathlib import Path
@@ -34,6 +37,10 @@ from savla.models.checkpoint import load_policy, save_policy
 from savla.utils.atomic import atomic_write_text
 
 LATEST = "latest"
+BEST = "best.json"
+PLAY_SCORE = "rollout/start_success_rate"
+"""What picks the best checkpoint: the success of every worker's first episode (one per start), so
+a start that succeeds early and replays within the iteration is not counted twice."""
 
 
 def global_rng_state() -> dict[str, Any]:
@@ -55,8 +62,10 @@ def save_rl_checkpoint(
     metrics: dict[str, Any],
     keep: int,
     env: EnvConfig | None = None,
+    protect: str | None = None,
 ) -> Path:
-    """Write ``ckpt_root/iter_{iteration:06d}`` and point ``latest`` at it; prune older ones."""
+    """Write ``ckpt_root/iter_{iteration:06d}`` and point ``latest`` at it; prune older ones but
+    the ``keep`` newest and ``protect`` (the best one's name)."""
     name = f"iter_{iteration:06d}"
     path = ckpt_root / name
     tensors = {f"{h}.{k}": v.detach().cpu().contiguous() for h, m in heads.items() for k, v in m.state_dict().items()}
@@ -69,7 +78,7 @@ def save_rl_checkpoint(
     }
     save_policy(policy, path, extra_files=extra, env=env)  # type: ignore[arg-type]  # one atomic folder, RL state beside the weights
     atomic_write_text(ckpt_root / LATEST, name)
-    old = sorted(p for p in ckpt_root.glob("iter_*") if p.is_dir() and p.name != name)
+    old = sorted(p for p in ckpt_root.glob("iter_*") if p.is_dir() and p.name not in (name, protect))
     for p in old[: max(0, len(old) - (keep - 1))]:
         shutil.rmtree(p, ignore_errors=True)
     return path
@@ -83,6 +92,37 @@ def latest_checkpoint(ckpt_root: Path) -> Path | None:
     if not (path / "state.json").is_file():
         raise SavlaError(f"checkpoint pointer '{pointer}' names a missing checkpoint; delete it to start over")
     return path
+
+
+def window_score(window: list[float]) -> float:
+    """The mean play success of the iterations since the previous checkpoint (those without an ended
+    episode left out; NaN when none had one)."""
+    seen = [v for v in window if not math.isnan(v)]
+    return sum(seen) / len(seen) if seen else math.nan
+
+
+def best_checkpoint(ckpt_root: Path) -> dict[str, Any] | None:
+    """``{"name", "iteration", "score"}`` of the best checkpoint so far (None before the first)."""
+    record = ckpt_root / BEST
+    if not record.is_file():
+        return None
+    best = json.loads(record.read_text())
+    if not (ckpt_root / best["name"] / "state.json").is_file():
+        raise SavlaError(f"'{record}' names a missing checkpoint; delete it to start the choice over")
+    return best
+
+
+def update_best(ckpt_root: Path, path: Path, iteration: int, score: float) -> dict[str, Any] | None:
+    """Record ``path`` as the best checkpoint if its window score beats the recorded one (ties keep
+    the earlier); returns the best record after the call."""
+    best = best_checkpoint(ckpt_root)
+    if not math.isnan(score) and (best is None or best["score"] is None or score > best["score"]):
+        best = {"name": path.name, "iteration": iteration, "score": score}
+        atomic_write_text(ckpt_root / BEST, json.dumps(best))
+    elif best is None:  # no play ended yet: the first checkpoint stands in, without a score
+        best = {"name": path.name, "iteration": iteration, "score": None}
+        atomic_write_text(ckpt_root / BEST, json.dumps(best))
+    return best
 
 
 def load_rl_checkpoint(path: Path, device: str = "cpu") -> tuple[nn.Module, dict[str, torch.Tensor], dict[str, Any], int]:

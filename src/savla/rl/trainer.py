@@ -9,7 +9,8 @@ Every step of an iteration is one call into the module that owns it:
 * update -- ``ppo.update(data, it, generator)``: the clipped loss over shuffled minibatches
   (:mod:`savla.rl.ppo`; the chain's log-probs from :mod:`savla.rl.chain`);
 * log -- ``logger.log(it, metrics)`` (:mod:`savla.utils.run_dir`);
-* checkpoint -- ``save_rl_checkpoint(...)`` (:mod:`savla.rl.checkpoint`).
+* checkpoint -- ``save_rl_checkpoint(...)``, then ``update_best(...)``: the best checkpoint by the
+  training plays since the previous one (:mod:`savla.rl.checkpoint`).
 
 Where the rollout and the update run (in this process, Ray actors, DDP learners) is the engine's
 business (:mod:`savla.rl.engines`): ``build`` asks it for a collector and a learner with the
@@ -49,7 +50,17 @@ from savla.errors import LearnerLost, SavlaError
 from savla.models.checkpoint import load_policy, read_env_config
 from savla.models.noise import ExplorationNoise
 from savla.models.value import ValueHead
-from savla.rl.checkpoint import latest_checkpoint, load_head, load_rl_checkpoint, save_rl_checkpoint, set_global_rng_state
+from savla.rl.checkpoint import (
+    PLAY_SCORE,
+    best_checkpoint,
+    latest_checkpoint,
+    load_head,
+    load_rl_checkpoint,
+    save_rl_checkpoint,
+    set_global_rng_state,
+    update_best,
+    window_score,
+)
 from savla.rl.config import RLConfig
 from savla.rl.engines import make_collector, make_learner
 from savla.rl.overlap import ActingCopy, UpdateOverlap
@@ -375,6 +386,11 @@ def drains(iteration: int, cfg: RLConfig) -> bool:
 def train_rl(cfg: RLConfig, init: str | Path | None, out: str | Path, resume: bool = False) -> dict[str, Any]:
     """Run (or resume) RL fine-tuning into ``out``; returns final metrics and the checkpoint path.
 
+    Besides the newest checkpoint it keeps the best one (``checkpoints/best.json``): the checkpoint
+    whose training plays since the previous one (``rollout/start_success_rate``, the iterations of
+    its window) succeeded most; the result names it as ``best_checkpoint`` with its iteration and
+    score. Its choice uses training plays only, never an evaluation.
+
     Besides the stage times of :func:`train_iteration`, every iteration logs
     ``time/iteration_s``: the wall time since the previous iteration's metrics were computed, so it
     holds that iteration's logging and checkpoint too, and the iterations' times add up to the run
@@ -401,6 +417,8 @@ def train_rl(cfg: RLConfig, init: str | Path | None, out: str | Path, resume: bo
     ckpt_path = run.checkpoint
     metrics: dict[str, float] = json.loads((ckpt_path / "state.json").read_text()).get("metrics", {}) if ckpt_path else {}
     recoveries = nonfinite_streak = 0
+    best = best_checkpoint(ckpt_root)  # the checkpoint whose window of training plays succeeded most
+    window: list[float] = []  # play success of each iteration since the last checkpoint (a resume starts at one)
     bar = tqdm(total=cfg.iterations, initial=run.iteration, desc="rl", unit="it", mininterval=10)
     mark, cpu_mark = time.perf_counter(), tree_cpu_s()  # where the next iteration's wall and CPU time start
     startup: float | None = mark - called
@@ -417,7 +435,7 @@ def train_rl(cfg: RLConfig, init: str | Path | None, out: str | Path, resume: bo
                                                           ahead, play_next=not drains(it, cfg))
             except LearnerLost as err:
                 recoveries += 1
-                it, ahead = recover(err, parts, cfg, out, logger, recoveries), None
+                it, ahead, window = recover(err, parts, cfg, out, logger, recoveries), None, []
                 mark, cpu_mark = time.perf_counter(), tree_cpu_s()
                 continue
             # ---- log
@@ -426,6 +444,7 @@ def train_rl(cfg: RLConfig, init: str | Path | None, out: str | Path, resume: bo
             mark, cpu_mark, startup = now, cpu_now, None
             logger.log(it, metrics)
             report(it, metrics, bar)
+            window.append(float(metrics.get(PLAY_SCORE, math.nan)))
             it += 1
             # ---- checkpoint: never of an iteration whose every update was skipped as non-finite
             learnt = metrics.get("train/minibatches", 1.0) > 0 or not metrics.get("train/nonfinite_skipped", 0.0)
@@ -436,12 +455,16 @@ def train_rl(cfg: RLConfig, init: str | Path | None, out: str | Path, resume: bo
                 ckpt_path = save_rl_checkpoint(
                     ckpt_root, it, parts.policy, parts.heads(),
                     _trainer_state(parts), _public(metrics), cfg.keep_checkpoints, run.env,
+                    protect=best["name"] if best else None,
                 )
+                best, window = update_best(ckpt_root, ckpt_path, it, window_score(window)), []
     finally:
         bar.close()
         logger.close()
         close_parts(parts)
-    return {"iterations": cfg.iterations, "checkpoint": str(ckpt_path) if ckpt_path else None, **_public(metrics)}
+    chosen = {"best_checkpoint": str(ckpt_root / best["name"]), "best_iteration": best["iteration"],
+              "best_play_success": best["score"]} if best else {}
+    return {"iterations": cfg.iterations, "checkpoint": str(ckpt_path) if ckpt_path else None, **chosen, **_public(metrics)}
 
 
 # ====================================================================== logging
