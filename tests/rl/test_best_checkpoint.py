@@ -42,6 +42,9 @@ def test_the_best_checkpoint_survives_pruning_until_a_better_one_comes(tmp_path:
     assert json.loads((root / BEST).read_text()) == best
     save_rl_checkpoint(root, 6, policy, heads, {"step": 6}, {}, keep=1, protect=best["name"])
     assert sorted(p.name for p in root.glob("iter_*")) == ["iter_000005", "iter_000006"]  # the beaten best goes at the next save
+    for it in (7, 8):  # a best among the newest counts as one of them: keep=2 holds two, not three
+        save_rl_checkpoint(root, it, policy, heads, {"step": it}, {}, keep=2, protect="iter_000007" if it == 8 else best["name"])
+    assert sorted(p.name for p in root.glob("iter_*")) == ["iter_000007", "iter_000008"]
 
 
 def test_a_best_record_naming_a_missing_checkpoint_is_a_one_line_error(tmp_path: Path) -> None:

@@ -78,9 +78,10 @@ def save_rl_checkpoint(
     }
     save_policy(policy, path, extra_files=extra, env=env)  # type: ignore[arg-type]  # one atomic folder, RL state beside the weights
     atomic_write_text(ckpt_root / LATEST, name)
-    old = sorted(p for p in ckpt_root.glob("iter_*") if p.is_dir() and p.name not in (name, protect))
+    old = sorted(p for p in ckpt_root.glob("iter_*") if p.is_dir() and p.name != name)
     for p in old[: max(0, len(old) - (keep - 1))]:
-        shutil.rmtree(p, ignore_errors=True)
+        if p.name != protect:  # the best one stays, beside the newest
+            shutil.rmtree(p, ignore_errors=True)
     return path
 
 
