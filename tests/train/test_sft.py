@@ -251,3 +251,46 @@ def test_fused_resume_after_the_encoder_was_retrained_in_place_is_an_error(demo_
     assert "\n" not in str(err.value)
     save_spatial(encoder(0), spatial)  # the original back: the run goes on
     assert run_sft(cfg, [str(demo_file)], tmp_path / "run", resume=True)["steps"] == 4
+
+
+
+def _weights(summary: dict) -> dict[str, torch.Tensor]:
+    return load_file(str(Path(summary["checkpoint"]) / "model.safetensors"))
+
+
+@pytest.mark.parametrize("vision", ["vit", "efficientnet"])  # images through a trained ViT; cached frozen features
+def test_two_step_threads_train_like_one(demo_file: Path, tmp_path: Path, vision: str) -> None:
+    """Same noise, flow times and batches, so only float rounding differs: the split sums of the
+    gradients. Logged losses and gradient norms agreed to <= 4e-7 relative here (rtol 1e-4: 250x
+    margin; a mis-weighted shard moves the norm by %). AdamW divides each gradient entry by its
+    own scale, so an entry near 0 can turn a rounding difference into part of a step: the weights
+    differed by <= 1% of one step's move (lr) after 4 steps; the bound is 10%."""
+    common = ("steps=4", "lr=0.003", "val_every=2", "precision=fp32", f"policy.vision={vision}", f"feature_cache_dir={tmp_path / 'cache'}")
+    one = run_sft(_cfg(*common), [str(demo_file)], tmp_path / "one")
+    two = run_sft(_cfg(*common, "step_threads=2"), [str(demo_file)], tmp_path / "two")
+    la, lb = _untimed(tmp_path / "one"), _untimed(tmp_path / "two")
+    assert [sorted(x) for x in la] == [sorted(x) for x in lb] and any("train/loss" in x for x in la)
+    for a, b in zip(la, lb):
+        assert a == pytest.approx(b, rel=1e-4)  # train/loss (the whole batch's), train/grad_norm, val/loss, lr
+    wa, wb = _weights(one), _weights(two)
+    assert wa.keys() == wb.keys()
+    assert all(torch.allclose(wa[k], wb[k], rtol=0.0, atol=0.1 * 0.003) for k in wa)
+
+
+def test_step_threads_runs_are_deterministic_and_resume_exactly(demo_file: Path, tmp_path: Path) -> None:
+    cfg = _cfg("steps=4", "ckpt_every=2", "lr=0.003", "val_every=0", "step_threads=2")
+    first = run_sft(cfg, [str(demo_file)], tmp_path / "a")
+    second = run_sft(cfg, [str(demo_file)], tmp_path / "b")
+    run_sft(cfg, [str(demo_file)], tmp_path / "c", stop_at=2)
+    resumed = run_sft(cfg, [str(demo_file)], tmp_path / "c", resume=True)
+    wa = _weights(first)
+    for other in (second, resumed):
+        wb = _weights(other)
+        assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
+    assert _untimed(tmp_path / "a") == _untimed(tmp_path / "b") == _untimed(tmp_path / "c")
+
+
+def test_bad_step_threads_is_one_line() -> None:
+    with pytest.raises(SavlaError, match="step_threads must be positive, got 0") as err:
+        _cfg("step_threads=0")
+    assert "\n" not in str(err.value)

@@ -21,7 +21,7 @@ import logging
 from collections.abc import Sequence
 from dataclasses import dataclass, field, fields
 from functools import lru_cache
-from typing import TYPE_CHECKING, Any, ClassVar, Literal, TypeVar
+from typing import TYPE_CHECKING, Any, ClassVar, Literal, NamedTuple, TypeVar
 
 import numpy as np
 import torch
@@ -148,6 +148,18 @@ class Prefix(BatchRows):
     pooled: Tensor  # (B, D) masked mean of tokens
 
 
+class FlowDraws(NamedTuple):
+    """The random part of a flow-matching loss: drawn once for a whole batch, so that a batch split
+    into row shards (data-parallel SFT, :mod:`savla.train.sft_parallel`) trains on the same noise
+    and flow times, in the same RNG order, as the unsplit batch."""
+
+    noise: Tensor  # (B, S, H, A)
+    t: Tensor  # (B, S) flow times
+
+    def rows(self, rows: slice) -> FlowDraws:
+        return FlowDraws(self.noise[rows], self.t[rows])
+
+
 @lru_cache(maxsize=4)
 def _shared_minilm(max_tokens: int) -> MiniLMEncoder:
     """One frozen MiniLM (and its per-instruction cache) per process, shared by all policies."""
@@ -232,6 +244,11 @@ class FlowPolicyBase(nn.Module):
 
     def unnormalize_actions(self, a: Tensor) -> Tensor:
         return self.action_normalizer.unnormalize(a)
+
+    def flow_draws(self, b: int, h: int, a: int) -> FlowDraws:
+        """Noise (B, S, H, A) and flow times (B, S) of ``loss`` for B chunks of H x A actions,
+        drawn from the global RNG in the order ``loss`` draws them itself."""
+        raise NotImplementedError
 
     @torch.no_grad()
     def act(self, obs: dict[str, Any], noise: Tensor | None = None) -> np.ndarray:
@@ -431,14 +448,21 @@ class FlowMatchingPolicy(FlowPolicyBase):
         beta = torch.distributions.Beta(torch.tensor(c.time_alpha, device=self.device), torch.tensor(c.time_beta, device=self.device))
         return c.time_min + (1.0 - c.time_min) * beta.sample(shape)
 
-    def loss(self, batch: dict[str, Any]) -> tuple[Tensor, dict[str, float]]:
-        """Flow-matching loss over ``flow_samples`` noisy copies of each chunk; padded actions are masked."""
+    def flow_draws(self, b: int, h: int, a: int) -> FlowDraws:
+        """Noise (B, S, H, A), then flow times (B, S): ``loss``'s own draws, in its order."""
+        s = self.cfg.flow_samples
+        noise = torch.randn(b, s, h, a, device=self.device)  # (B, S, H, A)
+        return FlowDraws(noise, self.sample_time((b, s)))
+
+    def loss(self, batch: dict[str, Any], draws: FlowDraws | None = None) -> tuple[Tensor, dict[str, float]]:
+        """Flow-matching loss over ``flow_samples`` noisy copies of each chunk; padded actions are masked.
+
+        ``draws``: this batch's rows of noise and flow times drawn beforehand (``flow_draws``);
+        None draws them here."""
         prefix = self.encode_prefix(batch)
         a = self.normalize_actions(batch["actions"].to(self.device))  # (B, H, A)
         b, h, d = a.shape
-        s = self.cfg.flow_samples
-        noise = torch.randn(b, s, h, d, device=self.device)  # (B, S, H, A)
-        t = self.sample_time((b, s))  # (B, S)
+        noise, t = draws if draws is not None else self.flow_draws(b, h, d)  # (B, S, H, A), (B, S)
         tt = t[:, :, None, None]
         x_t = tt * noise + (1.0 - tt) * a[:, None]  # (B, S, H, A)
         u = noise - a[:, None]  # (B, S, H, A) target velocity

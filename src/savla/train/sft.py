@@ -50,6 +50,7 @@ from savla.models.checkpoint import (
 from savla.models.pi05.config import Pi05Config
 from savla.models.policy import FlowPolicyBase, PolicyConfig
 from savla.train.sft_eval import evaluate_success
+from savla.train.sft_parallel import ShardedStep
 from savla.utils.atomic import atomic_write_bytes
 from savla.utils.device import check_device, cpu_has_amx_bf16, resolve_device, to_device
 from savla.utils.cache_dir import cache_location
@@ -96,9 +97,12 @@ class SFTConfig:
     seed: int = 0
     device: str = "auto"  # auto (CUDA when available) | cpu | cuda | cuda:N
     precision: Literal["auto", "fp32", "bf16"] = "auto"  # training step arithmetic; auto: bf16 on CPUs with AMX and on bf16 GPUs (see step_precision)
+    # threads that share each step's forward and backward on a CPU, each on its own row shard of the batch at
+    # one intra-op thread (savla.train.sft_parallel); 1 = the whole batch in one thread at torch's thread count
+    step_threads: int = 1
 
     def __post_init__(self) -> None:
-        for name in ("steps", "batch_size", "log_every", "ckpt_every"):
+        for name in ("steps", "batch_size", "log_every", "ckpt_every", "step_threads"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         for name in ("warmup_steps", "stop_after", "val_every", "eval_every", "eval_episodes", "final_eval_episodes"):
@@ -343,6 +347,22 @@ def step_autocast(precision: str, device: torch.device) -> contextlib.AbstractCo
     return contextlib.nullcontext()
 
 
+def step_shards(cfg: SFTConfig, policy: FlowPolicyBase, params: dict[str, torch.nn.Parameter], precision: str,
+                device: torch.device) -> ShardedStep | None:
+    """The data-parallel step of ``cfg.step_threads`` threads, or None for the one-thread step.
+
+    Only on a CPU, where the threads are what add compute; a GPU runs the shards one after another
+    anyway, so there the step stays whole.
+    """
+    if cfg.step_threads == 1:
+        return None
+    if device.type != "cpu":
+        log.info("step_threads=%d applies to CPU training; the step on %s runs in one thread", cfg.step_threads, device)
+        return None
+    log.info("training step split over %d threads", cfg.step_threads)
+    return ShardedStep(policy, list(params.values()), cfg.step_threads, lambda: step_autocast(precision, device))
+
+
 def _rng_state(gen: torch.Generator) -> dict[str, Any]:
     return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate(), "sampler": gen.get_state()}
 
@@ -427,6 +447,7 @@ def run_sft(
         precision = step_precision(cfg, device)
         log.info("training step precision: %s", precision)
         policy.cache_instructions(sorted(set(dataset.instructions)))  # filled in fp32, outside autocast
+        shards = step_shards(cfg, policy, params, precision, device)
 
         policy.train()
         loss_avg = float("nan")
@@ -439,10 +460,14 @@ def run_sft(
             end = min(cfg.steps, cfg.stop_after) if cfg.stop_after else cfg.steps
             while step < end:
                 # ---- one optimiser step
-                with step_autocast(precision, device):
-                    loss, _ = policy.loss(to_device(data.sample(cfg.batch_size, gen), device))
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
+                batch = to_device(data.sample(cfg.batch_size, gen), device)
+                if shards is None:  # the whole batch in this thread
+                    with step_autocast(precision, device):
+                        loss, _ = policy.loss(batch)
+                    opt.zero_grad(set_to_none=True)
+                    loss.backward()
+                else:  # row shards in the step's threads; the summed gradients land in .grad
+                    loss = shards.gradients(batch)
                 gnorm = torch.nn.utils.clip_grad_norm_(params.values(), cfg.grad_clip if cfg.grad_clip > 0 else float("inf"),
                                                        foreach=True)
                 opt.step()
@@ -473,6 +498,8 @@ def run_sft(
                     break
         finally:
             bar.close()
+            if shards is not None:
+                shards.close()
         if step < end:
             return {"final_loss": float(np.mean(window)) if window else loss_avg, "steps": step, "checkpoint": str(last)}
 

@@ -35,7 +35,7 @@ from savla.models.fusion import SpatialTokenFusion
 from savla.models.normalize import identity_stats
 from savla.models.pi05.backbone import build_lerobot_policy, load_lerobot_weights, make_tokenizer
 from savla.models.pi05.config import Pi05Config
-from savla.models.policy import BatchRows, FlowPolicyBase, _load_spatial
+from savla.models.policy import BatchRows, FlowDraws, FlowPolicyBase, _load_spatial
 from savla.models.vision import to_float_images
 
 from lerobot.policies.common.flow_matching import euler_integrate  # noqa: E402  (after backbone's install hint)
@@ -242,14 +242,21 @@ class Pi05FlowPolicy(FlowPolicyBase):
             hook.remove()
         return v[..., :a].reshape(b, s, h, a), feats[0].reshape(b, s, h, -1)
 
-    def loss(self, batch: dict[str, Any]) -> tuple[Tensor, dict[str, float]]:
-        """Flow-matching loss over ``flow_samples`` noisy copies of each chunk (LeRobot's Beta flow times)."""
+    def flow_draws(self, b: int, h: int, a: int) -> FlowDraws:
+        """Noise (B, S, H, A), then LeRobot's Beta flow times (B, S): ``loss``'s own draws, in its order."""
+        s = self.cfg.flow_samples
+        noise = torch.randn(b, s, h, a, device=self.device)  # (B, S, H, A)
+        return FlowDraws(noise, self.lerobot.model.sample_time(b * s, self.device).view(b, s))
+
+    def loss(self, batch: dict[str, Any], draws: FlowDraws | None = None) -> tuple[Tensor, dict[str, float]]:
+        """Flow-matching loss over ``flow_samples`` noisy copies of each chunk (LeRobot's Beta flow times).
+
+        ``draws``: this batch's rows of noise and flow times drawn beforehand (``flow_draws``);
+        None draws them here."""
         prefix = self.encode_prefix(batch)
         act = self.normalize_actions(batch["actions"].to(self.device))  # (B, H, A)
         b, h, d = act.shape
-        s = self.cfg.flow_samples
-        noise = torch.randn(b, s, h, d, device=self.device)  # (B, S, H, A)
-        t = self.lerobot.model.sample_time(b * s, self.device).view(b, s)  # (B, S)
+        noise, t = draws if draws is not None else self.flow_draws(b, h, d)  # (B, S, H, A), (B, S)
         tt = t[:, :, None, None]
         x_t = tt * noise + (1.0 - tt) * act[:, None]  # (B, S, H, A)
         v, _ = self.expert_velocity(prefix, x_t, t)
