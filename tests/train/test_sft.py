@@ -277,9 +277,20 @@ def test_two_step_threads_train_like_one(demo_file: Path, tmp_path: Path, vision
     assert all(torch.allclose(wa[k], wb[k], rtol=0.0, atol=0.1 * 0.003) for k in wa)
 
 
-def test_step_threads_runs_are_deterministic_and_resume_exactly(demo_file: Path, tmp_path: Path) -> None:
+def test_step_threads_runs_are_deterministic_and_resume_exactly(demo_file: Path, tmp_path: Path,
+                                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+    from savla.train.sft_parallel import ShardedStep
+    from savla.utils.threads import torch_threads
+
+    counts: list[tuple[str, int]] = []  # intra-op threads of the caller during the step, and of each worker
+    gradients, shard = ShardedStep.gradients, ShardedStep._shard
+    monkeypatch.setattr(ShardedStep, "gradients", lambda self, b: counts.append(("main", torch.get_num_threads())) or gradients(self, b))
+    monkeypatch.setattr(ShardedStep, "_shard", lambda self, *a: counts.append(("worker", torch.get_num_threads())) or shard(self, *a))
     cfg = _cfg("steps=4", "ckpt_every=2", "lr=0.003", "val_every=0", "step_threads=2")
-    first = run_sft(cfg, [str(demo_file)], tmp_path / "a")
+    with torch_threads(2):
+        first = run_sft(cfg, [str(demo_file)], tmp_path / "a")
+        assert torch.get_num_threads() == 2  # the run leaves the process's count as it was
+    assert sorted(set(counts)) == [("main", 1), ("worker", 1)] and len(counts) == 4 * 3
     second = run_sft(cfg, [str(demo_file)], tmp_path / "b")
     run_sft(cfg, [str(demo_file)], tmp_path / "c", stop_at=2)
     resumed = run_sft(cfg, [str(demo_file)], tmp_path / "c", resume=True)

@@ -55,6 +55,7 @@ from savla.utils.atomic import atomic_write_bytes
 from savla.utils.device import check_device, cpu_has_amx_bf16, resolve_device, to_device
 from savla.utils.cache_dir import cache_location
 from savla.utils.run_dir import MetricsLogger, prepare_run_dir
+from savla.utils.threads import torch_threads
 
 log = logging.getLogger(__name__)
 
@@ -352,7 +353,11 @@ def step_shards(cfg: SFTConfig, policy: FlowPolicyBase, params: dict[str, torch.
     """The data-parallel step of ``cfg.step_threads`` threads, or None for the one-thread step.
 
     Only on a CPU, where the threads are what add compute; a GPU runs the shards one after another
-    anyway, so there the step stays whole.
+    anyway, so there the step stays whole. While the workers compute, this thread waits; its own
+    part of the step (batch, gradient sum, clip, AdamW, EMA: ~10 ms of small ops) runs at one
+    intra-op thread, so the step never has more runnable threads than ``step_threads`` whatever
+    the OpenMP wait policy (spinning idle OpenMP threads of this thread's pool would take a core
+    from a worker). Validation, evaluation and checkpoints keep the process's thread count.
     """
     if cfg.step_threads == 1:
         return None
@@ -459,21 +464,22 @@ def run_sft(
         try:
             end = min(cfg.steps, cfg.stop_after) if cfg.stop_after else cfg.steps
             while step < end:
-                # ---- one optimiser step
-                batch = to_device(data.sample(cfg.batch_size, gen), device)
-                if shards is None:  # the whole batch in this thread
-                    with step_autocast(precision, device):
-                        loss, _ = policy.loss(batch)
-                    opt.zero_grad(set_to_none=True)
-                    loss.backward()
-                else:  # row shards in the step's threads; the summed gradients land in .grad
-                    loss = shards.gradients(batch)
-                gnorm = torch.nn.utils.clip_grad_norm_(params.values(), cfg.grad_clip if cfg.grad_clip > 0 else float("inf"),
-                                                       foreach=True)
-                opt.step()
-                sched.step()
-                if ema is not None:
-                    ema.update(params)
+                # ---- one optimiser step (split: this thread's own part at one intra-op thread, see step_shards)
+                with contextlib.nullcontext() if shards is None else torch_threads(1):
+                    batch = to_device(data.sample(cfg.batch_size, gen), device)
+                    if shards is None:  # the whole batch in this thread
+                        with step_autocast(precision, device):
+                            loss, _ = policy.loss(batch)
+                        opt.zero_grad(set_to_none=True)
+                        loss.backward()
+                    else:  # row shards in the step's threads; the summed gradients land in .grad
+                        loss = shards.gradients(batch)
+                    gnorm = torch.nn.utils.clip_grad_norm_(params.values(), cfg.grad_clip if cfg.grad_clip > 0 else float("inf"),
+                                                           foreach=True)
+                    opt.step()
+                    sched.step()
+                    if ema is not None:
+                        ema.update(params)
                 step += 1
                 bar.update(1)
                 window.append(loss.item())
