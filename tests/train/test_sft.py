@@ -301,7 +301,15 @@ def test_step_threads_runs_are_deterministic_and_resume_exactly(demo_file: Path,
     assert _untimed(tmp_path / "a") == _untimed(tmp_path / "b") == _untimed(tmp_path / "c")
 
 
-def test_bad_step_threads_is_one_line() -> None:
+def test_bad_step_threads_is_one_line(demo_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from savla.cli.main import main
+
     with pytest.raises(SavlaError, match="step_threads must be positive, got 0") as err:
         _cfg("step_threads=0")
     assert "\n" not in str(err.value)
+    rc = main(["train", "sft", "--config", "configs/sft/quick.yaml", "--data", str(demo_file), "--out", str(tmp_path / "run"), "step_threads=0"])
+    err_text = capsys.readouterr().err
+    assert rc == 2 and err_text.count("\n") == 1 and "step_threads must be positive" in err_text
+    assert not (tmp_path / "run").exists()
+    with pytest.raises(SavlaError, match="step_threads > 1 applies to policy_kind=small"):
+        _cfg("policy_kind=pi05", "step_threads=2")

@@ -120,6 +120,8 @@ class SFTConfig:
             raise ValueError(f"precision must be auto, fp32 or bf16, got {self.precision!r}")
         if self.policy_kind not in ("small", "pi05"):
             raise ValueError(f"policy_kind must be small or pi05, got {self.policy_kind!r}")
+        if self.policy_kind == "pi05" and self.step_threads > 1:  # its expert call hooks a module all threads share
+            raise ValueError("step_threads > 1 applies to policy_kind=small; set step_threads=1 for pi05")
         if self.policy_kind == "pi05" and self.init_checkpoint:
             raise ValueError("init_checkpoint applies to policy_kind=small; pi0.5 starts from pi05.weights (a local folder)")
 
