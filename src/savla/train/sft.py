@@ -50,10 +50,12 @@ from savla.models.checkpoint import (
 from savla.models.pi05.config import Pi05Config
 from savla.models.policy import FlowPolicyBase, PolicyConfig
 from savla.train.sft_eval import evaluate_success
+from savla.train.sft_parallel import ShardedStep
 from savla.utils.atomic import atomic_write_bytes
 from savla.utils.device import check_device, cpu_has_amx_bf16, resolve_device, to_device
 from savla.utils.cache_dir import cache_location
 from savla.utils.run_dir import MetricsLogger, prepare_run_dir
+from savla.utils.threads import torch_threads
 
 log = logging.getLogger(__name__)
 
@@ -96,9 +98,12 @@ class SFTConfig:
     seed: int = 0
     device: str = "auto"  # auto (CUDA when available) | cpu | cuda | cuda:N
     precision: Literal["auto", "fp32", "bf16"] = "auto"  # training step arithmetic; auto: bf16 on CPUs with AMX and on bf16 GPUs (see step_precision)
+    # threads that share each step's forward and backward on a CPU, each on its own row shard of the batch at
+    # one intra-op thread (savla.train.sft_parallel); 1 = the whole batch in one thread at torch's thread count
+    step_threads: int = 1
 
     def __post_init__(self) -> None:
-        for name in ("steps", "batch_size", "log_every", "ckpt_every"):
+        for name in ("steps", "batch_size", "log_every", "ckpt_every", "step_threads"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         for name in ("warmup_steps", "stop_after", "val_every", "eval_every", "eval_episodes", "final_eval_episodes"):
@@ -115,6 +120,8 @@ class SFTConfig:
             raise ValueError(f"precision must be auto, fp32 or bf16, got {self.precision!r}")
         if self.policy_kind not in ("small", "pi05"):
             raise ValueError(f"policy_kind must be small or pi05, got {self.policy_kind!r}")
+        if self.policy_kind == "pi05" and self.step_threads > 1:  # its expert call hooks a module all threads share
+            raise ValueError("step_threads > 1 applies to policy_kind=small; set step_threads=1 for pi05")
         if self.policy_kind == "pi05" and self.init_checkpoint:
             raise ValueError("init_checkpoint applies to policy_kind=small; pi0.5 starts from pi05.weights (a local folder)")
 
@@ -343,6 +350,26 @@ def step_autocast(precision: str, device: torch.device) -> contextlib.AbstractCo
     return contextlib.nullcontext()
 
 
+def step_shards(cfg: SFTConfig, policy: FlowPolicyBase, params: dict[str, torch.nn.Parameter], precision: str,
+                device: torch.device) -> ShardedStep | None:
+    """The data-parallel step of ``cfg.step_threads`` threads, or None for the one-thread step.
+
+    Only on a CPU, where the threads are what add compute; a GPU runs the shards one after another
+    anyway, so there the step stays whole. While the workers compute, this thread waits; its own
+    part of the step (batch, gradient sum, clip, AdamW, EMA: ~10 ms of small ops) runs at one
+    intra-op thread, so the step never has more runnable threads than ``step_threads`` whatever
+    the OpenMP wait policy (spinning idle OpenMP threads of this thread's pool would take a core
+    from a worker). Validation, evaluation and checkpoints keep the process's thread count.
+    """
+    if cfg.step_threads == 1:
+        return None
+    if device.type != "cpu":
+        log.info("step_threads=%d applies to CPU training; the step on %s runs in one thread", cfg.step_threads, device)
+        return None
+    log.info("training step split over %d threads", cfg.step_threads)
+    return ShardedStep(policy, list(params.values()), cfg.step_threads, lambda: step_autocast(precision, device))
+
+
 def _rng_state(gen: torch.Generator) -> dict[str, Any]:
     return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate(), "sampler": gen.get_state()}
 
@@ -427,6 +454,7 @@ def run_sft(
         precision = step_precision(cfg, device)
         log.info("training step precision: %s", precision)
         policy.cache_instructions(sorted(set(dataset.instructions)))  # filled in fp32, outside autocast
+        shards = step_shards(cfg, policy, params, precision, device)
 
         policy.train()
         loss_avg = float("nan")
@@ -438,17 +466,22 @@ def run_sft(
         try:
             end = min(cfg.steps, cfg.stop_after) if cfg.stop_after else cfg.steps
             while step < end:
-                # ---- one optimiser step
-                with step_autocast(precision, device):
-                    loss, _ = policy.loss(to_device(data.sample(cfg.batch_size, gen), device))
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                gnorm = torch.nn.utils.clip_grad_norm_(params.values(), cfg.grad_clip if cfg.grad_clip > 0 else float("inf"),
-                                                       foreach=True)
-                opt.step()
-                sched.step()
-                if ema is not None:
-                    ema.update(params)
+                # ---- one optimiser step (split: this thread's own part at one intra-op thread, see step_shards)
+                with contextlib.nullcontext() if shards is None else torch_threads(1):
+                    batch = to_device(data.sample(cfg.batch_size, gen), device)
+                    if shards is None:  # the whole batch in this thread
+                        with step_autocast(precision, device):
+                            loss, _ = policy.loss(batch)
+                        opt.zero_grad(set_to_none=True)
+                        loss.backward()
+                    else:  # row shards in the step's threads; the summed gradients land in .grad
+                        loss = shards.gradients(batch)
+                    gnorm = torch.nn.utils.clip_grad_norm_(params.values(), cfg.grad_clip if cfg.grad_clip > 0 else float("inf"),
+                                                           foreach=True)
+                    opt.step()
+                    sched.step()
+                    if ema is not None:
+                        ema.update(params)
                 step += 1
                 bar.update(1)
                 window.append(loss.item())
@@ -473,6 +506,8 @@ def run_sft(
                     break
         finally:
             bar.close()
+            if shards is not None:
+                shards.close()
         if step < end:
             return {"final_loss": float(np.mean(window)) if window else loss_avg, "steps": step, "checkpoint": str(last)}
 
