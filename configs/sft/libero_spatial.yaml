@@ -6,6 +6,7 @@ policy:
   fusion: off
 steps: 5000
 batch_size: 64
+step_threads: 2       # each step's batch split over 2 threads (1.7-1.9x the steps/s of 1 on 2 quiet cores, docs/results/performance.md)
 lr: 5.0e-4
 ema_decay: 0.995
 warmup_steps: 200
