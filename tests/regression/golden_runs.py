@@ -91,7 +91,8 @@ def _rl(policy: Path, out: Path) -> dict[str, Any]:
                           "rollout.prefix_precision=fp32",  # the same numbers on CPUs with and without AMX
                           "device=cpu"], out, resume=False)
     summary = train_rl(cfg, policy, out)
-    return {"summary": {k: v for k, v in summary.items() if k != "checkpoint"}, "metrics": read_metrics(out),
+    paths = ("checkpoint", "best_checkpoint")  # this run's temporary folder
+    return {"summary": {k: v for k, v in summary.items() if k not in paths}, "metrics": read_metrics(out),
             "checkpoint": summary["checkpoint"]}
 
 
