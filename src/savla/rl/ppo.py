@@ -370,7 +370,8 @@ class PPO:
                 idx, adv = idx[mine], adv[mine]
                 loss, stats = self.objective(
                     data.prefix.index(idx), data.chain[idx], data.stochastic[idx], data.log_prob_terms[idx], adv,
-                    data.values[idx], data.returns[idx], train_step, None if proximal is None else proximal[idx],
+                    data.values[idx], data.returns[idx], train_step,
+                    proximal_terms=None if proximal is None else proximal[idx],
                 )
                 share = len(idx) * self.world / mb_size  # DDP averages over ranks: weight by rows held
                 self.policy_opt.zero_grad(set_to_none=True)
