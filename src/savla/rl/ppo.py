@@ -39,9 +39,9 @@ from savla.errors import SavlaError
 from savla.models.noise import ExplorationNoise
 from savla.models.value import ValueHead
 from savla.rl.advantages import normalize
-from savla.rl.trained_copy import trained_parts_copy
 from savla.rl.buffer import Transitions
 from savla.rl.chain import chain_log_prob
+from savla.rl.trained_copy import trained_parts_copy
 
 log = logging.getLogger(__name__)
 
@@ -255,16 +255,16 @@ class PPOObjective(nn.Module):
         ev = chain_log_prob(self.policy, self.noise, prefix, chain, stochastic, n_exec=self.n_exec, train_step=train_step)
         new_values = self.value(prefix.pooled)  # (M,)
         level = self.cfg.ratio_level
-        anchor_terms = old_terms if proximal_terms is None else proximal_terms
         if level == "chunk":
-            new_lp, old_lp, mask = ev.log_prob, anchor_terms.sum(dim=(1, 2, 3)), None
-            behaviour_lp = old_terms.sum(dim=(1, 2, 3))
+            new_lp, mask = ev.log_prob, None
+            factors = lambda terms: terms.sum(dim=(1, 2, 3))  # noqa: E731
         else:
-            (new_lp, mask), (old_lp, _) = ratio_factors(ev.terms, stochastic, level), ratio_factors(anchor_terms, stochastic, level)
-            behaviour_lp = ratio_factors(old_terms, stochastic, level)[0]
+            new_lp, mask = ratio_factors(ev.terms, stochastic, level)
+            factors = lambda terms: ratio_factors(terms, stochastic, level)[0]  # noqa: E731
+        old_lp = factors(old_terms if proximal_terms is None else proximal_terms)
         weights = None
         if proximal_terms is not None:  # decoupled PPO: pi_proximal / pi_behaviour per factor, truncated
-            weights = (old_lp - behaviour_lp).exp().clamp(max=self.cfg.behaviour_weight_max)
+            weights = (old_lp - factors(old_terms)).exp().clamp(max=self.cfg.behaviour_weight_max)
         entropy = ev.entropy  # (M,) summed over the decision's Gaussian dimensions: the chunk ratio's scale
         if mask is not None:  # factored ratios average the policy loss over factors: the entropy too
             entropy = entropy / mask.float().sum(-1).clamp(min=1.0)
