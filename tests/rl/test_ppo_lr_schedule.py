@@ -10,7 +10,7 @@ from savla.models.noise import ExplorationNoise, NoiseConfig
 from savla.models.value import ValueHead
 from savla.rl.buffer import RolloutBuffer
 from savla.rl.chain import sample_chain
-from savla.rl.ppo import PPO, PPOConfig
+from savla.rl.ppo import PPO, PPOConfig, desired_kl_at
 
 
 def _parts(**ppo_kwargs):  # noqa: ANN003, ANN202
@@ -85,3 +85,28 @@ def test_bad_schedule_settings_fail_in_one_line() -> None:
         PPOConfig(lr_schedule="cosine")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="lr_scale_min"):
         PPOConfig(lr_scale_min=2.0)
+
+
+def test_desired_kl_anneals_linearly_then_holds() -> None:
+    cfg = PPOConfig(lr_schedule="adaptive_kl", desired_kl=0.5, desired_kl_end=0.1, desired_kl_iterations=4)
+    assert [desired_kl_at(cfg, it) for it in (0, 2, 4, 9)] == pytest.approx([0.5, 0.3, 0.1, 0.1])
+    assert desired_kl_at(PPOConfig(desired_kl=0.3), 50) == 0.3  # no end: constant
+
+
+def test_an_annealed_target_steers_the_lr_by_the_target_of_its_iteration() -> None:
+    # the same KL that sits inside the band of a target of 0.5 is far above a target of 0.001:
+    # an update at an iteration whose annealed target is 0.001 shrinks the step, a constant 0.5 does not
+    kw = dict(lr_policy=3e-3, lr_schedule="adaptive_kl", desired_kl=0.5)
+    policy, noise, value, annealed = _parts(**kw, desired_kl_end=0.001, desired_kl_iterations=1)
+    *_, constant = _parts(**kw)
+    gen_a, gen_c = torch.Generator().manual_seed(0), torch.Generator().manual_seed(0)
+    data = _rollout(policy, noise, value, 5, torch.Generator().manual_seed(1))
+    stats = annealed.update(data, train_step=5, generator=gen_a)
+    assert stats["train/desired_kl"] == pytest.approx(0.001)
+    assert annealed.lr_scale < 1.0
+    assert constant.update(data, train_step=5, generator=gen_c)["train/desired_kl"] == 0.5
+
+
+def test_desired_kl_end_without_iterations_is_a_config_error() -> None:
+    with pytest.raises(ValueError, match="desired_kl_iterations"):
+        PPOConfig(lr_schedule="adaptive_kl", desired_kl_end=0.1)

@@ -95,6 +95,12 @@ class PPOConfig:
     SFT policy moved another by approx-KL 23 in its first update and undid its gains."""
     desired_kl: float = 0.2
     """``adaptive_kl``: the approx-KL per decision (chunk log-ratio) an update aims at."""
+    desired_kl_end: float | None = None
+    """``adaptive_kl``: anneal the KL target linearly from ``desired_kl`` to this over
+    ``desired_kl_iterations`` iterations (then hold it); None keeps ``desired_kl`` throughout. Large early
+    steps find the gain quickly; smaller late ones stop a policy near its best from being stepped past it."""
+    desired_kl_iterations: int = 0
+    """``adaptive_kl``: the iterations over which the KL target anneals (with ``desired_kl_end``)."""
     lr_adapt_factor: float = 1.5
     """``adaptive_kl``: the factor the lr scale moves by after each minibatch step."""
     lr_scale_min: float = 0.01
@@ -151,6 +157,9 @@ class PPOConfig:
             raise ValueError(f"ppo.lr_schedule must be constant or adaptive_kl, got {self.lr_schedule!r}")
         if self.desired_kl <= 0 or self.lr_adapt_factor <= 1:
             raise ValueError("ppo.desired_kl must be positive and ppo.lr_adapt_factor > 1")
+        if self.desired_kl_end is not None and (self.desired_kl_end <= 0 or self.desired_kl_iterations < 1):
+            raise ValueError("ppo.desired_kl_end must be positive and needs ppo.desired_kl_iterations >= 1 "
+                             "(or set desired_kl_end: null for a constant target)")
         if not 0 < self.lr_scale_min <= 1 <= self.lr_scale_max:
             raise ValueError("need 0 < ppo.lr_scale_min <= 1 <= ppo.lr_scale_max")
         if self.ratio_level not in ("chunk", "step", "dim"):
@@ -165,6 +174,14 @@ class PPOConfig:
             raise ValueError(f"ppo.proximal must be auto, behaviour or update_start, got {self.proximal!r}")
         if self.behaviour_weight_max < 1:
             raise ValueError("ppo.behaviour_weight_max must be >= 1 (the weight of an unlagged factor)")
+
+
+def desired_kl_at(cfg: PPOConfig, train_step: int) -> float:
+    """The KL target of iteration ``train_step``: ``desired_kl``, or its linear anneal to ``desired_kl_end``."""
+    if cfg.desired_kl_end is None:
+        return cfg.desired_kl
+    frac = min(max(train_step, 0) / cfg.desired_kl_iterations, 1.0)
+    return cfg.desired_kl + frac * (cfg.desired_kl_end - cfg.desired_kl)
 
 
 # ====================================================================== loss
@@ -395,7 +412,7 @@ class PPO:
                     break
                 if not critic_only:
                     if cfg.lr_schedule == "adaptive_kl":
-                        self._adapt_lr(kl)
+                        self._adapt_lr(kl, desired_kl_at(cfg, train_step))
                     self.policy_opt.step()
                 self.value_opt.step()
                 if first_ratio_dev is None:
@@ -420,6 +437,8 @@ class PPO:
         out["train/critic_only"] = float(critic_only)
         out["train/lr_policy"] = float(self.policy_opt.param_groups[0]["lr"])
         out["train/lr_scale"] = float(self.lr_scale)
+        if cfg.lr_schedule == "adaptive_kl":
+            out["train/desired_kl"] = desired_kl_at(cfg, train_step)
         if proximal is not None:  # how far the learner already was from the policy that played the buffer
             lag = proximal.sum(dim=(1, 2, 3)) - data.log_prob_terms.sum(dim=(1, 2, 3))
             out["train/lag_kl"] = float((lag.exp() - 1 - lag).mean())  # k3 of KL(behaviour || learner), per decision
@@ -437,12 +456,12 @@ class PPO:
             parts.append(ev.terms)
         return torch.cat(parts)
 
-    def _adapt_lr(self, kl: float) -> None:
-        """``adaptive_kl``: move every policy-side lr by one factor towards the KL band around ``desired_kl``."""
+    def _adapt_lr(self, kl: float, desired: float) -> None:
+        """``adaptive_kl``: move every policy-side lr by one factor towards the KL band around ``desired``."""
         cfg = self.cfg
-        if kl > 2.0 * cfg.desired_kl:
+        if kl > 2.0 * desired:
             self.lr_scale = max(self.lr_scale / cfg.lr_adapt_factor, cfg.lr_scale_min)
-        elif kl < 0.5 * cfg.desired_kl:
+        elif kl < 0.5 * desired:
             self.lr_scale = min(self.lr_scale * cfg.lr_adapt_factor, cfg.lr_scale_max)
         self._apply_lr_scale()
 
