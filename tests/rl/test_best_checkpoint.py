@@ -14,7 +14,7 @@ from savla.errors import SavlaError
 from savla.models.noise import ExplorationNoise, NoiseConfig
 from savla.models.policy import FlowMatchingPolicy
 from savla.models.value import ValueHead, ValueHeadConfig
-from savla.rl.checkpoint import BEST, best_checkpoint, save_rl_checkpoint, update_best, window_score
+from savla.rl.checkpoint import BEST, best_checkpoint, resumed_best, save_rl_checkpoint, update_best, window_score
 from tests.models.policy_helpers import tiny_config
 
 
@@ -63,3 +63,21 @@ def test_quickstart_evaluates_the_checkpoint_rl_checkpoint_names() -> None:
         chosen_rl_checkpoint({"checkpoint": "x"}, "best")
     with pytest.raises(ValueError, match="rl_checkpoint"):
         QuickstartConfig(rl_checkpoint="first")  # type: ignore[arg-type]
+
+
+def test_a_checkpoint_written_just_before_a_kill_is_weighed_on_resume(tmp_path: Path) -> None:
+    policy = FlowMatchingPolicy(tiny_config()).eval()
+    heads = {"noise": ExplorationNoise(NoiseConfig(mode="scan"), 32, 7), "value": ValueHead(32, ValueHeadConfig())}
+    root = tmp_path / "checkpoints"
+    first = save_rl_checkpoint(root, 5, policy, heads, {"step": 5}, {}, keep=3, window=0.4)
+    update_best(root, first, 5, 0.4)
+    assert resumed_best(root, first) == {"name": "iter_000005", "iteration": 5, "score": 0.4}  # nothing lost: no-op
+    # killed after writing iteration 10 (window 0.7) and before best.json named it
+    second = save_rl_checkpoint(root, 10, policy, heads, {"step": 10}, {}, keep=3, protect="iter_000005", window=0.7)
+    assert best_checkpoint(root)["name"] == "iter_000005"
+    assert resumed_best(root, second) == {"name": "iter_000010", "iteration": 10, "score": 0.7}
+    assert json.loads((root / BEST).read_text())["name"] == "iter_000010"
+    # a worse checkpoint written before a kill leaves the record alone
+    third = save_rl_checkpoint(root, 15, policy, heads, {"step": 15}, {}, keep=3, protect="iter_000010", window=0.2)
+    assert resumed_best(root, third)["name"] == "iter_000010"
+    assert resumed_best(root, None)["name"] == "iter_000010"

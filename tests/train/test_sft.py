@@ -311,5 +311,9 @@ def test_bad_step_threads_is_one_line(demo_file: Path, tmp_path: Path, capsys: p
     err_text = capsys.readouterr().err
     assert rc == 2 and err_text.count("\n") == 1 and "step_threads must be positive" in err_text
     assert not (tmp_path / "run").exists()
-    with pytest.raises(SavlaError, match="step_threads > 1 applies to policy_kind=small"):
-        _cfg("policy_kind=pi05", "step_threads=2")
+
+def test_pi05_keeps_the_whole_step_whatever_step_threads_says() -> None:
+    from savla.train.sft import step_shards
+
+    cfg = _cfg("policy_kind=pi05", "step_threads=2")  # a preset's setting for the small policy is no error
+    assert step_shards(cfg, None, {}, "fp32", torch.device("cpu")) is None  # type: ignore[arg-type]

@@ -63,9 +63,11 @@ def save_rl_checkpoint(
     keep: int,
     env: EnvConfig | None = None,
     protect: str | None = None,
+    window: float = math.nan,
 ) -> Path:
     """Write ``ckpt_root/iter_{iteration:06d}`` and point ``latest`` at it; prune older ones but
-    the ``keep`` newest and ``protect`` (the best one's name)."""
+    the ``keep`` newest and ``protect`` (the best one's name). ``window`` (its window score) is kept in
+    its state, so that a run killed before ``update_best`` still weighs this checkpoint on resume."""
     name = f"iter_{iteration:06d}"
     path = ckpt_root / name
     tensors = {f"{h}.{k}": v.detach().cpu().contiguous() for h, m in heads.items() for k, v in m.state_dict().items()}
@@ -74,7 +76,8 @@ def save_rl_checkpoint(
     extra = {
         "heads.safetensors": save_tensors(tensors),
         "trainer.pt": buf.getvalue(),
-        "state.json": json.dumps({"iteration": iteration, "metrics": metrics}, indent=1, default=float).encode(),
+        "state.json": json.dumps({"iteration": iteration, "metrics": metrics, "window_score": window}, indent=1,
+                                 default=float).encode(),
     }
     save_policy(policy, path, extra_files=extra, env=env)  # type: ignore[arg-type]  # one atomic folder, RL state beside the weights
     atomic_write_text(ckpt_root / LATEST, name)
@@ -124,6 +127,17 @@ def update_best(ckpt_root: Path, path: Path, iteration: int, score: float) -> di
         best = {"name": path.name, "iteration": iteration, "score": None}
         atomic_write_text(ckpt_root / BEST, json.dumps(best))
     return best
+
+
+def resumed_best(ckpt_root: Path, latest: Path | None) -> dict[str, Any] | None:
+    """The best record a resumed run starts from: ``best.json`` after weighing the checkpoint it resumes
+    from by the window score saved in it (a run killed between writing a checkpoint and updating
+    ``best.json`` would otherwise never weigh that checkpoint; when nothing was lost this is a no-op)."""
+    if latest is None:
+        return best_checkpoint(ckpt_root)
+    state = json.loads((latest / "state.json").read_text())
+    saved = state.get("window_score")
+    return update_best(ckpt_root, latest, int(state["iteration"]), math.nan if saved is None else float(saved))
 
 
 def load_rl_checkpoint(path: Path, device: str = "cpu") -> tuple[nn.Module, dict[str, torch.Tensor], dict[str, Any], int]:

@@ -52,10 +52,10 @@ from savla.models.noise import ExplorationNoise
 from savla.models.value import ValueHead
 from savla.rl.checkpoint import (
     PLAY_SCORE,
-    best_checkpoint,
     latest_checkpoint,
     load_head,
     load_rl_checkpoint,
+    resumed_best,
     save_rl_checkpoint,
     set_global_rng_state,
     update_best,
@@ -417,7 +417,7 @@ def train_rl(cfg: RLConfig, init: str | Path | None, out: str | Path, resume: bo
     ckpt_path = run.checkpoint
     metrics: dict[str, float] = json.loads((ckpt_path / "state.json").read_text()).get("metrics", {}) if ckpt_path else {}
     recoveries = nonfinite_streak = 0
-    best = best_checkpoint(ckpt_root)  # the checkpoint whose window of training plays succeeded most
+    best = resumed_best(ckpt_root, ckpt_path)  # the checkpoint whose window of training plays succeeded most
     window: list[float] = []  # play success of each iteration since the last checkpoint (a resume starts at one)
     bar = tqdm(total=cfg.iterations, initial=run.iteration, desc="rl", unit="it", mininterval=10)
     mark, cpu_mark = time.perf_counter(), tree_cpu_s()  # where the next iteration's wall and CPU time start
@@ -455,9 +455,9 @@ def train_rl(cfg: RLConfig, init: str | Path | None, out: str | Path, resume: bo
                 ckpt_path = save_rl_checkpoint(
                     ckpt_root, it, parts.policy, parts.heads(),
                     _trainer_state(parts), _public(metrics), cfg.keep_checkpoints, run.env,
-                    protect=best["name"] if best else None,
+                    protect=best["name"] if best else None, window=window_score(window),
                 )
-                best, window = update_best(ckpt_root, ckpt_path, it, window_score(window)), []
+                best, window = update_best(ckpt_root, ckpt_path, it, window_score(window)), []  # the score saved above
     finally:
         bar.close()
         logger.close()

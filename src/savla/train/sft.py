@@ -120,8 +120,6 @@ class SFTConfig:
             raise ValueError(f"precision must be auto, fp32 or bf16, got {self.precision!r}")
         if self.policy_kind not in ("small", "pi05"):
             raise ValueError(f"policy_kind must be small or pi05, got {self.policy_kind!r}")
-        if self.policy_kind == "pi05" and self.step_threads > 1:  # its expert call hooks a module all threads share
-            raise ValueError("step_threads > 1 applies to policy_kind=small; set step_threads=1 for pi05")
         if self.policy_kind == "pi05" and self.init_checkpoint:
             raise ValueError("init_checkpoint applies to policy_kind=small; pi0.5 starts from pi05.weights (a local folder)")
 
@@ -355,13 +353,16 @@ def step_shards(cfg: SFTConfig, policy: FlowPolicyBase, params: dict[str, torch.
     """The data-parallel step of ``cfg.step_threads`` threads, or None for the one-thread step.
 
     Only on a CPU, where the threads are what add compute; a GPU runs the shards one after another
-    anyway, so there the step stays whole. While the workers compute, this thread waits; its own
+    anyway, so there the step stays whole (as it does for pi0.5, whose presets may share the setting). While the workers compute, this thread waits; its own
     part of the step (batch, gradient sum, clip, AdamW, EMA: ~10 ms of small ops) runs at one
     intra-op thread, so the step never has more runnable threads than ``step_threads`` whatever
     the OpenMP wait policy (spinning idle OpenMP threads of this thread's pool would take a core
     from a worker). Validation, evaluation and checkpoints keep the process's thread count.
     """
     if cfg.step_threads == 1:
+        return None
+    if cfg.policy_kind == "pi05":  # its expert call hooks a module all threads would share
+        log.info("step_threads=%d applies to policy_kind=small; pi0.5's step runs in one thread", cfg.step_threads)
         return None
     if device.type != "cpu":
         log.info("step_threads=%d applies to CPU training; the step on %s runs in one thread", cfg.step_threads, device)
