@@ -81,3 +81,16 @@ def test_exported_policy_is_used_hash_checked_and_tampering_is_refused(tmp_path)
            f"out_dir={tmp_path / 'c'}", f"sft_policy={ship}"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=dict(os.environ, OMP_NUM_THREADS="1"))
     assert proc.returncode == 2 and "do not match their hashes" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_the_long_rl_preset_is_the_measured_recipe():
+    """configs/quickstart/long_rl.yaml resolves to the 120-iteration recipe of docs/results/rl.md."""
+    from savla.experiments.quickstart import QuickstartConfig, rl_config
+    from savla.rl.ppo import desired_kl_at
+
+    cfg = config_lib.resolve(QuickstartConfig, ROOT / "configs/quickstart/long_rl.yaml", ["rl.seed=2"])
+    rl = rl_config(cfg)
+    assert (rl.iterations, rl.seed, rl.rollout.num_envs, rl.rollout.max_steps) == (120, 2, 48, 100)
+    assert rl.engine.overlap_update and rl.ppo.proximal == "auto" and rl.noise.mode == "scan"
+    assert [desired_kl_at(rl.ppo, it) for it in (0, 60, 120)] == pytest.approx([0.5, 0.325, 0.15])
+    assert (cfg.rl_checkpoint, cfg.heldout_starts, cfg.train_starts, cfg.plays) == ("best", 24, 12, 3)
