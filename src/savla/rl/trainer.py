@@ -457,7 +457,7 @@ def train_rl(cfg: RLConfig, init: str | Path | None, out: str | Path, resume: bo
                     _trainer_state(parts), _public(metrics), cfg.keep_checkpoints, run.env,
                     protect=best["name"] if best else None, window=window_score(window),
                 )
-                best, window = update_best(ckpt_root, ckpt_path, it, window_score(window)), []  # the score saved above
+                best, window = update_best(ckpt_root, ckpt_path, it, window_score(window)), []
     finally:
         bar.close()
         logger.close()
