@@ -135,9 +135,8 @@ def resumed_best(ckpt_root: Path, latest: Path | None) -> dict[str, Any] | None:
     ``best.json`` would otherwise never weigh that checkpoint; when nothing was lost this is a no-op)."""
     if latest is None:
         return best_checkpoint(ckpt_root)
-    state = json.loads((latest / "state.json").read_text())
-    saved = state.get("window_score")
-    return update_best(ckpt_root, latest, int(state["iteration"]), math.nan if saved is None else float(saved))
+    state = json.loads((latest / "state.json").read_text())  # checkpoints from before the score was saved: NaN
+    return update_best(ckpt_root, latest, int(state["iteration"]), float(state.get("window_score", math.nan)))
 
 
 def load_rl_checkpoint(path: Path, device: str = "cpu") -> tuple[nn.Module, dict[str, torch.Tensor], dict[str, Any], int]:

@@ -377,6 +377,7 @@ class PPO:
         sums: dict[str, float] = {}
         count, first_ratio_dev, stopped, skipped = 0, None, False, 0
         critic_only = train_step < cfg.critic_warmup_iterations
+        desired_kl = desired_kl_at(cfg, train_step)  # adaptive_kl's target for this update
         proximal = self.proximal_terms(data, train_step, mb_size) if self.use_proximal else None
         for epoch in range(cfg.update_epochs):
             perm = torch.randperm(n, generator=generator, device=generator.device)
@@ -412,7 +413,7 @@ class PPO:
                     break
                 if not critic_only:
                     if cfg.lr_schedule == "adaptive_kl":
-                        self._adapt_lr(kl, desired_kl_at(cfg, train_step))
+                        self._adapt_lr(kl, desired_kl)
                     self.policy_opt.step()
                 self.value_opt.step()
                 if first_ratio_dev is None:
@@ -438,7 +439,7 @@ class PPO:
         out["train/lr_policy"] = float(self.policy_opt.param_groups[0]["lr"])
         out["train/lr_scale"] = float(self.lr_scale)
         if cfg.lr_schedule == "adaptive_kl":
-            out["train/desired_kl"] = desired_kl_at(cfg, train_step)
+            out["train/desired_kl"] = desired_kl
         if proximal is not None:  # how far the learner already was from the policy that played the buffer
             lag = proximal.sum(dim=(1, 2, 3)) - data.log_prob_terms.sum(dim=(1, 2, 3))
             out["train/lag_kl"] = float((lag.exp() - 1 - lag).mean())  # k3 of KL(behaviour || learner), per decision

@@ -452,12 +452,13 @@ def train_rl(cfg: RLConfig, init: str | Path | None, out: str | Path, resume: bo
             if nonfinite_streak >= cfg.max_nonfinite_iterations:
                 raise SavlaError(nonfinite_message(nonfinite_streak, latest_checkpoint(ckpt_root), out))
             if learnt and checkpoint_due(it, cfg):
+                score = window_score(window)
                 ckpt_path = save_rl_checkpoint(
                     ckpt_root, it, parts.policy, parts.heads(),
                     _trainer_state(parts), _public(metrics), cfg.keep_checkpoints, run.env,
-                    protect=best["name"] if best else None, window=window_score(window),
+                    protect=best["name"] if best else None, window=score,
                 )
-                best, window = update_best(ckpt_root, ckpt_path, it, window_score(window)), []
+                best, window = update_best(ckpt_root, ckpt_path, it, score), []
     finally:
         bar.close()
         logger.close()

@@ -355,8 +355,8 @@ def step_shards(cfg: SFTConfig, policy: FlowPolicyBase, params: dict[str, torch.
     Only on a CPU, where the threads are what add compute; a GPU runs the shards one after another
     anyway, so there the step stays whole (as it does for pi0.5, whose presets may share the setting).
     While the workers compute, this thread waits; its own part of the step (batch, gradient sum,
-    clip, AdamW, EMA: ~10 ms of small ops) runs at one intra-op thread, so the step never has more runnable threads than ``step_threads`` whatever
-    the OpenMP wait policy (spinning idle OpenMP threads of this thread's pool would take a core
+    clip, AdamW, EMA: ~10 ms of small ops) runs at one intra-op thread, so the step never has more
+    runnable threads than ``step_threads`` whatever the OpenMP wait policy (spinning idle OpenMP threads of this thread's pool would take a core
     from a worker). Validation, evaluation and checkpoints keep the process's thread count.
     """
     if cfg.step_threads == 1:
