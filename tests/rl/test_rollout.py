@@ -200,3 +200,44 @@ def test_monitors_give_success_per_training_cell_and_std_per_denoising_step() ->
     assert f"noise/std_step{K - 1}" in stats and stats[f"noise/std_step{K - 1}"] > 0
     assert not any(f"noise/std_step{k}" in stats for k in range(K - 1))  # only the last step drew noise
     assert stats[f"noise/std_step{K - 1}"] == pytest.approx(stats["noise/std_mean"], rel=1e-5)
+
+
+def _first_starts(col: RolloutCollector, iterations: range) -> list[int]:
+    """The training-episode index every worker started each iteration with."""
+    return [i for it in iterations for i in col.collect(it)[0].group_ids.tolist()]
+
+
+def test_failure_weighted_starts_play_the_failing_start_more_and_resume_exactly() -> None:
+    # pinned seed 0 succeeds (ScriptedEnv: even seeds), pinned seed 1 times out: one solved, one failing start
+    specs = [Spec("t", sample=0, env_seed=0), Spec("t", sample=1, env_seed=1)]
+    opts = dict(chunks=3, n=4, specs=specs, start_floor=0.05, start_success_decay=0.5)
+    col = _collector(**opts)
+    try:
+        uniform = _first_starts(col, range(10))
+    finally:
+        col.close()
+    assert 0.3 <= np.mean(uniform) <= 0.7  # index 1 = the failing start
+    col = _collector(start_sampling="failures", **opts)
+    try:
+        weighted = _first_starts(col, range(4))
+        _, stats = col.collect(4)
+        state = col.state_dict()
+        later = _first_starts(col, range(5, 10))
+    finally:
+        col.close()
+    assert col.start_success[0] > 0.9 and col.start_success[1] == 0.0  # running estimates of the two starts
+    assert stats["rollout/starts_estimated_solved"] == 1.0 and 0.4 < stats["rollout/start_estimate_mean"] < 0.5
+    assert np.mean(later) >= 0.8  # solved start: weight 0.05 + 1 - s against 1.05 for the failing one
+    assert 0 in weighted + later  # the solved start is still played
+    resumed = _collector(start_sampling="failures", **opts)
+    try:
+        resumed.load_state_dict(state)
+        assert _first_starts(resumed, range(5, 10)) == later
+    finally:
+        resumed.close()
+
+
+@pytest.mark.parametrize(("key", "value"), [("start_sampling", "hardest"), ("start_floor", 0.0), ("start_success_decay", 1.0)])
+def test_start_sampling_settings_are_checked(key: str, value: object) -> None:
+    with pytest.raises(ValueError, match=f"rollout.{key}"):
+        RolloutConfig(**{key: value})

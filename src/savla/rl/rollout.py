@@ -57,6 +57,16 @@ class RolloutConfig:
     grouped_starts: bool = False
     """At the start of every iteration, workers with the same episode pool start the same episode
     (entry ``iteration mod pool size``): their plays form the groups of ``ppo.advantage=group``."""
+    start_sampling: Literal["uniform", "failures"] = "uniform"
+    """Which episode of its pool a worker plays next. uniform: any, alike. failures: weighted by
+    ``start_floor + 1 - s``, where ``s`` is a running estimate of that start's success over its
+    finished plays, so the plays go where the policy still fails; a start that is solved keeps
+    ``start_floor`` of the weight, so it is still played and a regression on it is still seen.
+    Unplayed starts count as failing (s = 0), so the first iterations sample uniformly."""
+    start_floor: float = 0.1
+    """failures: the weight a start the policy always solves keeps (against 1 + floor for one it never solves)."""
+    start_success_decay: float = 0.8
+    """failures: the running estimate's weight on the past at each finished play of a start (0.8: ~5 plays)."""
     num_envs: int = 4
     """Parallel env workers (one chain sampled per worker per chunk)."""
     chunks_per_iter: int = 0
@@ -98,6 +108,12 @@ class RolloutConfig:
             raise ValueError(f"rollout.stochastic_steps must be all, one or last, got {self.stochastic_steps!r}")
         if self.policy_threads < 0:
             raise ValueError("policy_threads must be >= 0 (0 = auto)")
+        if self.start_sampling not in ("uniform", "failures"):
+            raise ValueError(f"rollout.start_sampling must be uniform or failures, got {self.start_sampling!r}")
+        if self.start_floor <= 0:
+            raise ValueError("rollout.start_floor must be > 0 (a solved start must keep some plays)")
+        if not 0.0 <= self.start_success_decay < 1.0:
+            raise ValueError("rollout.start_success_decay must be in [0, 1)")
         if self.prefix_precision not in ("auto", "fp32", "bf16"):
             raise ValueError(f"rollout.prefix_precision must be auto, fp32 or bf16, got {self.prefix_precision!r}")
         if self.fast_render and self.suite == "tabletop":
@@ -271,6 +287,7 @@ class _Group:
     obs: dict[str, Any] = field(default_factory=dict)
     ep: EpisodeStats = field(default_factory=lambda: EpisodeStats.zeros(0))
     first_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # training-episode index each worker started the iteration with
+    current_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # training-episode index of each worker's current episode
     episodes_done: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # episodes each worker finished this iteration
     pending: Any = None  # actions sent, not yet waited for (sync vector envs)
 
@@ -351,6 +368,7 @@ class RolloutCollector:
         self.generator = torch.Generator().manual_seed(seed)  # chain noise and stochastic-step choice
         self.rng = np.random.default_rng(seed)  # which training episode a worker plays next
         self.episodes_started = 0  # env seed of an episode = seed * 1_000_003 + its index
+        self.start_success: dict[int, float] = {}  # start_sampling=failures: running success estimate per training-episode index
         device = next(iter(policy.parameters())).device
         self.prefix_bf16 = policy.bf16_prefix and prefix_in_bf16(cfg.prefix_precision, device)  # pi0.5: never
         log.info("rollout prefix precision: %s", "bf16" if self.prefix_bf16 else "fp32")
@@ -358,12 +376,30 @@ class RolloutCollector:
     # ------------------------------------------------------------------ state for resume
     def state_dict(self) -> dict[str, Any]:
         return {"torch_gen": self.generator.get_state(), "np_rng": self.rng.bit_generator.state,
-                "episodes_started": self.episodes_started}
+                "episodes_started": self.episodes_started, "start_success": dict(self.start_success)}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.generator.set_state(state["torch_gen"])
         self.rng.bit_generator.state = state["np_rng"]
         self.episodes_started = int(state["episodes_started"])
+        self.start_success = {int(k): float(v) for k, v in state.get("start_success", {}).items()}  # older checkpoints: none
+
+    # ------------------------------------------------------------------ which start next
+    def _spec_id(self, spec: Any) -> int:
+        return self.spec_index.setdefault(spec, len(self.spec_index))
+
+    def _draw_start(self, pool: Sequence[Any]) -> Any:
+        """The next episode of a worker's pool (``rollout.start_sampling``)."""
+        if self.cfg.start_sampling == "uniform":
+            return pool[int(self.rng.integers(len(pool)))]
+        estimate = np.array([self.start_success.get(self._spec_id(s), 0.0) for s in pool])
+        weight = self.cfg.start_floor + 1.0 - estimate
+        return pool[int(self.rng.choice(len(pool), p=weight / weight.sum()))]
+
+    def _record_play(self, spec_id: int, success: bool) -> None:
+        """Fold one finished play into its start's running success estimate (start_sampling=failures)."""
+        d = self.cfg.start_success_decay
+        self.start_success[spec_id] = d * self.start_success.get(spec_id, 0.0) + (1.0 - d) * float(success)
 
     def close(self) -> None:
         for g in self.groups:
@@ -384,9 +420,10 @@ class RolloutCollector:
             if mask is None and self.cfg.grouped_starts:
                 pending[w] = pool[iteration % len(pool)]
             else:
-                pending[w] = pool[int(self.rng.integers(len(pool)))]
+                pending[w] = self._draw_start(pool)
+            g.current_ids[w] = self._spec_id(pending[w])
             if mask is None:
-                g.first_ids[w] = self.spec_index.setdefault(pending[w], len(self.spec_index))
+                g.first_ids[w] = g.current_ids[w]
             seeds[w] = self.seed * 1_000_003 + self.episodes_started
             self.episodes_started += 1
         g.vec.set_attr("pending", pending)
@@ -466,6 +503,8 @@ class RolloutCollector:
         acc.dropped += int(dropped.sum())
         for w in np.flatnonzero(done & ~dropped):
             acc.finished.append(FinishedEpisode(float(g.ep.ret[w]), int(g.ep.length[w]), bool(g.ep.success[w])))
+            if self.cfg.start_sampling == "failures":
+                self._record_play(int(g.current_ids[w]), bool(g.ep.success[w]))
             if g.episodes_done[w] == 0:  # the iteration's first episode: one per worker, whatever its length
                 acc.first_finished.append(FirstEpisode(self._cell_of(int(g.first_ids[w])), bool(g.ep.success[w])))
         g.episodes_done += done
@@ -490,7 +529,12 @@ class RolloutCollector:
     def collect(self, iteration: int) -> tuple[RolloutBuffer, dict[str, float]]:
         """Play ``chunks`` chunk steps from fresh episodes; returns the buffer and rollout metrics."""
         buffer, tallies, wall = self.collect_raw(iteration)
-        return buffer, tallies.metrics(self.noise, int(self.policy.cfg.num_steps), iteration, wall)
+        metrics = tallies.metrics(self.noise, int(self.policy.cfg.num_steps), iteration, wall)
+        if self.cfg.start_sampling == "failures":  # the estimates the next iteration's starts are drawn by
+            estimate = np.array([self.start_success.get(i, 0.0) for i in range(len(self.specs))])
+            metrics["rollout/start_estimate_mean"] = float(estimate.mean())
+            metrics["rollout/starts_estimated_solved"] = float(np.sum(estimate >= 0.8))
+        return buffer, metrics
 
     def collect_raw(self, iteration: int) -> tuple[RolloutBuffer, RolloutTallies, float]:
         """The buffer, the raw tallies (episodes, rewards, stds; see :class:`RolloutTallies`) and the wall time."""
@@ -505,6 +549,7 @@ class RolloutCollector:
         for g in self.groups:
             g.ep = EpisodeStats.zeros(g.n)
             g.first_ids = np.zeros(g.n, dtype=np.int64)
+            g.current_ids = np.zeros(g.n, dtype=np.int64)
             g.episodes_done = np.zeros(g.n, dtype=np.int64)
             self._reset(g, None, iteration)
         rows: dict[tuple[int, int], dict[str, Any]] = {}
