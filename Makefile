@@ -15,6 +15,7 @@ PY ?= python3.11
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+DEV_STAMP := $(VENV)/.installed-dev
 LIBERO_VENV := .venv-libero
 LIBERO_STAMP := $(LIBERO_VENV)/.installed
 PI05_VENV := .venv-pi05
@@ -29,8 +30,13 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install -q --upgrade pip
 	# CPU build of PyTorch first, so the range in pyproject.toml pulls nothing bigger.
 	$(BIN)/pip install -q torch==2.13.0
-	$(BIN)/pip install -q -e '.[dev]'
+	$(BIN)/pip install -q -e .
 	@touch $(STAMP)
+
+# The test tools and Ray (its engine's tests) on top, for `make test` only: the quickstart needs neither.
+$(DEV_STAMP): $(STAMP)
+	$(BIN)/pip install -q -e '.[dev]'
+	@touch $(DEV_STAMP)
 
 $(LIBERO_STAMP): pyproject.toml scripts/install_libero.sh
 	bash scripts/install_libero.sh $(LIBERO_VENV)
@@ -49,7 +55,7 @@ pi05: $(PI05_STAMP)
 quickstart: $(STAMP)
 	$(BIN)/savla quickstart
 
-test-main: $(STAMP)
+test-main: $(DEV_STAMP)
 	OMP_NUM_THREADS=1 $(BIN)/python -m pytest -q
 
 test-libero: $(LIBERO_STAMP)

@@ -76,6 +76,8 @@ def test_rollout_beside_an_update_stores_the_log_probs_of_the_weights_before_it(
     parts = build(cfg, run.policy, run.specs, run.steps_per_episode, run.env)
     try:
         assert parts.collector.policy is parts.overlap.acting.policy and parts.collector.policy is not parts.policy
+        # one thread count on both sides (MKL's count is process-wide): auto = every core, as without the overlap
+        assert parts.overlap.update_threads == parts.collector.inference_threads == len(os.sched_getaffinity(0))
         before = ActingCopy(parts.policy, parts.noise, parts.value)  # a snapshot of the weights before update 0
         metrics, ahead = overlapped_iteration(parts.collector, parts.ppo, 0, parts.update_gen, parts.overlap, None,
                                               play_next=True)

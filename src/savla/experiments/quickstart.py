@@ -71,10 +71,11 @@ class QuickstartConfig:
     schedule, a policy that solves some starts, not all."""
     rl_preset: str = "configs/rl/scan_dense.yaml"
     rl: dict[str, Any] = config_lib.diff_field(rl_class, lambda: {
-        "iterations": 35, "rollout": {"num_envs": 48, "max_steps": 100},
+        "iterations": 35, "rollout": {"num_envs": 48, "max_steps": 100}, "engine": {"overlap_update": True},
     })
     """Diff over ``rl_preset`` (an RLConfig mapping, e.g. ``rl.iterations=25``): 35 iterations of 48 envs x 100 steps
-    (about 14 s each on 2 quiet cores) with the preset's KL-adaptive step (docs/results/rl.md)."""
+    with the preset's KL-adaptive step, each update beside the next rollout (its lag handled by the proximal
+    ratio; 12-15 s per iteration on 2 quiet cores, docs/results/performance.md and rl.md)."""
     rl_checkpoint: Literal["last", "best"] = "last"
     """The RL policy evaluated "after": the run's last checkpoint, or its best one by the training plays
     of each checkpoint's window of iterations (``rollout/start_success_rate``; never by an evaluation)."""

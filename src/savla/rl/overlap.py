@@ -10,8 +10,10 @@ weights. Buffer k+1 stores the log-probs of the policy that acted, so PPO's rati
 the policy that produced the data, and the clip bounds how far the lag can move it.
 
 Nothing either side draws from the global RNGs (the chain noise has the collector's generator,
-the minibatches the update's), and each side runs on a fixed number of intra-op threads (torch's
-thread count is per OS thread), so a seeded run gives the same numbers whatever the interleaving.
+the minibatches the update's), and both sides run on the same fixed number of intra-op threads
+(OpenMP's count is per OS thread, but ``torch.set_num_threads`` also sets MKL's, which is one per
+process: two different counts would change the other side's matmuls at a moment that depends on
+timing), so a seeded run gives the same numbers whatever the interleaving.
 """
 
 from __future__ import annotations
@@ -74,7 +76,7 @@ class UpdateOverlap:
 
     def __init__(self, acting: ActingCopy, update_threads: int) -> None:
         self.acting = acting
-        self.update_threads = max(1, update_threads)  # the rollout holds its own thread(s) meanwhile
+        self.update_threads = max(1, update_threads)  # the rollout's own count (MKL's count is process-wide)
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="savla-ppo-update")
 
     def run(self, update: Callable[[], dict[str, float]], rollout: Callable[[], T] | None) -> Beside[T]:

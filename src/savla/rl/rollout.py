@@ -82,9 +82,10 @@ class RolloutConfig:
     (pays off when a chunk's env time exceeds the policy time; inference on half batches costs more)."""
     policy_threads: int = 0
     """Intra-op torch threads of inference during the rollout; 0 = auto: every core without pipelining
-    (the workers idle while the policy decides), 1 with it (the other group's workers hold the cores)
-    or with ``engine.overlap_update`` (the update holds another core).
-    The trainer's own setting (``torch_threads``) is restored afterwards, for the update."""
+    (the workers idle while the policy decides), also beside the update of ``engine.overlap_update``
+    (on a quiet 2-core AMD EPYC, 2 inference threads beside the one-thread update gave 321 env steps/s
+    against 262 without the overlap; docs/results/performance.md), 1 with pipelining (the other group's
+    workers hold the cores). The trainer's own setting (``torch_threads``) is restored afterwards, for the update."""
     stochastic_steps: StochasticSteps = "all"
     """all: every denoising step draws noise (joint log-prob); one: a random step per chunk; last: only
     the final step, so the executed action is Gaussian around the deterministic policy's action."""
@@ -338,10 +339,7 @@ class RolloutCollector:
         seed: int,
         episode_steps: int,
         worker_specs: Sequence[Sequence[Any]] | None = None,
-        beside_update: bool = False,
     ) -> None:
-        """``beside_update``: PPO updates run on another core while this collector plays
-        (``engine.overlap_update``), so automatic inference threads are 1."""
         if not specs:
             raise ValueError("no training episodes")
         vecs = list(vec) if isinstance(vec, (list, tuple)) else [vec]
@@ -360,7 +358,6 @@ class RolloutCollector:
         if len(self.worker_specs) != offset or not all(self.worker_specs):
             raise ValueError(f"need a non-empty episode pool for each of the {offset} workers")
         self.cfg = cfg
-        self.beside_update = beside_update
         self.num_envs = offset
         self.n_exec = int(policy.cfg.n_exec)
         self.seed = seed
@@ -524,7 +521,7 @@ class RolloutCollector:
         """Torch threads while collecting (see ``RolloutConfig.policy_threads``)."""
         if self.cfg.policy_threads:
             return self.cfg.policy_threads
-        return 1 if len(self.groups) > 1 or self.beside_update else len(os.sched_getaffinity(0))
+        return 1 if len(self.groups) > 1 else len(os.sched_getaffinity(0))
 
     def collect(self, iteration: int) -> tuple[RolloutBuffer, dict[str, float]]:
         """Play ``chunks`` chunk steps from fresh episodes; returns the buffer and rollout metrics."""

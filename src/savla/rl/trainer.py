@@ -187,14 +187,17 @@ def build(cfg: RLConfig, policy: Any, specs: list[Any], steps_per_episode: int, 
     # the anchor's starting point; a resumed run loads the saved one over it (_load_heads)
     reference = reference_policy(policy) if cfg.ppo.ref_kl_coef > 0 else None
     ppo = make_learner(cfg, policy, noise, value, reference)  # engine.num_learners: in this process or learner actors
-    overlap = UpdateOverlap(ActingCopy(policy, noise, value), cfg.torch_threads) if cfg.engine.overlap_update else None
+    acting = ActingCopy(policy, noise, value) if cfg.engine.overlap_update else None
     # what the collector acts with: the acting copy beside a running update, else the learner's own parts
-    actor = (overlap.acting.policy, overlap.acting.noise, overlap.acting.value) if overlap else (policy, noise, value)
+    actor = (acting.policy, acting.noise, acting.value) if acting else (policy, noise, value)
     try:
         collector = make_collector(cfg, *actor, specs, steps_per_episode, env)  # engine: local | ray
     except BaseException:
         _close_learner(ppo)  # learner actors (and their Ray cluster) must not outlive a failed set-up
         raise
+    # beside the rollout the update takes the rollout's thread count: torch.set_num_threads also sets
+    # MKL's one process-wide count, so two counts would change each other's matmuls mid-run
+    overlap = UpdateOverlap(acting, collector.inference_threads) if acting else None
     update_gen = torch.Generator().manual_seed(cfg.seed + 1)
     return RLParts(policy, noise, value, ppo, collector, update_gen, reference, overlap)
 

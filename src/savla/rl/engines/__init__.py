@@ -102,8 +102,7 @@ def build_local_collector(cfg: Any, policy: Any, noise: Any, value: Any, specs: 
     rewards = [make_reward(cfg.reward.kind, size, cfg.reward.dense) for size in sizes]
     try:
         return RolloutCollector(vecs, policy, noise, value, rewards, specs, cfg.rollout, seed=cfg.seed,
-                                episode_steps=steps_per_episode, worker_specs=worker_specs,
-                                beside_update=cfg.engine.overlap_update)
+                                episode_steps=steps_per_episode, worker_specs=worker_specs)
     except BaseException:
         for v in vecs:
             v.close()

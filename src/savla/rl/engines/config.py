@@ -36,8 +36,9 @@ class EngineConfig:
     of one: buffer k+1 stores that older policy's log-probs and PPO's ratio (and clip) is taken
     against them. The pipeline drains at checkpoint iterations and the last one (the rollout after a
     checkpointed update uses its weights), so ``--resume`` replays the uninterrupted run. The rollout's
-    inference then runs on one thread (``rollout.policy_threads=0``), the update on ``torch_threads``
-    (1 when 0). Costs one copy of the trained weights (the frozen encoders are shared). ``kind: local``
+    inference keeps its threads (``rollout.policy_threads``) and the update runs on as many (not
+    ``torch_threads``: MKL's thread count is one per process, and one count on both sides keeps a
+    seeded run exact). Costs one copy of the trained weights (the frozen encoders are shared). ``kind: local``
     only (the update and the rollout share this process's parts)."""
     cpus_per_learner: float = 1.0
     """Ray CPU resource each learner actor asks for."""
