@@ -21,6 +21,7 @@ def test_stage_diffs_are_typed_mappings():
     cfg = config_lib.resolve(QuickstartConfig, None, ["rl.iterations=25", "sft.stop_after=500"])
     rl = rl_config(cfg)
     assert (rl.iterations, rl.rollout.num_envs, rl.rollout.max_steps) == (25, 48, 100)
+    assert rl.engine.overlap_update and rl.ppo.proximal == "auto"  # each update beside the next rollout, its lag re-scored
     assert (rl.ppo.lr_policy, rl.ppo.lr_schedule, rl.ppo.desired_kl) == (1e-5, "adaptive_kl", 0.5)  # the preset's
     assert (rl.rollout.train_subset, rl.rollout.perturb, rl.rollout.tasks) == (cfg.train_starts, ["none"], cfg.tasks)
     sft = sft_config(cfg, "enc/final")

@@ -75,7 +75,7 @@ class QuickstartConfig:
     })
     """Diff over ``rl_preset`` (an RLConfig mapping, e.g. ``rl.iterations=25``): 35 iterations of 48 envs x 100 steps
     with the preset's KL-adaptive step, each update beside the next rollout (its lag handled by the proximal
-    ratio; 12-15 s per iteration on 2 quiet cores, docs/results/performance.md and rl.md)."""
+    ratio; about 15 s per iteration on 2 quiet AMD EPYC cores, 10 s on the Intel kind; docs/results/performance.md)."""
     rl_checkpoint: Literal["last", "best"] = "last"
     """The RL policy evaluated "after": the run's last checkpoint, or its best one by the training plays
     of each checkpoint's window of iterations (``rollout/start_success_rate``; never by an evaluation)."""
