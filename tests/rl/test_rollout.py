@@ -220,7 +220,12 @@ def test_failure_weighted_starts_play_the_failing_start_more_and_resume_exactly(
     col = _collector(start_sampling="failures", **opts)
     try:
         weighted = _first_starts(col, range(4))
-        _, stats = col.collect(4)
+        estimate = dict(col.start_success)  # what iteration 4's first starts are drawn by
+        buf, stats = col.collect(4)
+        p = np.array([opts["start_floor"] + 1 - estimate.get(i, 0.0) for i in (0, 1)])
+        p /= p.sum()
+        drawn = buf.group_ids.numpy()
+        np.testing.assert_allclose(col.groups[0].first_weights, 1 / (2 * p[drawn]))  # uniform / drawn probability
         state = col.state_dict()
         later = _first_starts(col, range(5, 10))
     finally:

@@ -43,3 +43,16 @@ def test_empty_rollout_reports_nan_not_zero() -> None:
     m = RolloutTallies().metrics(_noise(), num_steps=4, iteration=0, wall=1.0)
     assert m["rollout/episodes"] == 0.0 and math.isnan(m["rollout/success_rate"]) and m["rollout/success_any"] == 0.0
     assert "noise/std_mean" not in m
+
+
+def test_start_success_is_weighted_back_to_uniform_start_sampling() -> None:
+    """With start_sampling=failures each first episode carries uniform / drawn probability: a solved start
+    drawn once at weight 3 and a failing one drawn three times at weight 1/3 read as 0.75, not 0.25."""
+    t = RolloutTallies()
+    t.first_finished += [FirstEpisode("a/none", True, 3.0)] + [FirstEpisode("a/none", False, 1 / 3)] * 3
+    t.first_finished.append(FirstEpisode("b/none", True))  # weight 1: uniform sampling
+    m = t.metrics(_noise(), num_steps=4, iteration=0, wall=1.0)
+    assert math.isclose(m["rollout/start_success/a/none"], 0.75, rel_tol=1e-9)  # 3 / (3 + 1)
+    assert math.isclose(m["rollout/start_success_rate"], 4 / 5, rel_tol=1e-9)  # (3 + 1) / (3 + 1 + 1)
+    assert m["rollout/start_success_drawn"] == 2 / 5  # the plays as drawn
+    assert "rollout/start_success_drawn" not in _shard(True, 1.0, 5, "a/none").metrics(_noise(), num_steps=4, iteration=0, wall=1.0)

@@ -186,6 +186,10 @@ class FirstEpisode(NamedTuple):
 
     cell: str
     success: bool
+    weight: float = 1.0
+    """Uniform over the pool / the probability it was drawn with: with ``start_sampling=failures`` the
+    weighted mean of the first episodes estimates the success of uniformly drawn starts (what an
+    evaluation over the training starts measures), not of the hard starts the sampling prefers."""
 
 
 @dataclass
@@ -244,18 +248,20 @@ class RolloutTallies:
             "rollout/length_mean": float(np.mean([f.length for f in finished])) if finished else float("nan"),
             # every worker's first episode of the iteration: one per start, unlike success_rate, where
             # workers that finish early play (and count) more episodes
-            "rollout/start_success_rate": float(np.mean([f.success for f in first])) if first else float("nan"),
+            "rollout/start_success_rate": _weighted_success(first),
             # episodes still running at the rollout end count towards "any success seen"
             "rollout/success_any": float(np.mean([f.success for f in finished] + list(running))) if finished or len(running) else 0.0,
             "reward/success_total": self.success_reward,
         }
+        if any(f.weight != 1.0 for f in first):  # start_sampling=failures: the plays' own success, hard starts preferred
+            out["rollout/start_success_drawn"] = float(np.mean([f.success for f in first]))
         for name, v in self.phase.items():
             out[f"reward/phase_{name}_total"] = v
-        by_cell: dict[str, list[bool]] = {}
+        by_cell: dict[str, list[FirstEpisode]] = {}
         for f in first:
-            by_cell.setdefault(f.cell, []).append(f.success)
-        for cell, oks in sorted(by_cell.items()):  # first episodes per training cell: which cells RL lifts
-            out[f"rollout/start_success/{cell}"] = float(np.mean(oks))
+            by_cell.setdefault(f.cell, []).append(f)
+        for cell, eps in sorted(by_cell.items()):  # first episodes per training cell: which cells RL lifts
+            out[f"rollout/start_success/{cell}"] = _weighted_success(eps)
         if self.step_std:
             sums = torch.stack([a for a, _ in self.step_std]).sum(0)  # (K,)
             counts = torch.stack([c for _, c in self.step_std]).sum(0)  # (K,)
@@ -278,6 +284,14 @@ class RolloutTallies:
         return out
 
 
+def _weighted_success(first: Sequence[FirstEpisode]) -> float:
+    """Success of first episodes, each weighted back to uniform start sampling (NaN when none)."""
+    if not first:
+        return float("nan")
+    w = np.array([f.weight for f in first])
+    return float(np.dot(w, [f.success for f in first]) / w.sum())
+
+
 @dataclass
 class _Group:
     """Workers stepped together (one vector env) and their own reward state."""
@@ -289,6 +303,7 @@ class _Group:
     ep: EpisodeStats = field(default_factory=lambda: EpisodeStats.zeros(0))
     first_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # training-episode index each worker started the iteration with
     current_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # training-episode index of each worker's current episode
+    first_weights: np.ndarray = field(default_factory=lambda: np.ones(0))  # uniform / drawn probability of each first episode
     episodes_done: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # episodes each worker finished this iteration
     pending: Any = None  # actions sent, not yet waited for (sync vector envs)
 
@@ -385,13 +400,16 @@ class RolloutCollector:
     def _spec_id(self, spec: Any) -> int:
         return self.spec_index.setdefault(spec, len(self.spec_index))
 
-    def _draw_start(self, pool: Sequence[Any]) -> Any:
-        """The next episode of a worker's pool (``rollout.start_sampling``)."""
+    def _draw_start(self, pool: Sequence[Any]) -> tuple[Any, float]:
+        """The next episode of a worker's pool (``rollout.start_sampling``) and its importance weight
+        (uniform probability / the probability it was drawn with; 1 for uniform sampling)."""
         if self.cfg.start_sampling == "uniform":
-            return pool[int(self.rng.integers(len(pool)))]
+            return pool[int(self.rng.integers(len(pool)))], 1.0
         estimate = np.array([self.start_success.get(self._spec_id(s), 0.0) for s in pool])
         weight = self.cfg.start_floor + 1.0 - estimate
-        return pool[int(self.rng.choice(len(pool), p=weight / weight.sum()))]
+        p = weight / weight.sum()
+        i = int(self.rng.choice(len(pool), p=p))
+        return pool[i], float(1.0 / (len(pool) * p[i]))
 
     def _record_play(self, spec_id: int, success: bool) -> None:
         """Fold one finished play into its start's running success estimate (start_sampling=failures)."""
@@ -414,13 +432,15 @@ class RolloutCollector:
         seeds: list[int | None] = [None] * g.n
         for w in which:
             pool = self.worker_specs[g.offset + w]
+            weight = 1.0
             if mask is None and self.cfg.grouped_starts:
                 pending[w] = pool[iteration % len(pool)]
             else:
-                pending[w] = self._draw_start(pool)
+                pending[w], weight = self._draw_start(pool)
             g.current_ids[w] = self._spec_id(pending[w])
             if mask is None:
                 g.first_ids[w] = g.current_ids[w]
+                g.first_weights[w] = weight
             seeds[w] = self.seed * 1_000_003 + self.episodes_started
             self.episodes_started += 1
         g.vec.set_attr("pending", pending)
@@ -503,7 +523,8 @@ class RolloutCollector:
             if self.cfg.start_sampling == "failures":
                 self._record_play(int(g.current_ids[w]), bool(g.ep.success[w]))
             if g.episodes_done[w] == 0:  # the iteration's first episode: one per worker, whatever its length
-                acc.first_finished.append(FirstEpisode(self._cell_of(int(g.first_ids[w])), bool(g.ep.success[w])))
+                acc.first_finished.append(FirstEpisode(self._cell_of(int(g.first_ids[w])), bool(g.ep.success[w]),
+                                                       float(g.first_weights[w])))
         g.episodes_done += done
         g.ep.clear(done)
         if done.any() and not last:
@@ -547,6 +568,7 @@ class RolloutCollector:
             g.ep = EpisodeStats.zeros(g.n)
             g.first_ids = np.zeros(g.n, dtype=np.int64)
             g.current_ids = np.zeros(g.n, dtype=np.int64)
+            g.first_weights = np.ones(g.n)
             g.episodes_done = np.zeros(g.n, dtype=np.int64)
             self._reset(g, None, iteration)
         rows: dict[tuple[int, int], dict[str, Any]] = {}
