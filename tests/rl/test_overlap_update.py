@@ -78,6 +78,7 @@ def test_rollout_beside_an_update_stores_the_log_probs_of_the_weights_before_it(
         assert parts.collector.policy is parts.overlap.acting.policy and parts.collector.policy is not parts.policy
         # one thread count on both sides (MKL's count is process-wide): auto = every core, as without the overlap
         assert parts.overlap.update_threads == parts.collector.inference_threads == len(os.sched_getaffinity(0))
+        assert torch.get_num_threads() == parts.overlap.update_threads  # this thread too, between rollouts
         before = ActingCopy(parts.policy, parts.noise, parts.value)  # a snapshot of the weights before update 0
         metrics, ahead = overlapped_iteration(parts.collector, parts.ppo, 0, parts.update_gen, parts.overlap, None,
                                               play_next=True)

@@ -50,7 +50,7 @@ class RLConfig:
     rollout and of the update, and bf16 rounding would move it off 1 before any step."""
     torch_threads: int = 1
     """Intra-op threads of the learner process; env workers run on the other cores (0 = torch default).
-    With ``engine.overlap_update`` the update takes the rollout's inference count instead."""
+    With ``engine.overlap_update`` the whole process takes the rollout's inference count instead."""
     tensorboard: bool = True
     """Also write TensorBoard events beside metrics.jsonl."""
     max_nonfinite_iterations: int = 3

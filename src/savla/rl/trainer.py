@@ -195,9 +195,12 @@ def build(cfg: RLConfig, policy: Any, specs: list[Any], steps_per_episode: int, 
     except BaseException:
         _close_learner(ppo)  # learner actors (and their Ray cluster) must not outlive a failed set-up
         raise
-    # beside the rollout the update takes the rollout's thread count: torch.set_num_threads also sets
-    # MKL's one process-wide count, so two counts would change each other's matmuls mid-run
+    # beside the rollout the update (and this thread between rollouts) takes the rollout's thread count:
+    # torch.set_num_threads also sets MKL's one process-wide count, so two counts would change each
+    # other's matmuls at moments that depend on timing
     overlap = UpdateOverlap(acting, collector.inference_threads) if acting else None
+    if overlap:
+        torch.set_num_threads(overlap.update_threads)
     update_gen = torch.Generator().manual_seed(cfg.seed + 1)
     return RLParts(policy, noise, value, ppo, collector, update_gen, reference, overlap)
 
