@@ -83,8 +83,8 @@ class RolloutConfig:
     policy_threads: int = 0
     """Intra-op torch threads of inference during the rollout; 0 = auto: every core without pipelining
     (the workers idle while the policy decides), also beside the update of ``engine.overlap_update``
-    (on a quiet 2-core AMD EPYC, 2 inference threads beside the one-thread update gave 321 env steps/s
-    against 262 without the overlap; docs/results/performance.md), 1 with pipelining (the other group's
+    (the update then runs at the same count; on a quiet 2-core AMD EPYC that gave 320 env steps/s against
+    275 with one thread and 262 without the overlap; docs/results/performance.md), 1 with pipelining (the other group's
     workers hold the cores). The trainer's own setting (``torch_threads``) is restored afterwards, for the update."""
     stochastic_steps: StochasticSteps = "all"
     """all: every denoising step draws noise (joint log-prob); one: a random step per chunk; last: only
