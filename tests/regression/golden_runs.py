@@ -5,11 +5,15 @@ updates are not zero), a four-step SFT run (with periodic and final
 evaluation), two evaluations (deterministic chain, and the RL checkpoint's sampled chain), a
 scripted-expert evaluation, a demo collection and the expert's phase trace, all on the tiny
 policy the other tests build. Wall-clock fields are dropped; everything else must replay
-bit for bit. ``golden.json`` holds what the code gave when it was recorded::
+bit for bit. ``golden.json`` holds what the code gave when it was recorded, one record per machine
+kind (torch build and CPU kernels: the rollout's prefix runs in bf16 on CPUs with AMX and in fp32
+elsewhere, so an RL run's numbers are not the same path across kinds)::
 
     OMP_NUM_THREADS=1 MUJOCO_GL=egl PYTHONPATH=src python tests/regression/golden_runs.py --write
 
-Re-record only on purpose (a change that is meant to alter results), never to make the test pass.
+which replaces this machine kind's record and keeps the others. Re-record only on purpose (a change
+that is meant to alter results), never to make the test pass; a change that is meant to alter
+results re-records on every kind it can, and drops the records it cannot redo.
 """
 
 from __future__ import annotations
@@ -146,6 +150,11 @@ def machine() -> dict[str, str]:
     return {"torch": torch.__version__, "cpu_capability": torch.backends.cpu.get_cpu_capability()}
 
 
+def records() -> list[dict[str, Any]]:
+    """The recorded ``{"machine": ..., "runs": ...}`` of each machine kind."""
+    return json.loads(GOLDEN.read_text())["records"]
+
+
 if __name__ == "__main__":
     import tempfile
 
@@ -153,5 +162,6 @@ if __name__ == "__main__":
         sys.exit("usage: golden_runs.py --write   (re-records tests/regression/golden.json)")
     with tempfile.TemporaryDirectory() as tmp:
         numbers = record(Path(tmp))
-    GOLDEN.write_text(json.dumps({"machine": machine(), "runs": numbers}, indent=1, sort_keys=True) + "\n")
+    kept = [r for r in records() if r["machine"] != machine()] if GOLDEN.exists() else []
+    GOLDEN.write_text(json.dumps({"records": [*kept, {"machine": machine(), "runs": numbers}]}, indent=1, sort_keys=True) + "\n")
     print(f"wrote {GOLDEN}")

@@ -1,7 +1,8 @@
 """Training and evaluation give the numbers recorded in golden.json, exactly (timings aside).
 
 A refactor that moves code must not move a single logged number; see golden_runs.py for the runs
-and for how (and when) to re-record.
+and for how (and when) to re-record. Each machine kind it was recorded on replays its own record
+exactly; another kind is compared with the first record within float rounding.
 """
 
 from __future__ import annotations
@@ -15,13 +16,15 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
 
-from golden_runs import GOLDEN, machine, record  # noqa: E402
+from golden_runs import machine, record, records  # noqa: E402
 
 RUNS = ("demos", "sft", "rl", "eval_ode", "eval_policy", "expert", "phases")
 
 
-RECORDED = json.loads(GOLDEN.read_text())
-SAME_MACHINE = RECORDED["machine"] == machine()
+RECORDS = records()
+OWN = [r for r in RECORDS if r["machine"] == machine()]
+SAME_MACHINE = bool(OWN)
+RECORDED = OWN[0] if OWN else RECORDS[0]
 
 
 def _close(got: Any, want: Any, where: str = "") -> list[str]:
@@ -73,9 +76,15 @@ def test_the_cross_machine_comparison_can_fail(golden: dict[str, Any]) -> None:
     assert _close(flipped, golden["eval_ode"])
 
 
-def test_golden_holds_every_run_with_numbers() -> None:
-    runs = json.loads(GOLDEN.read_text())["runs"]
+@pytest.mark.parametrize("index", range(len(RECORDS)))
+def test_golden_holds_every_run_with_numbers(index: int) -> None:
+    runs = RECORDS[index]["runs"]
     assert set(runs) == set(RUNS)
     assert len(runs["rl"]["metrics"]) == 3 and runs["rl"]["metrics"][1]["train/grad_norm_policy"] > 0
     assert any("eval/success_rate" in m for m in runs["sft"]["metrics"])
     assert runs["eval_ode"]["summary"]["episodes"] == 2 and runs["eval_policy"]["summary"]["noise"]["mode"] != "ode"
+
+
+def test_one_record_per_machine_kind() -> None:
+    kinds = [json.dumps(r["machine"], sort_keys=True) for r in RECORDS]
+    assert len(kinds) == len(set(kinds))
