@@ -85,7 +85,8 @@ class RolloutConfig:
     (the workers idle while the policy decides), also beside the update of ``engine.overlap_update``
     (the update then runs at the same count; on a quiet 2-core AMD EPYC that gave 320 env steps/s against
     275 with one thread and 262 without the overlap; docs/results/performance.md), 1 with pipelining (the other group's
-    workers hold the cores). The trainer's own setting (``torch_threads``) is restored afterwards, for the update."""
+    workers hold the cores). The trainer thread's own count is restored afterwards (``torch_threads``, or with
+    the overlap the count both sides share)."""
     stochastic_steps: StochasticSteps = "all"
     """all: every denoising step draws noise (joint log-prob); one: a random step per chunk; last: only
     the final step, so the executed action is Gaussian around the deterministic policy's action."""
