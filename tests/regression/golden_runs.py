@@ -6,8 +6,9 @@ evaluation), two evaluations (deterministic chain, and the RL checkpoint's sampl
 scripted-expert evaluation, a demo collection and the expert's phase trace, all on the tiny
 policy the other tests build. Wall-clock fields are dropped; everything else must replay
 bit for bit. ``golden.json`` holds what the code gave when it was recorded, one record per machine
-kind (torch build and CPU kernels: the rollout's prefix runs in bf16 on CPUs with AMX and in fp32
-elsewhere, so an RL run's numbers are not the same path across kinds)::
+kind (torch build, CPU vendor and kernels: SFT and the rollout's prefix run in bf16 on CPUs with
+bfloat16 units, AMX or AVX512-BF16, each with its own kernels, and in fp32 elsewhere, so a run's
+numbers are not the same path across kinds)::
 
     OMP_NUM_THREADS=1 MUJOCO_GL=egl PYTHONPATH=src python tests/regression/golden_runs.py --write
 
@@ -144,10 +145,15 @@ def record(work: Path) -> dict[str, Any]:
 
 
 def machine() -> dict[str, str]:
-    """What the numbers depend on besides the code: torch's build and the CPU kernels it picks."""
+    """What the numbers depend on besides the code: torch's build, the CPU kernels it picks (vector
+    width; MKL and oneDNN also dispatch on the vendor) and the bfloat16 units, which decide whether
+    ``auto`` precision runs SFT and the rollout's prefix in bf16, and with which kernels."""
     import torch
 
-    return {"torch": torch.__version__, "cpu_capability": torch.backends.cpu.get_cpu_capability()}
+    from savla.utils.device import cpu_bf16_matmul, cpu_vendor
+
+    return {"torch": torch.__version__, "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+            "cpu_vendor": cpu_vendor(), "bf16_matmul": cpu_bf16_matmul()}
 
 
 def records() -> list[dict[str, Any]]:

@@ -74,3 +74,35 @@ def test_every_training_and_eval_config_has_a_checked_device_field(cls_path: str
     assert from_dict(cls, {"device": "cuda:1"}).device == "cuda:1"
     with pytest.raises(SavlaError, match="auto, cpu, cuda or cuda:N"):
         from_dict(cls, {"device": "gpu0"})
+
+
+CPUINFO = """processor\t: 0
+vendor_id\t: {vendor}
+model name\t: Some CPU
+flags\t\t: fpu sse avx2 fma {flags}
+"""
+
+
+@pytest.mark.parametrize(
+    ("vendor", "flags", "units"),
+    [("GenuineIntel", "avx512f avx512_bf16 amx_bf16 amx_tile", "amx"),
+     ("AuthenticAMD", "avx512f avx512_bf16 avx512_vnni", "avx512_bf16"),
+     ("AuthenticAMD", "", "none")],
+)
+def test_bf16_units_and_vendor_are_read_from_cpuinfo(tmp_path, monkeypatch, vendor: str, flags: str, units: str) -> None:
+    """auto precision turns bf16 on exactly where the CPU has bfloat16 units (AMX or AVX512-BF16)."""
+    import builtins
+
+    from savla.utils import device
+
+    fake = tmp_path / "cpuinfo"
+    fake.write_text(CPUINFO.format(vendor=vendor, flags=flags))
+    real_open = builtins.open
+    monkeypatch.setattr(builtins, "open", lambda f, *a, **k: real_open(fake if f == "/proc/cpuinfo" else f, *a, **k))
+    assert device.cpu_vendor() == vendor
+    assert device.cpu_bf16_matmul() == units
+    assert device.cpu_has_native_bf16() is (units != "none")
+    from savla.rl.rollout import prefix_in_bf16
+
+    assert prefix_in_bf16("auto", "cpu") is (units != "none")
+    assert prefix_in_bf16("auto", "meta") is False and prefix_in_bf16("fp32", "cpu") is False

@@ -30,7 +30,7 @@ from savla.models.value import ValueHead
 from savla.rewards import PHASE_NAMES
 from savla.rl.buffer import RolloutBuffer
 from savla.rl.chain import StochasticSteps, sample_chain, time_grid
-from savla.utils.device import cpu_has_amx_bf16
+from savla.utils.device import cpu_has_native_bf16
 from savla.utils.threads import torch_threads
 
 log = logging.getLogger(__name__)
@@ -94,7 +94,8 @@ class RolloutConfig:
     """Precision of the frozen prefix at rollout: bf16 runs the spatial encoder, fusion and prefix
     transformer under bfloat16 autocast (the vision backbone, the expert, values and every log-prob
     stay float32; the update reads the same cached prefix, so its log-probs match the stored ones);
-    auto = bf16 on CPUs with AMX (``amx_bf16``), where it halves their CPU time, else fp32. The small
+    auto = bf16 on CPUs with bfloat16 units (``amx_bf16`` or ``avx512_bf16``), where it halves their
+    CPU time, else fp32. The small
     policy only: pi0.5's prefix runs at ``pi05.dtype`` (its ``bf16_prefix`` is False)."""
 
     def __post_init__(self) -> None:
@@ -124,9 +125,9 @@ class RolloutConfig:
 
 
 def prefix_in_bf16(precision: str, device: torch.device | str) -> bool:
-    """Whether ``rollout.prefix_precision`` runs the prefix in bfloat16 on ``device`` (``auto``: CPUs with AMX only)."""
+    """Whether ``rollout.prefix_precision`` runs the prefix in bfloat16 on ``device`` (``auto``: CPUs with bfloat16 units only)."""
     if precision == "auto":
-        return torch.device(device).type == "cpu" and cpu_has_amx_bf16()
+        return torch.device(device).type == "cpu" and cpu_has_native_bf16()
     return precision == "bf16"
 
 

@@ -52,7 +52,7 @@ from savla.models.policy import FlowPolicyBase, PolicyConfig
 from savla.train.sft_eval import evaluate_success
 from savla.train.sft_parallel import ShardedStep
 from savla.utils.atomic import atomic_write_bytes
-from savla.utils.device import check_device, cpu_has_amx_bf16, resolve_device, to_device
+from savla.utils.device import check_device, cpu_has_native_bf16, resolve_device, to_device
 from savla.utils.cache_dir import cache_location
 from savla.utils.run_dir import MetricsLogger, prepare_run_dir
 from savla.utils.threads import torch_threads
@@ -327,10 +327,11 @@ def step_precision(cfg: SFTConfig, device: torch.device) -> str:
     """``cfg.precision`` with ``auto`` resolved for this machine and ``device``.
 
     bf16 autocasts the training step's matmuls to bfloat16 (weights, gradients, optimiser and EMA
-    stay float32; attention and normalisation run in float32): far fewer CPU seconds per step where
-    AMX tiles run them (Intel Sapphire Rapids and later), slower where the CPU has no bfloat16
-    units, hence auto = bf16 on a CPU only when its flags list amx_bf16, and on CUDA when the GPU
-    supports bfloat16. Validation and evaluation always run in float32.
+    stay float32; attention and normalisation run in float32): about half the CPU seconds per step
+    where the CPU has bfloat16 units (AMX tiles on Intel Sapphire Rapids and later, AVX512-BF16 on
+    AMD Zen 4 and later), slower where it has none, hence auto = bf16 on a CPU only when its flags
+    list amx_bf16 or avx512_bf16, and on CUDA when the GPU supports bfloat16. Validation and
+    evaluation always run in float32.
     """
     if cfg.precision != "auto":
         return cfg.precision
@@ -338,7 +339,7 @@ def step_precision(cfg: SFTConfig, device: torch.device) -> str:
         return "bf16" if torch.cuda.is_available() and torch.cuda.is_bf16_supported() else "fp32"
     if device.type != "cpu":
         return "fp32"
-    return "bf16" if cpu_has_amx_bf16() else "fp32"
+    return "bf16" if cpu_has_native_bf16() else "fp32"
 
 
 def step_autocast(precision: str, device: torch.device) -> contextlib.AbstractContextManager:

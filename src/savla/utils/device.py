@@ -91,11 +91,44 @@ def autocast(device: torch.device, bf16: bool) -> Iterator[None]:
         yield
 
 
-def cpu_has_amx_bf16() -> bool:
-    """Whether this machine's CPU lists ``amx_bf16`` (Intel Sapphire Rapids and later): the only CPUs
-    on which bfloat16 matmuls were measured to beat float32 here; elsewhere bfloat16 runs slower."""
+def cpu_flags() -> set[str]:
+    """The CPU feature flags of /proc/cpuinfo's first processor (empty where it cannot be read)."""
     try:
         with open("/proc/cpuinfo") as f:
-            return " amx_bf16" in f.read()
+            for line in f:
+                if line.startswith("flags"):
+                    return set(line.split(":", 1)[1].split())
     except OSError:
-        return False
+        pass
+    return set()
+
+
+def cpu_vendor() -> str:
+    """/proc/cpuinfo's ``vendor_id`` (``GenuineIntel``, ``AuthenticAMD``; ``unknown`` where unreadable):
+    MKL and oneDNN pick kernels by vendor too, so float rounding can differ at equal flags."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("vendor_id"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return "unknown"
+
+
+def cpu_bf16_matmul() -> str:
+    """Which bfloat16 matmul units the CPU has: ``amx`` (Intel AMX tiles, Sapphire Rapids and later),
+    ``avx512_bf16`` (bfloat16 dot products in AVX-512: AMD Zen 4 and later, Intel Cooper Lake) or
+    ``none``. The oneDNN kernels differ between the two, so their float rounding does too."""
+    flags = cpu_flags()
+    if "amx_bf16" in flags:
+        return "amx"
+    if "avx512_bf16" in flags:
+        return "avx512_bf16"
+    return "none"
+
+
+def cpu_has_native_bf16() -> bool:
+    """Whether bfloat16 matmuls run on native units here (AMX or AVX512-BF16): the CPUs on which they
+    were measured to beat float32 (about 2x on both kinds); without them bfloat16 is emulated and slower."""
+    return cpu_bf16_matmul() != "none"
