@@ -12,6 +12,7 @@ from typing import Literal
 from savla.models.noise import NoiseConfig
 from savla.models.value import ValueHeadConfig
 from savla.rewards.config import DenseRewardConfig
+from savla.rl.demo_loss import DemoLossConfig
 from savla.rl.engines.config import EngineConfig
 from savla.rl.ppo import PPOConfig
 from savla.rl.rollout import RolloutConfig
@@ -64,6 +65,8 @@ class RLConfig:
     value: ValueHeadConfig = field(default_factory=ValueHeadConfig)
     engine: EngineConfig = field(default_factory=EngineConfig)
     """Where env workers (and policy inference) run: local subprocesses or Ray actors (docs/scale_out.md)."""
+    demo_loss: DemoLossConfig = field(default_factory=DemoLossConfig)
+    """A behaviour-cloning term on demo files beside PPO (off by default; :mod:`savla.rl.demo_loss`)."""
 
     def __post_init__(self) -> None:
         if self.iterations < 1:
@@ -77,6 +80,8 @@ class RLConfig:
             raise ValueError("max_nonfinite_iterations must be >= 1")
         if self.ppo.ref_kl_coef > 0 and self.engine.num_learners:
             raise ValueError("ppo.ref_kl_coef runs in the trainer's own update; set engine.num_learners=0 (or ppo.ref_kl_coef=0)")
+        if self.demo_loss.enabled and self.engine.num_learners:
+            raise ValueError("demo_loss runs in the trainer's own update; set engine.num_learners=0 (or demo_loss.coef=0)")
         if self.ppo.advantage == "group" and not self.rollout.grouped_starts:
             raise ValueError("ppo.advantage=group needs rollout.grouped_starts=true (the plays of one start form its group)")
         if self.noise.mode == "ode":

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from collections.abc import Callable
 from typing import Any, Literal
 
 import torch
@@ -345,10 +346,14 @@ class PPO:
     _MAX_STATS = ("ratio_max_dev",)  # monitors combined over ranks by max, not by mean
 
     def __init__(self, policy: nn.Module, noise: ExplorationNoise, value: ValueHead, cfg: PPOConfig, n_exec: int,
-                 reference: nn.Module | None = None, lagged: bool = False) -> None:
+                 reference: nn.Module | None = None, lagged: bool = False,
+                 demo_loss: Callable[[torch.Generator], torch.Tensor] | None = None) -> None:
         """``lagged``: the buffers this PPO updates on were played by weights one update older than
-        the learner's (``engine.overlap_update``); ``ppo.proximal=auto`` then re-scores them first."""
+        the learner's (``engine.overlap_update``); ``ppo.proximal=auto`` then re-scores them first.
+        ``demo_loss``: a weighted behaviour-cloning loss (:class:`~savla.rl.demo_loss.DemoFlowLoss`)
+        added to every policy step's loss, its demo batch drawn from the update's generator."""
         self.policy, self.noise, self.value, self.cfg, self.n_exec = policy, noise, value, cfg, n_exec
+        self.demo_loss = demo_loss
         self.use_proximal = cfg.proximal == "update_start" or (cfg.proximal == "auto" and lagged)
         self.policy_params = [p for p in policy.parameters() if p.requires_grad]
         if not self.policy_params:
@@ -392,9 +397,14 @@ class PPO:
                     proximal_terms=None if proximal is None else proximal[idx],
                 )
                 share = len(idx) * self.world / mb_size  # DDP averages over ranks: weight by rows held
+                loss = loss * share
+                if self.demo_loss is not None and not critic_only:
+                    demo = self.demo_loss(generator)
+                    stats["demo_loss"] = demo.detach()
+                    loss = loss + demo
                 self.policy_opt.zero_grad(set_to_none=True)
                 self.value_opt.zero_grad(set_to_none=True)
-                (loss * share).backward()
+                loss.backward()
                 gn_pi = nn.utils.clip_grad_norm_(self.policy_params + self.noise_params, cfg.max_grad_norm)
                 gn_v = nn.utils.clip_grad_norm_(list(self.value.parameters()), cfg.max_grad_norm)
                 if self._nonfinite(loss, gn_pi, gn_v):  # one NaN step would poison the weights and Adam's moments

@@ -62,6 +62,7 @@ from savla.rl.checkpoint import (
     window_score,
 )
 from savla.rl.config import RLConfig
+from savla.rl.demo_loss import DemoFlowLoss
 from savla.rl.engines import make_collector, make_learner
 from savla.rl.overlap import ActingCopy, UpdateOverlap
 from savla.rl.ppo import reference_policy
@@ -186,7 +187,8 @@ def build(cfg: RLConfig, policy: Any, specs: list[Any], steps_per_episode: int, 
     value = ValueHead(policy.pooled_width, cfg.value).to(cfg.device)  # reads the pooled prefix
     # the anchor's starting point; a resumed run loads the saved one over it (_load_heads)
     reference = reference_policy(policy) if cfg.ppo.ref_kl_coef > 0 else None
-    ppo = make_learner(cfg, policy, noise, value, reference)  # engine.num_learners: in this process or learner actors
+    demo_loss = DemoFlowLoss(cfg.demo_loss, policy) if cfg.demo_loss.enabled else None
+    ppo = make_learner(cfg, policy, noise, value, reference, demo_loss)  # engine.num_learners: in this process or learner actors
     acting = ActingCopy(policy, noise, value) if cfg.engine.overlap_update else None
     # what the collector acts with: the acting copy beside a running update, else the learner's own parts
     actor = (acting.policy, acting.noise, acting.value) if acting else (policy, noise, value)

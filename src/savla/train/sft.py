@@ -15,9 +15,7 @@ restores model, optimiser, scheduler, EMA, every RNG and the step from ``RUN/che
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import io
-import json
 import logging
 import math
 import random
@@ -31,7 +29,8 @@ import torch
 from safetensors.torch import load_file
 from tqdm import tqdm
 
-from savla.data.dataset import ChunkDataset, collate
+from savla.data.dataset import ChunkDataset
+from savla.data.demo_batches import DemoBatches
 from savla.data.hdf5 import inspect_demos
 from savla.errors import SavlaError
 from savla.data.stats import NormStats
@@ -51,7 +50,6 @@ from savla.models.pi05.config import Pi05Config
 from savla.models.policy import FlowPolicyBase, PolicyConfig
 from savla.train.sft_eval import evaluate_success
 from savla.train.sft_parallel import ShardedStep
-from savla.utils.atomic import atomic_write_bytes
 from savla.utils.device import check_device, cpu_has_native_bf16, resolve_device, to_device
 from savla.utils.cache_dir import cache_location
 from savla.utils.run_dir import MetricsLogger, prepare_run_dir
@@ -97,7 +95,7 @@ class SFTConfig:
     init_checkpoint: str | None = None  # start from this policy's weights and norm stats (e.g. add fusion to a trained policy)
     seed: int = 0
     device: str = "auto"  # auto (CUDA when available) | cpu | cuda | cuda:N
-    precision: Literal["auto", "fp32", "bf16"] = "auto"  # training step arithmetic; auto: bf16 on CPUs with AMX and on bf16 GPUs (see step_precision)
+    precision: Literal["auto", "fp32", "bf16"] = "auto"  # training step arithmetic; auto: bf16 on CPUs with bf16 units (AMX, AVX512-BF16) and on bf16 GPUs (see step_precision)
     # threads that share each step's forward and backward on a CPU, each on its own row shard of the batch at
     # one intra-op thread (savla.train.sft_parallel); 1 = the whole batch in one thread at torch's thread count
     step_threads: int = 1
@@ -129,99 +127,6 @@ class SFTConfig:
 
 
 # ----------------------------------------------------------------------------- data
-class DemoBatches:
-    """Training / validation batches from a :class:`ChunkDataset`, with frozen features cached once."""
-
-    def __init__(self, dataset: ChunkDataset, policy: FlowPolicyBase, cfg: SFTConfig, data_paths: list[str]) -> None:
-        self.ds = dataset
-        self.views = policy.cfg.views
-        n_ep = dataset.num_episodes
-        n_val = int(round(cfg.val_fraction * n_ep)) if n_ep > 1 else 0
-        perm = np.random.default_rng(cfg.seed).permutation(n_ep)
-        val_eps = set(perm[:n_val].tolist())
-        episode_of = np.array([dataset[i]["episode"] for i in range(len(dataset))])  # (N,)
-        is_val = np.isin(episode_of, sorted(val_eps))
-        self.train_idx = np.flatnonzero(~is_val)
-        self.val_idx = np.flatnonzero(is_val)
-        self.cache: dict[str, torch.Tensor] = {}
-        if cfg.cache_features:
-            self._load_or_build_cache(policy, cfg, data_paths)
-        vision_cached = "vision_feats" in self.cache
-        spatial_cached = policy.fusion is None or "spatial_grid" in self.cache
-        self.need_images = not (vision_cached and spatial_cached)
-
-    def _load_or_build_cache(self, policy: FlowPolicyBase, cfg: SFTConfig, data_paths: list[str]) -> None:
-        """One cache entry per frozen encoder, keyed by the demo files and the encoder's identity."""
-        groups: dict[str, dict[str, Any]] = {}
-        if policy.kind == "small" and policy.cfg.vision == "efficientnet":  # pi0.5's SigLIP tower runs on images
-            groups["vision"] = {"backbone": "efficientnet-lite0", "stride": policy.cfg.vision_stride}
-        if policy.fusion is not None:
-            ckpt = Path(str(policy.cfg.spatial_checkpoint)).resolve()
-            if (ckpt / "model.safetensors").is_file():  # a savla spatial checkpoint
-                stamp: Any = _mtime(ckpt / "model.safetensors")
-            else:  # real VGGT weights: a model.pt (+ vggt.json) folder or the file itself
-                files = sorted(ckpt.iterdir()) if ckpt.is_dir() else [ckpt]
-                stamp = [(f.name, _mtime(f)) for f in files if f.is_file()]
-            groups["spatial"] = {"spatial": str(ckpt), "mtime": stamp}
-        files = [{"path": str(Path(p).resolve()), "size": Path(p).stat().st_size, "mtime": _mtime(Path(p))} for p in data_paths]
-        for group, ident in groups.items():
-            key = {**ident, "files": files, "tasks": sorted(cfg.tasks), "views": policy.cfg.views, "image_size": policy.cfg.image_size}
-            digest = hashlib.sha1(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
-            path = Path(cfg.feature_cache_dir) / f"{group}-{digest}.pt" if cfg.feature_cache_dir else None
-            if path is not None and path.is_file():
-                tables = torch.load(path, map_location="cpu", weights_only=True)
-                log.info("loaded cached %s features from %s", group, path)
-            else:
-                tables = self._compute(policy, group)
-                if path is not None:
-                    buf = io.BytesIO()
-                    torch.save(tables, buf)
-                    atomic_write_bytes(path, buf.getvalue())
-            if any(len(v) != len(self.ds) for v in tables.values()):
-                raise SavlaError(f"feature cache {path} does not match the demo files; delete it and rerun")
-            self.cache.update(tables)
-
-    @torch.no_grad()
-    def _compute(self, policy: FlowPolicyBase, group: str, chunk: int = 256) -> dict[str, torch.Tensor]:
-        t0 = time.perf_counter()
-        parts: dict[str, list[torch.Tensor]] = {}
-        for start in tqdm(range(0, len(self.ds), chunk), desc=f"caching {group} features", mininterval=30):
-            images = self._images(range(start, min(start + chunk, len(self.ds))))  # (b, V, 3, H, W)
-            if group == "vision":
-                parts.setdefault("vision_feats", []).append(policy.backbone_features(images).half().cpu())
-            else:  # the tables stay in host memory; batches go to the device pinned
-                grid, glob = policy.spatial_tokens(images)
-                parts.setdefault("spatial_grid", []).append(grid.half().cpu())
-                parts.setdefault("spatial_glob", []).append(glob.half().cpu())
-        tables = {k: torch.cat(v) for k, v in parts.items()}
-        mb = sum(v.numel() * v.element_size() for v in tables.values()) / 2**20
-        log.info("computed %s features of %d frames (%.0f MiB) in %.0f s", group, len(self.ds), mb, time.perf_counter() - t0)
-        return tables
-
-    def _images(self, indices: Any) -> torch.Tensor:
-        items = [self.ds[int(i)] for i in indices]
-        return torch.stack([torch.stack([it[v] for v in self.views]) for it in items])  # (b, V, 3, H, W)
-
-    def batch(self, indices: np.ndarray) -> dict[str, Any]:
-        items = collate([self.ds[int(i)] for i in indices]) if self.need_images else self.ds.batch_without_images(indices)
-        out: dict[str, Any] = {
-            "proprio": items["proprio"],
-            "instruction": items["instruction"],
-            "actions": items["actions"],
-            "action_mask": ~items["action_is_pad"],
-        }
-        if self.need_images:
-            out["images"] = torch.stack([items[v] for v in self.views], dim=1)  # (B, V, 3, H, W)
-        idx = torch.as_tensor(indices, dtype=torch.long)
-        for key, table in self.cache.items():
-            out[key] = table[idx]
-        return out
-
-    def sample(self, batch_size: int, gen: torch.Generator) -> dict[str, Any]:
-        pick = torch.randint(len(self.train_idx), (batch_size,), generator=gen).numpy()
-        return self.batch(self.train_idx[pick])
-
-
 def demo_env(paths: list[str], image_size: int) -> EnvConfig:
     """The env the demos were recorded in (suite, LIBERO's renderer) at the policy's image size (the
     dataset resizes the frames to it): what RL and evaluation of the trained policy play."""
@@ -285,10 +190,6 @@ def init_from_checkpoint(policy: FlowPolicyBase, path: str | Path) -> list[str]:
                          "only new modules may differ")
     policy.load_state_dict(state, strict=False)
     return sorted(set(own) - set(state))
-
-
-def _mtime(path: Path) -> int:
-    return int(path.stat().st_mtime_ns) if path.exists() else 0
 
 
 # ----------------------------------------------------------------------------- optimisation
@@ -430,7 +331,8 @@ def run_sft(
     if cfg.init_checkpoint and not resume:
         new = init_from_checkpoint(policy, cfg.init_checkpoint)
         log.info("initialised from %s; %d new tensors keep their fresh init", cfg.init_checkpoint, len(new))
-    data = DemoBatches(dataset, policy, cfg, data_paths)
+    data = DemoBatches(dataset, policy, data_paths, val_fraction=cfg.val_fraction, seed=cfg.seed, tasks=cfg.tasks,
+                       cache_features=cfg.cache_features, feature_cache_dir=cfg.feature_cache_dir)
     env = demo_env(data_paths, arch.image_size)  # recorded in every checkpoint
     prepare_run_dir(out, cfg)  # only now: unreadable demos or checkpoints leave no run folder behind
     log.info("%d train / %d val steps from %d demos", len(data.train_idx), len(data.val_idx), dataset.num_episodes)

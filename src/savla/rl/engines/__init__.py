@@ -74,14 +74,15 @@ def make_collector(cfg: Any, policy: Any, noise: Any, value: Any, specs: list[An
     return build_local_collector(cfg, policy, noise, value, specs, steps_per_episode, env)
 
 
-def make_learner(cfg: Any, policy: Any, noise: Any, value: Any, reference: Any = None) -> Any:
+def make_learner(cfg: Any, policy: Any, noise: Any, value: Any, reference: Any = None, demo_loss: Any = None) -> Any:
     """The PPO update of an :class:`~savla.rl.config.RLConfig` run: in this process
     (``engine.num_learners=0``) or in learner actors (DDP ranks when there are several).
-    ``reference``: the frozen starting policy of ``ppo.ref_kl_coef`` (this process only). With
+    ``reference``: the frozen starting policy of ``ppo.ref_kl_coef`` (this process only); ``demo_loss``:
+    the behaviour-cloning term of ``rl.demo_loss`` (this process only). With
     ``engine.overlap_update`` (this process only) the buffers lag the learner by one update."""
     if cfg.engine.num_learners == 0:
         return PPO(policy, noise, value, cfg.ppo, n_exec=int(policy.cfg.n_exec), reference=reference,
-                   lagged=cfg.engine.overlap_update)
+                   lagged=cfg.engine.overlap_update, demo_loss=demo_loss)
     require_ray()
     from savla.rl.engines.learners import RemoteLearners
 

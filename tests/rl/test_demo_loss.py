@@ -1,0 +1,109 @@
+"""The behaviour-cloning term beside PPO (``rl.demo_loss``): config errors, the loss it adds, and a
+run that logs it, pulls the expert toward the demos and resumes exactly."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from savla.data.episode import Episode
+from savla.data.hdf5 import write_demos
+from savla.errors import SavlaError
+from savla.rl.demo_loss import DemoFlowLoss, DemoLossConfig
+from savla.utils.run_dir import read_metrics
+
+SMOKE = Path(__file__).resolve().parents[2] / "configs" / "rl" / "smoke.yaml"
+
+
+@pytest.fixture(scope="module")
+def demo_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Four short demos at the tiny policy's 64 px, with actions far from what an untrained expert predicts."""
+    rng = np.random.default_rng(0)
+    eps = []
+    for i in range(4):
+        t = 10
+        eps.append(Episode(
+            agentview=rng.integers(0, 256, (t, 64, 64, 3), dtype=np.uint8),
+            wrist=rng.integers(0, 256, (t, 64, 64, 3), dtype=np.uint8),
+            proprio=rng.standard_normal((t, 7)).astype(np.float32),
+            actions=np.clip(0.8 + 0.05 * rng.standard_normal((t, 7)), -1, 1).astype(np.float32),
+            rewards=np.zeros(t, np.float32), dones=np.arange(t) == t - 1,
+            task="left-cube-plate", instruction="pick up the left red cube",
+        ))
+    return write_demos(tmp_path_factory.mktemp("demos") / "demos.hdf5", eps)
+
+
+def test_config_errors_say_what_to_set() -> None:
+    from savla.config import resolve
+    from savla.rl.config import RLConfig
+
+    with pytest.raises(ValueError, match="needs demo files"):
+        DemoLossConfig(coef=0.1)
+    with pytest.raises(ValueError, match=">= 0"):
+        DemoLossConfig(coef=-1.0, demos=["x.hdf5"])
+    with pytest.raises(ValueError, match="batch_size"):
+        DemoLossConfig(batch_size=0)
+    assert not DemoLossConfig().enabled and DemoLossConfig(coef=0.1, demos=["x.hdf5"]).enabled
+    with pytest.raises(SavlaError, match="engine.num_learners=0"):
+        resolve(RLConfig, None, ["demo_loss.coef=0.1", "demo_loss.demos=[x.hdf5]", "engine.kind=ray", "engine.num_learners=1"])
+
+
+def test_a_missing_demo_file_is_a_one_line_error(tiny_policy: Path, tmp_path: Path) -> None:
+    from savla.models.checkpoint import load_policy
+
+    with pytest.raises(SavlaError, match="no such file .*savla demos collect") as err:
+        DemoFlowLoss(DemoLossConfig(coef=0.1, demos=[str(tmp_path / "none.hdf5")], feature_cache_dir=None), load_policy(tiny_policy))
+    assert "\n" not in str(err.value)
+
+
+def test_the_loss_is_coef_times_the_sft_loss_and_trains_only_the_expert(tiny_policy: Path, demo_file: Path) -> None:
+    from savla.models.checkpoint import load_policy
+
+    policy = load_policy(tiny_policy)
+    policy.freeze_for_rl()
+    cfg = DemoLossConfig(coef=0.5, demos=[str(demo_file)], batch_size=6, feature_cache_dir=None)
+    demo = DemoFlowLoss(cfg, policy)
+    a = demo(torch.Generator().manual_seed(3))  # differentiable: .item() below reads its value only
+    b = demo(torch.Generator().manual_seed(3))
+    assert torch.equal(a, b) and math.isfinite(a.item()) and a.item() > 0  # the generator decides the batch and the draws
+
+    gen = torch.Generator().manual_seed(3)  # the same batch and draws, through the policy's own SFT loss
+    pick = torch.randint(len(demo.data.train_idx), (6,), generator=gen).numpy()
+    batch = demo.data.batch(demo.data.train_idx[pick])
+    sft, _ = policy.loss(batch, demo.draws(batch, gen))
+    assert torch.allclose(a, 0.5 * sft)
+
+    a.backward()
+    trained = {id(p) for p in policy.trainable_expert_parameters()}
+    grads = {id(p): p.grad for p in policy.parameters()}
+    assert any(g is not None and g.abs().sum() > 0 for i, g in grads.items() if i in trained)
+    assert all(g is None for i, g in grads.items() if i not in trained)  # frozen encoders and prefix untouched
+
+
+def _cfg(out: Path, demos: Path, *overrides: str):  # noqa: ANN202
+    from savla.rl.trainer import resolve_config
+
+    return resolve_config(SMOKE, ["rollout.asynchronous=false", "demo_loss.coef=5.0", f"demo_loss.demos=[{demos}]",
+                                  "demo_loss.batch_size=8", "demo_loss.feature_cache_dir=null", *overrides], out, resume=False)
+
+
+def test_a_run_logs_the_demo_loss_lowers_it_and_resumes_exactly(tiny_policy: Path, demo_file: Path, tmp_path: Path) -> None:
+    from savla.rl.trainer import resolve_config, train_rl
+
+    full, part = tmp_path / "full", tmp_path / "part"
+    train_rl(_cfg(full, demo_file, "iterations=4", "ppo.lr_policy=3e-3", "ppo.update_epochs=2"), tiny_policy, full)
+    lines = read_metrics(full)
+    demo = [m["train/demo_loss"] for m in lines]
+    assert all(math.isfinite(x) and x > 0 for x in demo)
+    assert demo[-1] < demo[0]  # the expert moves toward the demos' actions
+
+    train_rl(_cfg(part, demo_file, "iterations=2", "ppo.lr_policy=3e-3", "ppo.update_epochs=2"), tiny_policy, part)
+    resumed = resolve_config(None, [], part, resume=True)
+    resumed.iterations = 4
+    train_rl(resumed, None, part, resume=True)
+    clean = lambda ms: [{k: v for k, v in m.items() if not k.startswith("time/")} for m in ms]  # noqa: E731
+    assert clean(read_metrics(part)) == clean(lines)
