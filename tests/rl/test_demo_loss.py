@@ -41,8 +41,6 @@ def test_config_errors_say_what_to_set() -> None:
     from savla.config import resolve
     from savla.rl.config import RLConfig
 
-    with pytest.raises(ValueError, match="needs demo files"):
-        DemoLossConfig(coef=0.1)
     with pytest.raises(ValueError, match=">= 0"):
         DemoLossConfig(coef=-1.0, demos=["x.hdf5"])
     with pytest.raises(ValueError, match="batch_size"):
@@ -52,9 +50,11 @@ def test_config_errors_say_what_to_set() -> None:
         resolve(RLConfig, None, ["demo_loss.coef=0.1", "demo_loss.demos=[x.hdf5]", "engine.kind=ray", "engine.num_learners=1"])
 
 
-def test_a_missing_demo_file_is_a_one_line_error(tiny_policy: Path, tmp_path: Path) -> None:
+def test_missing_demo_files_are_one_line_errors(tiny_policy: Path, tmp_path: Path) -> None:
     from savla.models.checkpoint import load_policy
 
+    with pytest.raises(SavlaError, match="needs demo files"):
+        DemoFlowLoss(DemoLossConfig(coef=0.1), load_policy(tiny_policy))
     with pytest.raises(SavlaError, match="no such file .*savla demos collect") as err:
         DemoFlowLoss(DemoLossConfig(coef=0.1, demos=[str(tmp_path / "none.hdf5")], feature_cache_dir=None), load_policy(tiny_policy))
     assert "\n" not in str(err.value)

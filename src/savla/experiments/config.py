@@ -119,6 +119,12 @@ class ScaleConfig:
     """Diff over the SFT presets (an SFTConfig mapping) when an SFT policy has to be trained here."""
     rl: dict[str, Any] = config_lib.diff_field(rl_class)
     """Diff applied to every RL arm (an RLConfig mapping: ``{iterations: 8, rollout: {num_envs: 4}}``)."""
+    rl_demo_perturb: list[str] = field(default_factory=list)
+    """Cells (``family:level``, e.g. ``robot_init:3``) whose scripted-expert demos feed the RL arms'
+    behaviour-cloning term (``rl.demo_loss``, on when its ``coef`` > 0): one demo file per cell,
+    collected here as a cached stage; empty = no such demos."""
+    rl_demo_episodes: int = 0
+    """Expert episodes collected per ``rl_demo_perturb`` cell (balanced over the tasks)."""
     curve_every: int = 0
     """Evaluate RL checkpoints every this many iterations (0 = only the final policy)."""
     few_shot_eval: bool = False
@@ -133,6 +139,10 @@ class ScaleConfig:
             raise ValueError(f"seeds must be distinct, got {self.seeds}")
         if self.curve_every < 0 or self.demo_episodes < 1:
             raise ValueError("curve_every must be >= 0 and demo_episodes >= 1")
+        for cell in self.rl_demo_perturb:
+            parse_perturb_cells(cell)
+        if bool(self.rl_demo_perturb) != (self.rl_demo_episodes > 0):
+            raise ValueError("rl_demo_perturb and rl_demo_episodes go together: name the cells and how many demos each")
 
 
 @dataclass

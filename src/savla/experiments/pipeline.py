@@ -198,6 +198,20 @@ def train_curve(run_dir: Path) -> list[dict[str, Any]]:
     return [{"step": r["step"], **{k: r[k] for k in keep if k in r}} for r in read_metrics(run_dir)]
 
 
+def rl_demo_files(cfg: ExperimentConfig, stages: Stages) -> list[str]:
+    """The demo files of ``run.rl_demo_perturb`` (one cached stage per cell), for ``rl.demo_loss``."""
+    tasks = list(cfg.run.tasks) or None
+    files = []
+    for i, cell in enumerate(cfg.run.rl_demo_perturb):
+        seed = cfg.demo_seed + 100_000 * (i + 1)  # other resets than the unperturbed SFT demos'
+        payload = {"tasks": cfg.run.tasks, "episodes": cfg.run.rl_demo_episodes, "seed": seed, "image_size": cfg.image_size,
+                   "perturb": cell}
+        d, _ = stages("demos", f"rl_demos_{cell}", payload, lambda d, c=cell, s=seed: collect_demos(
+            tasks, cfg.run.rl_demo_episodes, d / "demos.hdf5", perturb=c, seed=s, image_size=cfg.image_size))
+        files.append(str(d / "demos.hdf5"))
+    return files
+
+
 def run_arm_seed(
     cfg: ExperimentConfig, stages: Stages, arm: ArmConfig, seed: int, init: str, exclude: list[Any]
 ) -> dict[str, Any]:
@@ -208,6 +222,8 @@ def run_arm_seed(
     run_dir = ""
     if arm.rl_preset:
         rl_cfg = rl_config(cfg, arm, seed)
+        if cfg.run.rl_demo_perturb and rl_cfg.demo_loss.enabled:  # the cells' expert demos, collected once
+            rl_cfg.demo_loss.demos = [*rl_cfg.demo_loss.demos, *rl_demo_files(cfg, stages)]
 
         def train(d: Path, c: Any = rl_cfg) -> dict[str, Any]:
             resume = latest_checkpoint(d / "run" / "checkpoints") is not None  # an interrupted stage goes on

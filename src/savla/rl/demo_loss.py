@@ -48,8 +48,6 @@ class DemoLossConfig:
             raise ValueError("demo_loss.coef must be >= 0")
         if self.batch_size < 1:
             raise ValueError("demo_loss.batch_size must be >= 1")
-        if self.coef > 0 and not self.demos:
-            raise ValueError("demo_loss.coef > 0 needs demo files: set demo_loss.demos=[path.hdf5, ...]")
 
     @property
     def enabled(self) -> bool:
@@ -60,6 +58,8 @@ class DemoFlowLoss:
     """``coef`` x the policy's flow-matching loss on a demo batch drawn with a given generator."""
 
     def __init__(self, cfg: DemoLossConfig, policy: Any) -> None:
+        if not cfg.demos:  # checked here, not in the config: an experiment fills the files in after resolving it
+            raise SavlaError("demo_loss.coef > 0 needs demo files: set demo_loss.demos=[path.hdf5, ...]")
         missing = [p for p in cfg.demos if not Path(p).is_file()]
         if missing:
             raise SavlaError(f"demo_loss.demos: no such file {missing[0]}; collect one with `savla demos collect`")
