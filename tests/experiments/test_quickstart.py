@@ -95,3 +95,29 @@ def test_the_long_rl_preset_is_the_measured_recipe():
     assert rl.engine.overlap_update and rl.ppo.proximal == "auto" and rl.noise.mode == "scan"
     assert [desired_kl_at(rl.ppo, it) for it in (0, 60, 120)] == pytest.approx([0.5, 0.325, 0.15])
     assert (cfg.rl_checkpoint, cfg.heldout_starts, cfg.train_starts, cfg.plays) == ("best", 24, 12, 3)
+
+
+def test_an_interrupted_rl_stage_goes_on_from_its_newest_checkpoint(tmp_path):
+    """A quickstart started again after its RL stage was killed resumes that run (same numbers as an
+    uninterrupted one) instead of training from the SFT policy again."""
+    from savla.experiments.quickstart import _train_or_resume
+    from savla.models.checkpoint import save_policy
+    from savla.models.policy import FlowMatchingPolicy, PolicyConfig
+    from savla.rl.trainer import resolve_config
+    from savla.utils.run_dir import read_metrics
+
+    pcfg = PolicyConfig(vision="vit", vit_width=32, vit_depth=1, width=32, heads=2, prefix_depth=1, expert_depth=1,
+                        max_lang_tokens=8, fusion_heads=2)
+    init = str(save_policy(FlowMatchingPolicy(pcfg), tmp_path / "sft"))
+    smoke = ROOT / "configs" / "rl" / "smoke.yaml"
+
+    def cfg(out, iterations):
+        return resolve_config(smoke, ["rollout.asynchronous=false", f"iterations={iterations}"], out, resume=False)
+
+    full, part = tmp_path / "full", tmp_path / "part"
+    _train_or_resume(cfg(full, 3), init, full)
+    _train_or_resume(cfg(part, 2), init, part)  # the stage killed after its checkpoint at iteration 2
+    result = _train_or_resume(cfg(part, 3), init, part)
+    clean = lambda ms: [{k: v for k, v in m.items() if not k.startswith("time/")} for m in ms]  # noqa: E731
+    assert clean(read_metrics(part)) == clean(read_metrics(full)) and len(read_metrics(part)) == 3
+    assert result["checkpoint"].endswith("iter_000003")

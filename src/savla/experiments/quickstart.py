@@ -38,6 +38,7 @@ from savla.experiments.cache import Stages
 from savla.experiments.config import rl_class, sft_class, spatial_class
 from savla.experiments.pipeline import checkpoint_id
 from savla.models.spatial.source import file_sha256
+from savla.rl.checkpoint import latest_checkpoint
 from savla.rl.trainer import train_rl, training_specs
 from savla.train.sft import run_sft
 from savla.train.spatial import pretrain
@@ -221,7 +222,7 @@ def run_quickstart(cfg: QuickstartConfig, export: str | Path | None = None) -> d
     # 2. SA-VLA RL (SCAN + dense reward, fused policy) on pinned starts -------------------------
     rl_cfg = rl_config(cfg)
     rl_dir, rl = stages("rl", "rl", {"cfg": config_lib.to_dict(rl_cfg), "init": checkpoint_id(sft_ckpt)},
-                        lambda d: train_rl(rl_cfg, sft_ckpt, d / "run"))
+                        lambda d: _train_or_resume(rl_cfg, sft_ckpt, d / "run"))
     rl_ckpt = chosen_rl_checkpoint(rl, cfg.rl_checkpoint)
 
     # 3. both policies on the very same episodes ------------------------------------------------
@@ -258,6 +259,15 @@ def run_quickstart(cfg: QuickstartConfig, export: str | Path | None = None) -> d
         "held_out": evals["held-out starts"]["paired"],
         "policy": sft_ckpt,
     }
+
+
+def _train_or_resume(rl_cfg: Any, sft_ckpt: str, run: Path) -> dict[str, Any]:
+    """The RL stage: a run interrupted before it finished (killed, machine lost) goes on from its
+    newest checkpoint when the quickstart is started again, instead of starting over."""
+    if latest_checkpoint(run / "checkpoints") is not None:
+        log.info("resuming the interrupted RL stage from %s", run)
+        return train_rl(rl_cfg, None, run, resume=True)
+    return train_rl(rl_cfg, sft_ckpt, run)
 
 
 def chosen_rl_checkpoint(rl: dict[str, Any], which: str) -> str:
