@@ -107,3 +107,22 @@ def test_a_run_logs_the_demo_loss_lowers_it_and_resumes_exactly(tiny_policy: Pat
     train_rl(resumed, None, part, resume=True)
     clean = lambda ms: [{k: v for k, v in m.items() if not k.startswith("time/")} for m in ms]  # noqa: E731
     assert clean(read_metrics(part)) == clean(lines)
+
+
+def test_a_shipped_fused_policy_caches_its_demo_features_by_its_embedded_encoder(demo_file: Path, tmp_path: Path) -> None:
+    """The quickstart policy carries its spatial encoder; the path it was trained from no longer exists,
+    so the cached spatial tokens are keyed by the encoder's weights: computed once, then loaded."""
+    from savla.models.checkpoint import load_policy
+
+    policy = load_policy(Path(__file__).resolve().parents[2] / "assets" / "quickstart" / "policy")
+    assert not Path(str(policy.cfg.spatial_checkpoint)).exists()
+    policy.freeze_for_rl()
+    cfg = DemoLossConfig(coef=0.1, demos=[str(demo_file)], batch_size=4, feature_cache_dir=str(tmp_path / "cache"))
+    first = DemoFlowLoss(cfg, policy)
+    cached = list((tmp_path / "cache").glob("spatial-*.pt"))
+    assert not first.data.need_images and len(cached) == 1
+    stamp = cached[0].stat().st_mtime_ns
+    again = DemoFlowLoss(cfg, policy)
+    assert cached[0].stat().st_mtime_ns == stamp  # loaded, not written again
+    assert torch.equal(again.data.cache["spatial_grid"], first.data.cache["spatial_grid"])
+    assert math.isfinite(again(torch.Generator().manual_seed(0)).item())

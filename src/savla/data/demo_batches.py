@@ -34,6 +34,22 @@ def _mtime(path: Path) -> int:
     return int(path.stat().st_mtime_ns) if path.exists() else 0
 
 
+def _spatial_identity(policy: FlowPolicyBase) -> dict[str, Any]:
+    """What keys the cached spatial tokens: the encoder's files where its recorded path exists, else
+    (an encoder that travels inside a policy checkpoint, its training path long gone) its weights."""
+    ckpt = Path(str(policy.cfg.spatial_checkpoint)).resolve()
+    if (ckpt / "model.safetensors").is_file():  # a savla spatial checkpoint
+        return {"spatial": str(ckpt), "mtime": _mtime(ckpt / "model.safetensors")}
+    if ckpt.exists():  # real VGGT weights: a model.pt (+ vggt.json) folder or the file itself
+        files = sorted(ckpt.iterdir()) if ckpt.is_dir() else [ckpt]
+        return {"spatial": str(ckpt), "mtime": [(f.name, _mtime(f)) for f in files if f.is_file()]}
+    digest = hashlib.sha1()
+    for name, tensor in sorted(policy.spatial.state_dict().items()):
+        digest.update(name.encode())
+        digest.update(tensor.detach().cpu().contiguous().view(torch.uint8).numpy().tobytes())
+    return {"spatial_weights_sha1": digest.hexdigest()}
+
+
 class DemoBatches:
     """Training / validation batches from a :class:`ChunkDataset`, with frozen features cached once."""
 
@@ -66,13 +82,7 @@ class DemoBatches:
         if policy.kind == "small" and policy.cfg.vision == "efficientnet":  # pi0.5's SigLIP tower runs on images
             groups["vision"] = {"backbone": "efficientnet-lite0", "stride": policy.cfg.vision_stride}
         if policy.fusion is not None:
-            ckpt = Path(str(policy.cfg.spatial_checkpoint)).resolve()
-            if (ckpt / "model.safetensors").is_file():  # a savla spatial checkpoint
-                stamp: Any = _mtime(ckpt / "model.safetensors")
-            else:  # real VGGT weights: a model.pt (+ vggt.json) folder or the file itself
-                files = sorted(ckpt.iterdir()) if ckpt.is_dir() else [ckpt]
-                stamp = [(f.name, _mtime(f)) for f in files if f.is_file()]
-            groups["spatial"] = {"spatial": str(ckpt), "mtime": stamp}
+            groups["spatial"] = _spatial_identity(policy)
         files = [{"path": str(Path(p).resolve()), "size": Path(p).stat().st_size, "mtime": _mtime(Path(p))} for p in data_paths]
         for group, ident in groups.items():
             key = {**ident, "files": files, "tasks": tasks, "views": policy.cfg.views, "image_size": policy.cfg.image_size}
