@@ -27,8 +27,8 @@ would have taken on the whole minibatch.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import torch
@@ -400,7 +400,7 @@ class PPO:
                 loss = loss * share
                 if self.demo_loss is not None and not critic_only:
                     demo = self.demo_loss(generator)
-                    stats["demo_loss"] = demo.detach()
+                    stats["demo_loss"] = demo.detach()  # the term as added: coef x the demo flow-matching loss
                     loss = loss + demo
                 self.policy_opt.zero_grad(set_to_none=True)
                 self.value_opt.zero_grad(set_to_none=True)
