@@ -25,6 +25,9 @@ scales:
     curve_every: 2
     few_shot_eval: true
     eval: {perturb: "camera:1", curve_perturb: "camera:1", samples_per_cell: 2, epochs: 1, num_envs: 1, max_steps: 10, videos: 1, few_shot_repeats: 2}
+  # cells the SFT policy never solves give on-policy RL nothing to reinforce; to clone the scripted
+  # expert's demos of such cells beside PPO (rl.demo_loss), add for instance
+  #   run.rl.demo_loss.coef=0.1 "run.rl_demo_perturb=[robot_init:3]" run.rl_demo_episodes=60
   quick:
     seeds: [0]
     tasks: [left-cube-plate, right-cube-tray, between-cube-plate, can-left-plate]
