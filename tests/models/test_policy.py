@@ -192,3 +192,18 @@ def test_frozen_encoders_in_passes_give_the_one_pass_values(monkeypatch: pytest.
     passes = (policy.backbone_features(images), *policy.spatial_tokens(images))
     for a, b in zip(whole, passes, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+
+
+def test_seeded_flow_draws_follow_the_generator_and_leave_the_global_rng() -> None:
+    policy = tiny_policy()
+    torch.manual_seed(5)
+    state = torch.get_rng_state()
+    a = policy.seeded_flow_draws(3, 8, 7, torch.Generator().manual_seed(2))
+    assert torch.equal(torch.get_rng_state(), state)  # the global stream did not move
+    b = policy.seeded_flow_draws(3, 8, 7, torch.Generator().manual_seed(2))
+    c = policy.seeded_flow_draws(3, 8, 7, torch.Generator().manual_seed(3))
+    assert torch.equal(a.noise, b.noise) and torch.equal(a.t, b.t) and not torch.equal(a.noise, c.noise)
+    seed = int(torch.randint(2**62, (1,), generator=torch.Generator().manual_seed(2)))
+    torch.manual_seed(seed)
+    own = policy.flow_draws(3, 8, 7)  # the policy's own draw, only seeded
+    assert torch.equal(a.noise, own.noise) and torch.equal(a.t, own.t)

@@ -250,6 +250,15 @@ class FlowPolicyBase(nn.Module):
         drawn from the global RNG in the order ``loss`` draws them itself."""
         raise NotImplementedError
 
+    def seeded_flow_draws(self, b: int, h: int, a: int, generator: torch.Generator) -> FlowDraws:
+        """``flow_draws`` seeded from ``generator``, the global RNG's state kept: a loss whose draws
+        must follow a caller's own generator (RL's demo term, replayed on resume) without moving the
+        global stream. Nothing else may draw from the global RNG meanwhile (the rollout uses its own)."""
+        seed = int(torch.randint(2**62, (1,), generator=generator))
+        with torch.random.fork_rng(devices=[self.device] if self.device.type == "cuda" else []):
+            torch.manual_seed(seed)
+            return self.flow_draws(b, h, a)
+
     @torch.no_grad()
     def act(self, obs: dict[str, Any], noise: Tensor | None = None) -> np.ndarray:
         """Env actions (B, H, A) in [-1, 1] for batched (or single) env observations."""

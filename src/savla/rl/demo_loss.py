@@ -16,7 +16,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 
 from savla.data.dataset import ChunkDataset
@@ -71,14 +70,9 @@ class DemoFlowLoss:
         log.info("demo loss: %d chunks from %d demos, coef %g", len(self.data.train_idx), dataset.num_episodes, cfg.coef)
 
     def draws(self, batch: dict[str, Any], gen: torch.Generator) -> FlowDraws:
-        """Noise and flow times of ``batch`` from ``gen`` (``policy.flow_draws`` would use the global RNG,
-        which the rollout beside an overlapped update also draws from)."""
+        """The policy's own noise and flow times for ``batch``, seeded from ``gen``."""
         b, h, a = batch["actions"].shape
-        c = self.policy.cfg
-        noise = torch.randn(b, c.flow_samples, h, a, generator=gen)
-        beta = np.random.default_rng(int(torch.randint(2**62, (1,), generator=gen))).beta(c.time_alpha, c.time_beta, (b, c.flow_samples))
-        t = c.time_min + (1.0 - c.time_min) * torch.as_tensor(beta, dtype=torch.float32)
-        return FlowDraws(noise.to(self.policy.device), t.to(self.policy.device))
+        return self.policy.seeded_flow_draws(b, h, a, gen)
 
     def __call__(self, gen: torch.Generator) -> torch.Tensor:
         """The weighted loss of one demo batch (differentiable in the policy's trainable parameters)."""
