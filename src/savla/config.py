@@ -19,6 +19,7 @@ from typing import Any, TypeVar
 import yaml
 
 from savla.errors import SavlaError
+from savla.utils.atomic import atomic_write_text
 
 T = TypeVar("T")
 
@@ -257,4 +258,4 @@ def save(cfg: Any, path: str | Path) -> None:
     """Save the resolved config as YAML (and nothing else) so a run folder documents itself."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(yaml.safe_dump(json.loads(json.dumps(to_dict(cfg))), sort_keys=False))
+    atomic_write_text(path, yaml.safe_dump(json.loads(json.dumps(to_dict(cfg))), sort_keys=False))

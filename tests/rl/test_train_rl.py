@@ -85,6 +85,31 @@ def test_train_rl_smoke_then_kill_and_resume_is_exact(tiny_policy: Path, tmp_pat
     assert result["best_checkpoint"] == str(full / "checkpoints" / best["name"]) and result["best_iteration"] == best["iteration"]
     assert (killed / "checkpoints" / "best.json").read_text() == (full / "checkpoints" / "best.json").read_text()
 
+    # a finished run extended on resume (iterations=3) trains as the run started with 3 iterations
+    short = tmp_path / "short"
+    first = subprocess.run(_cmd("--config", str(SMOKE), "--init", str(tiny_policy), "iterations=2", "rollout.asynchronous=false",
+                                "--out", str(short)), cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=180)
+    assert first.returncode == 0, first.stderr[-3000:]
+    longer = subprocess.run(_cmd("--out", str(short), "--resume", "iterations=3"), cwd=ROOT, env=_env(),
+                            capture_output=True, text=True, timeout=180)
+    assert longer.returncode == 0, longer.stderr[-3000:]
+    assert "(iteration 2)" in longer.stderr
+    assert _comparable(short) == a
+    assert "iterations: 3\n" in (short / "config.yaml").read_text()  # a later plain --resume keeps the new length
+
+
+def test_resume_overrides_only_what_leaves_the_run_unchanged(tmp_path: Path) -> None:
+    from savla import config as config_lib
+    from savla.errors import SavlaError
+    from savla.rl.trainer import resolve_config
+
+    config_lib.save(resolve_config(SMOKE, ["iterations=2"], tmp_path, resume=False), tmp_path / "config.yaml")
+    cfg = resolve_config(None, ["iterations=5", "keep_checkpoints=9"], tmp_path, resume=True)
+    assert (cfg.iterations, cfg.keep_checkpoints) == (5, 9)
+    assert cfg.ppo == resolve_config(None, [], tmp_path, resume=True).ppo
+    with pytest.raises(SavlaError, match="'ppo.lr_policy' cannot change on resume"):
+        resolve_config(None, ["iterations=5", "ppo.lr_policy=1e-3"], tmp_path, resume=True)
+
 
 def test_resume_without_checkpoint_is_a_one_line_error(tmp_path: Path) -> None:
     (tmp_path / "config.yaml").write_text("iterations: 1\n")

@@ -75,18 +75,26 @@ log = logging.getLogger(__name__)
 
 
 # ====================================================================== setup: what the run plays
+# Keys a resumed run may change: none of them moves what the run computes (no schedule is measured in
+# ``iterations``), so a run extended on resume trains as if it had been started with the new length.
+RESUME_OVERRIDES = ("iterations", "checkpoint_every", "keep_checkpoints", "tensorboard")
+
+
 def resolve_config(preset: str | Path | None, overrides: list[str], out: Path, resume: bool) -> RLConfig:
-    """The run's config: on resume the one saved in the run folder (overrides are not allowed)."""
+    """The run's config: on resume the one saved in the run folder, where only the keys of
+    :data:`RESUME_OVERRIDES` may be overridden (``iterations=480`` extends a finished run)."""
     if resume:
         saved = out / "config.yaml"
         if not saved.is_file():
             raise SavlaError(f"'{out}' has no config.yaml; it is not an RL run folder")
-        if overrides:
-            raise SavlaError("--resume continues the saved config exactly; drop the key=value overrides")
+        changed = sorted({o.split("=", 1)[0].strip() for o in overrides} - set(RESUME_OVERRIDES))
+        if changed:
+            raise SavlaError(f"--resume continues the saved config; '{changed[0]}' cannot change on resume "
+                             f"(only {', '.join(RESUME_OVERRIDES)} can): start a new run for other settings")
         data = config_lib.load_yaml(saved)
         if isinstance(data.get("rollout"), dict):  # runs saved while the rollout had its own copy of the image size
             data["rollout"].pop("image_size", None)
-        return config_lib.resolve(RLConfig, diffs=[data])
+        return config_lib.resolve(RLConfig, diffs=[data], overrides=overrides)
     return config_lib.resolve(RLConfig, preset, overrides)
 
 
@@ -272,6 +280,8 @@ def start_run(cfg: RLConfig, saved_cfg: RLConfig, init: str | Path | None, out: 
         check_groups(cfg.rollout, specs, full_episode, n_exec)
     if not resume:
         prepare_run_dir(out, saved_cfg)
+    else:  # the run folder documents the length it now runs to (RESUME_OVERRIDES)
+        config_lib.save(saved_cfg, out / "config.yaml")
     steps = cfg.rollout.chunks_per_iter * n_exec if cfg.rollout.chunks_per_iter else full_episode
     return RunStart(policy, env, specs, steps, start, ckpt, heads, state)
 
