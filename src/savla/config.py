@@ -19,7 +19,6 @@ from typing import Any, TypeVar
 import yaml
 
 from savla.errors import SavlaError
-from savla.utils.atomic import atomic_write_text
 
 T = TypeVar("T")
 
@@ -258,4 +257,9 @@ def save(cfg: Any, path: str | Path) -> None:
     """Save the resolved config as YAML (and nothing else) so a run folder documents itself."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(path, yaml.safe_dump(json.loads(json.dumps(to_dict(cfg))), sort_keys=False))
+    path.write_text(dumps(cfg))
+
+
+def dumps(cfg: Any) -> str:
+    """The resolved config as the YAML text :func:`save` writes (callers that must write atomically)."""
+    return yaml.safe_dump(json.loads(json.dumps(to_dict(cfg))), sort_keys=False)

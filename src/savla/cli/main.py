@@ -19,6 +19,7 @@ COMMAND_MODULES = [
     "savla.cli.envs_cmd",
     "savla.cli.demos_cmd",
     "savla.cli.plot_cmd",
+    "savla.cli.probe_cmd",
     "savla.cli.train_cmd",
     "savla.cli.eval_cmd",
     "savla.cli.quickstart_cmd",

@@ -67,6 +67,7 @@ from savla.rl.engines import make_collector, make_learner
 from savla.rl.overlap import ActingCopy, UpdateOverlap
 from savla.rl.ppo import reference_policy
 from savla.rl.rollout import RolloutCollector, RolloutConfig, partition_specs
+from savla.utils.atomic import atomic_write_text
 from savla.utils.cpu_time import tree_cpu_s
 from savla.utils.device import resolve_device
 from savla.utils.run_dir import MetricsLogger, prepare_run_dir
@@ -281,7 +282,7 @@ def start_run(cfg: RLConfig, saved_cfg: RLConfig, init: str | Path | None, out: 
     if not resume:
         prepare_run_dir(out, saved_cfg)
     else:  # the run folder documents the length it now runs to (RESUME_OVERRIDES)
-        config_lib.save(saved_cfg, out / "config.yaml")
+        atomic_write_text(out / "config.yaml", config_lib.dumps(saved_cfg))
     steps = cfg.rollout.chunks_per_iter * n_exec if cfg.rollout.chunks_per_iter else full_episode
     return RunStart(policy, env, specs, steps, start, ckpt, heads, state)
 

@@ -18,6 +18,7 @@ from typing import Any
 from torch.utils.tensorboard import SummaryWriter
 
 from savla import config as config_lib
+from savla.utils.atomic import atomic_write_text
 
 
 class MetricsLogger:
@@ -64,7 +65,7 @@ def prepare_run_dir(run_dir: str | Path, cfg: Any) -> Path:
     """Create the folder and save the resolved config in it."""
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    config_lib.save(cfg, run_dir / "config.yaml")
+    atomic_write_text(run_dir / "config.yaml", config_lib.dumps(cfg))
     return run_dir
 
 
