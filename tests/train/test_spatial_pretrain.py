@@ -172,8 +172,9 @@ def test_config_validation():
         config_lib.resolve(SpatialPretrainConfig, ROOT / "configs" / "spatial" / f"{preset}.yaml")
 
 
-def test_resume_is_exact(tmp_path):
-    cfg = _cfg(tmp_path, "steps=8", "data.train_samples=8", "data.val_samples=4", "data.test_samples=4")
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_resume_is_exact(tmp_path, precision):
+    cfg = _cfg(tmp_path, "steps=8", "data.train_samples=8", "data.val_samples=4", "data.test_samples=4", f"precision={precision}")
     _write_cache(cfg)
     torch.manual_seed(123)
     full = pretrain(cfg, tmp_path / "full", progress=False)
@@ -187,6 +188,23 @@ def test_resume_is_exact(tmp_path):
         assert torch.equal(p, q), k
     strip = lambda rows: [{k: v for k, v in r.items() if k != "sec_per_step"} for r in rows]  # noqa: E731
     assert strip(read_metrics(tmp_path / "full")) == strip(read_metrics(tmp_path / "cut"))
+
+
+def test_bf16_steps_train_float32_weights_close_to_fp32(tmp_path):
+    """bf16 autocasts the step's matmuls (another loss curve) and keeps the weights float32."""
+    runs = {}
+    for precision in ("fp32", "bf16"):
+        cfg = _cfg(tmp_path, "steps=4", "data.train_samples=8", "data.val_samples=4", "data.test_samples=4", f"precision={precision}")
+        _write_cache(cfg)
+        torch.manual_seed(0)
+        pretrain(cfg, tmp_path / precision, progress=False)
+        runs[precision] = [r["loss"] for r in read_metrics(tmp_path / precision) if "loss" in r]
+        weights = load_spatial_encoder(tmp_path / precision / "checkpoint").state_dict().values()
+        assert all(w.dtype == torch.float32 for w in weights if w.is_floating_point())
+    assert runs["fp32"] != runs["bf16"] and all(np.isfinite(runs["bf16"]))
+    assert runs["bf16"][-1] == pytest.approx(runs["fp32"][-1], rel=0.1)
+    with pytest.raises(SavlaError, match="precision"):
+        config_lib.resolve(SpatialPretrainConfig, None, ["precision=fp16"])
 
 
 def test_thread_count_holds_for_the_run_only(tmp_path):

@@ -6,7 +6,8 @@ import pytest
 import torch
 
 from savla.errors import SavlaError
-from savla.utils.device import autocast, check_device, randint_on, randn_on, resolve_device, to_device
+from savla.utils.device import (check_device, cpu_has_native_bf16, precision_autocast, randint_on, randn_on, resolve_device,
+                                resolve_precision, to_device)
 
 
 def test_auto_and_cpu_resolve_on_this_machine() -> None:
@@ -55,10 +56,18 @@ def test_to_device_moves_tensors_only() -> None:
     assert to_device(batch, torch.device("cpu"))["x"] is batch["x"]
 
 
-def test_autocast_is_off_on_cpu() -> None:
+def test_precision_resolves_and_autocasts() -> None:
     lin = torch.nn.Linear(4, 4)
-    with autocast(torch.device("cpu"), bf16=True):
+    cpu = torch.device("cpu")
+    with precision_autocast("fp32", cpu):
         assert lin(torch.ones(1, 4)).dtype == torch.float32
+    with precision_autocast("bf16", cpu):
+        assert lin(torch.ones(1, 4)).dtype == torch.bfloat16
+    assert resolve_precision("fp32", cpu) == "fp32" and resolve_precision("bf16", torch.device("meta")) == "bf16"
+    assert resolve_precision("auto", torch.device("meta")) == "fp32"
+    assert resolve_precision("auto", cpu) == ("bf16" if cpu_has_native_bf16() else "fp32")
+    with pytest.raises(SavlaError, match="precision must be auto, fp32 or bf16"):
+        resolve_precision("fp16", cpu)
 
 
 @pytest.mark.parametrize("cls_path", ["savla.train.sft:SFTConfig", "savla.rl.config:RLConfig",

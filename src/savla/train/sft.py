@@ -50,7 +50,7 @@ from savla.models.pi05.config import Pi05Config
 from savla.models.policy import FlowPolicyBase, PolicyConfig
 from savla.train.sft_eval import evaluate_success
 from savla.train.sft_parallel import ShardedStep
-from savla.utils.device import check_device, cpu_has_native_bf16, resolve_device, to_device
+from savla.utils.device import check_device, precision_autocast, resolve_device, resolve_precision, to_device
 from savla.utils.cache_dir import cache_location
 from savla.utils.run_dir import MetricsLogger, prepare_run_dir
 from savla.utils.threads import torch_threads
@@ -225,29 +225,12 @@ class EMA:
 
 
 def step_precision(cfg: SFTConfig, device: torch.device) -> str:
-    """``cfg.precision`` with ``auto`` resolved for this machine and ``device``.
-
-    bf16 autocasts the training step's matmuls to bfloat16 (weights, gradients, optimiser and EMA
-    stay float32; attention and normalisation run in float32): about half the CPU seconds per step
-    where the CPU has bfloat16 units (AMX tiles on Intel Sapphire Rapids and later, AVX512-BF16 on
-    AMD Zen 4 and later), slower where it has none, hence auto = bf16 on a CPU only when its flags
-    list amx_bf16 or avx512_bf16, and on CUDA when the GPU supports bfloat16. Validation and
-    evaluation always run in float32.
-    """
-    if cfg.precision != "auto":
-        return cfg.precision
-    if device.type == "cuda":
-        return "bf16" if torch.cuda.is_available() and torch.cuda.is_bf16_supported() else "fp32"
-    if device.type != "cpu":
-        return "fp32"
-    return "bf16" if cpu_has_native_bf16() else "fp32"
+    """``cfg.precision`` with ``auto`` resolved for this machine and ``device``
+    (:func:`savla.utils.device.resolve_precision`); validation and evaluation run in float32."""
+    return resolve_precision(cfg.precision, device)
 
 
-def step_autocast(precision: str, device: torch.device) -> contextlib.AbstractContextManager:
-    """The training step's autocast context (a no-op for fp32)."""
-    if precision == "bf16":
-        return torch.autocast(device.type, dtype=torch.bfloat16)
-    return contextlib.nullcontext()
+step_autocast = precision_autocast  # the training step's autocast context (a no-op for fp32)
 
 
 def step_shards(cfg: SFTConfig, policy: FlowPolicyBase, params: dict[str, torch.nn.Parameter], precision: str,

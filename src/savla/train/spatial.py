@@ -22,7 +22,7 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -49,7 +49,7 @@ from savla.models.spatial.geometry import (
 )
 from savla.utils.atomic import atomic_dir, atomic_write_bytes, atomic_write_text
 from savla.utils.cache_dir import cache_location
-from savla.utils.device import autocast, check_device, resolve_device, to_device
+from savla.utils.device import check_device, precision_autocast, resolve_device, resolve_precision, to_device
 from savla.utils.run_dir import MetricsLogger, prepare_run_dir
 from savla.utils.threads import torch_threads
 
@@ -179,8 +179,10 @@ class SpatialPretrainConfig:
     device: str = "auto"
     """Where the model trains and is evaluated: auto (CUDA when available), cpu, cuda or cuda:N.
     Targets are computed on the CPU (float64 geometry) and copied over through pinned memory."""
-    bf16: bool = False
-    """bfloat16 autocast of the training forward pass on CUDA (CPU runs and evaluation stay float32)."""
+    precision: Literal["auto", "fp32", "bf16"] = "auto"
+    """Arithmetic of the training forward pass: bf16 autocasts its matmuls (weights, gradients and
+    optimiser stay float32); auto = bf16 on CPUs with bfloat16 units (AMX, AVX512-BF16) and on bf16
+    GPUs, else fp32 (:func:`savla.utils.device.resolve_precision`). Evaluation runs in float32."""
     seed: int = 0
     """Seed of initialisation and batch sampling."""
     tensorboard: bool = True
@@ -201,6 +203,8 @@ class SpatialPretrainConfig:
             raise ValueError("log_every and ckpt_every must be >= 1, eval_every >= 0")
         if self.num_threads < 0:
             raise ValueError("num_threads must be >= 0")
+        if self.precision not in ("auto", "fp32", "bf16"):
+            raise ValueError(f"precision must be auto, fp32 or bf16, got {self.precision!r}")
         check_device(self.device)
         if self.encoder.max_views < len(VIEW_KEYS):
             raise ValueError(f"encoder.max_views must be >= {len(VIEW_KEYS)} (agentview + wrist)")
@@ -651,6 +655,8 @@ def _pretrain(cfg: SpatialPretrainConfig, out: Path, resume: bool, progress: boo
     n_params = sum(p.numel() for p in model.encoder.parameters())
     log.info("encoder %.2fM params, %d train / %d val / %d test samples, steps %d..%d", n_params / 1e6, len(train), len(data["val"]), len(test), start, cfg.steps)
 
+    precision = resolve_precision(cfg.precision, device)
+    log.info("training step precision: %s", precision)
     bar = tqdm(range(start, cfg.steps), desc="spatial", disable=not progress, initial=start, total=cfg.steps)
     t0 = time.time()
     try:
@@ -659,7 +665,7 @@ def _pretrain(cfg: SpatialPretrainConfig, out: Path, resume: bool, progress: boo
             for group in opt.param_groups:
                 group["lr"] = lr
             images, tgt = make_batch(train, _batch_indices(cfg, step, len(train)), cfg.data.max_depth, device)
-            with autocast(device, cfg.bf16):
+            with precision_autocast(precision, device):
                 loss, parts = spatial_losses(model(images), tgt, w_points=cfg.w_points, w_pose=cfg.w_pose, w_world=cfg.w_world)
             opt.zero_grad(set_to_none=True)
             loss.backward()

@@ -81,14 +81,31 @@ def to_device(batch: Mapping[str, Any], device: torch.device) -> dict[str, Any]:
     return out
 
 
-@contextlib.contextmanager
-def autocast(device: torch.device, bf16: bool) -> Iterator[None]:
-    """bfloat16 autocast of the forward passes inside, on CUDA only (CPU runs stay in float32)."""
-    if bf16 and device.type == "cuda":
-        with torch.autocast("cuda", dtype=torch.bfloat16):
-            yield
-    else:
-        yield
+def resolve_precision(precision: str, device: torch.device) -> str:
+    """A training step's ``precision`` (auto, fp32 or bf16) with ``auto`` resolved for this machine.
+
+    bf16 autocasts the step's matmuls to bfloat16 (weights, gradients and optimiser state stay
+    float32): about half the CPU seconds per step where the CPU has bfloat16 units (AMX tiles on
+    Intel Sapphire Rapids and later, AVX512-BF16 on AMD Zen 4 and later), slower where it has none,
+    hence auto = bf16 on a CPU only when :func:`cpu_has_native_bf16`, and on CUDA when the GPU
+    supports bfloat16. Evaluation always runs in float32.
+    """
+    if precision not in ("auto", "fp32", "bf16"):
+        raise SavlaError(f"precision must be auto, fp32 or bf16, got {precision!r}")
+    if precision != "auto":
+        return precision
+    if device.type == "cuda":
+        return "bf16" if torch.cuda.is_available() and torch.cuda.is_bf16_supported() else "fp32"
+    if device.type != "cpu":
+        return "fp32"
+    return "bf16" if cpu_has_native_bf16() else "fp32"
+
+
+def precision_autocast(precision: str, device: torch.device) -> contextlib.AbstractContextManager:
+    """The autocast context of a resolved precision (a no-op for fp32)."""
+    if precision == "bf16":
+        return torch.autocast(device.type, dtype=torch.bfloat16)
+    return contextlib.nullcontext()
 
 
 def cpu_flags() -> set[str]:
