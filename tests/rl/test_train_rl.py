@@ -96,6 +96,10 @@ def test_train_rl_smoke_then_kill_and_resume_is_exact(tiny_policy: Path, tmp_pat
     assert "(iteration 2)" in longer.stderr
     assert _comparable(short) == a
     assert "iterations: 3\n" in (short / "config.yaml").read_text()  # a later plain --resume keeps the new length
+    shorter = subprocess.run(_cmd("--out", str(short), "--resume", "iterations=2"), cwd=ROOT, env=_env(),
+                             capture_output=True, text=True, timeout=180)
+    assert shorter.returncode == 2 and "has done 3 iterations" in shorter.stderr
+    assert "iterations: 3\n" in (short / "config.yaml").read_text()  # nothing rewritten
 
 
 def test_resume_overrides_only_what_leaves_the_run_unchanged(tmp_path: Path) -> None:

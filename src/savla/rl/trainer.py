@@ -264,6 +264,9 @@ def start_run(cfg: RLConfig, saved_cfg: RLConfig, init: str | Path | None, out: 
         if ckpt is None:
             raise SavlaError(f"nothing to resume in '{out}' (no checkpoints/latest); run without --resume")
         policy, heads, state, start = load_rl_checkpoint(ckpt, device=cfg.device)
+        if cfg.iterations < start:
+            raise SavlaError(f"the run in '{out}' has done {start} iterations, more than iterations={cfg.iterations}; "
+                             f"resume with iterations >= {start} (or without the override)")
         policy_env = read_env_config(ckpt)
         log.info("resuming from %s (iteration %d)", ckpt, start)
     else:
