@@ -15,24 +15,13 @@ import torch
 from savla.errors import SavlaError
 from savla.eval.fusion_view import explain_fusion
 from savla.models.checkpoint import save_policy
-from savla.models.policy import FlowMatchingPolicy
-from savla.models.spatial import save_spatial
-from tests.models.policy_helpers import IMG, fake_obs, tiny_config, tiny_policy, tiny_spatial_encoder
+from tests.models.policy_helpers import fake_obs, tiny_fused_policy, tiny_policy
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def _fused(tmp_path: Path, gate: float) -> FlowMatchingPolicy:
-    save_spatial(tiny_spatial_encoder(seed=0), tmp_path / "enc")
-    torch.manual_seed(0)
-    policy = FlowMatchingPolicy(tiny_config(fusion="on", spatial_checkpoint=str(tmp_path / "enc")))
-    with torch.no_grad():
-        policy.fusion.gate.fill_(gate)
-    return policy.eval()
-
-
 def test_a_closed_gate_contributes_nothing_and_an_open_one_does(tmp_path: Path) -> None:
-    policy = _fused(tmp_path, 0.0)
+    policy = tiny_fused_policy(tmp_path, 0.0)
     closed = explain_fusion(policy, fake_obs(1))
     v = len(policy.cfg.views)
     assert closed.attention.shape[0] == closed.attention.shape[2] == v
@@ -51,7 +40,7 @@ def test_a_plain_policy_is_a_one_line_error() -> None:
 
 
 def test_cli_draws_the_figure_and_prints_the_summary(tmp_path: Path) -> None:
-    save_policy(_fused(tmp_path, 0.3), tmp_path / "ckpt")
+    save_policy(tiny_fused_policy(tmp_path, 0.3), tmp_path / "ckpt")
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
            "PYTHONPATH": os.pathsep.join([str(ROOT / "src"), os.environ.get("PYTHONPATH", "")])}
     out = tmp_path / "fusion.png"

@@ -16,9 +16,7 @@ import torch
 from savla.errors import SavlaError
 from savla.eval.token_probe import TARGETS, probe_r2, stage_tokens
 from savla.models.checkpoint import save_policy
-from savla.models.policy import FlowMatchingPolicy
-from savla.models.spatial import save_spatial
-from tests.models.policy_helpers import fake_obs, tiny_config, tiny_policy, tiny_spatial_encoder
+from tests.models.policy_helpers import fake_obs, tiny_fused_policy, tiny_policy
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -37,17 +35,8 @@ def test_probe_reads_a_linear_target_and_not_noise() -> None:
         probe_r2(x[:6], linear[:6, None])
 
 
-def _fused(tmp_path: Path, gate: float) -> FlowMatchingPolicy:
-    save_spatial(tiny_spatial_encoder(seed=0), tmp_path / "enc")
-    torch.manual_seed(0)
-    policy = FlowMatchingPolicy(tiny_config(fusion="on", spatial_checkpoint=str(tmp_path / "enc")))
-    with torch.no_grad():
-        policy.fusion.gate.fill_(gate)
-    return policy.eval()
-
-
 def test_stages_of_a_fused_and_a_plain_policy(tmp_path: Path) -> None:
-    policy = _fused(tmp_path, 0.0)
+    policy = tiny_fused_policy(tmp_path, 0.0)
     batch = policy.preprocess(fake_obs(3))
     closed = stage_tokens(policy, batch)
     assert set(closed) == {"visual", "fused", "spatial", "prefix"}
@@ -64,7 +53,7 @@ def test_stages_of_a_fused_and_a_plain_policy(tmp_path: Path) -> None:
 
 
 def test_cli_prints_r2_per_stage_and_target(tmp_path: Path) -> None:
-    save_policy(_fused(tmp_path, 0.3), tmp_path / "ckpt")
+    save_policy(tiny_fused_policy(tmp_path, 0.3), tmp_path / "ckpt")
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
            "PYTHONPATH": os.pathsep.join([str(ROOT / "src"), os.environ.get("PYTHONPATH", "")])}
     out = tmp_path / "probe.json"

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import torch
 
 from savla.models.policy import FlowMatchingPolicy, PolicyConfig
-from savla.models.spatial import SpatialEncoder, SpatialEncoderConfig
+from savla.models.spatial import SpatialEncoder, SpatialEncoderConfig, save_spatial
 
 IMG = 32
 
@@ -32,6 +34,16 @@ def tiny_policy(seed: int = 0, **overrides: object) -> FlowMatchingPolicy:
     spatial = tiny_spatial_encoder(seed) if cfg.fusion == "on" else None
     torch.manual_seed(seed)
     return FlowMatchingPolicy(cfg, spatial_encoder=spatial)
+
+
+def tiny_fused_policy(folder: Path, gate: float) -> FlowMatchingPolicy:
+    """A tiny fused policy in eval mode whose gate is ``gate`` on every channel; its encoder is saved in ``folder/enc``."""
+    save_spatial(tiny_spatial_encoder(seed=0), folder / "enc")
+    torch.manual_seed(0)
+    policy = FlowMatchingPolicy(tiny_config(fusion="on", spatial_checkpoint=str(folder / "enc")))
+    with torch.no_grad():
+        policy.fusion.gate.fill_(gate)
+    return policy.eval()
 
 
 def fake_obs(batch: int, seed: int = 0, size: int = IMG) -> dict[str, object]:
