@@ -56,6 +56,15 @@ def test_quickstart_runs_every_stage_then_reuses_them(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["timings"] == timings  # the wall times each stage was computed in, not its lookup
     assert sorted(summary["reused"]) == sorted(timings)
+    # a kept checkpoint by name: the RL stage is reused and that checkpoint evaluated (here the last one, so
+    # its evaluations are reused too); a name the stage does not keep is a one-line error
+    named, log = _run(out, "rl_checkpoint=iter_000001")
+    assert "evaluating the RL checkpoint iter_000001" in log and named["success_after"] == first["success_after"]
+    cmd = [sys.executable, "-m", "savla.cli.main", "quickstart", "--config", str(ROOT / "configs/quickstart/smoke.yaml"),
+           f"out_dir={out}", f"spatial_preset={ROOT / 'configs/spatial/quick.yaml'}", f"sft_preset={ROOT / 'configs/sft/quick.yaml'}",
+           f"rl_preset={ROOT / 'configs/rl/scan_dense.yaml'}", "rl_checkpoint=iter_000009"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    assert proc.returncode == 2 and "keeps no checkpoint 'iter_000009' (kept: iter_000001)" in proc.stderr
     assert f"| sft | {timings['sft']} (reused) |" in Path(second["report"]).read_text()
     assert second["success_before"] == first["success_before"]
     assert second["success_after"] == first["success_after"]

@@ -18,13 +18,14 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import shutil
 import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 from savla import config as config_lib
 from savla.data.collect import collect_demos
@@ -77,9 +78,11 @@ class QuickstartConfig:
     """Diff over ``rl_preset`` (an RLConfig mapping, e.g. ``rl.iterations=25``): 35 iterations of 48 envs x 100 steps
     with the preset's KL-adaptive step, each update beside the next rollout (its lag handled by the proximal
     ratio; about 15 s per iteration on 2 quiet AMD EPYC cores, 10 s on the Intel kind; docs/results/performance.md)."""
-    rl_checkpoint: Literal["last", "best"] = "last"
-    """The RL policy evaluated "after": the run's last checkpoint, or its best one by the training plays
-    of each checkpoint's window of iterations (``rollout/start_success_rate``; never by an evaluation)."""
+    rl_checkpoint: str = "last"
+    """The RL policy evaluated "after": ``last`` (the run's last checkpoint), ``best`` (its best one by the
+    training plays of each checkpoint's window of iterations, ``rollout/start_success_rate``; never by an
+    evaluation) or a kept checkpoint by name, e.g. ``iter_000240`` (a finished quickstart run again with it
+    reuses its RL stage and evaluates that checkpoint)."""
     rl_perturb: list[str] = field(default_factory=lambda: ["none"])  # training cells of the RL starts
     train_starts: int = 12  # pinned RL starts per task and cell
     plays: int = 3  # evaluation plays of every training start (each with its own flow noise)
@@ -102,6 +105,8 @@ class QuickstartConfig:
             raise ValueError("videos must be >= 0")
         if not self.rl_perturb:
             raise ValueError("rl_perturb must name at least one cell (e.g. [none])")
+        if not re.fullmatch(r"last|best|iter_\d{6}", self.rl_checkpoint):
+            raise ValueError(f"rl_checkpoint must be last, best or a checkpoint name like iter_000240, got {self.rl_checkpoint!r}")
         config_lib.check_choices(self)
 
 
@@ -271,9 +276,17 @@ def _train_or_resume(rl_cfg: Any, sft_ckpt: str, run: Path) -> dict[str, Any]:
 
 
 def chosen_rl_checkpoint(rl: dict[str, Any], which: str) -> str:
-    """The RL stage's checkpoint that ``rl_checkpoint`` names (``last`` or ``best``)."""
+    """The RL stage's checkpoint that ``rl_checkpoint`` names (``last``, ``best`` or ``iter_NNNNNN``)."""
     if which == "last":
         return str(rl["checkpoint"])
+    if which.startswith("iter_"):
+        folder = Path(rl["checkpoint"]).parent
+        if not (folder / which).is_dir():
+            kept = sorted(p.name for p in folder.glob("iter_*") if p.is_dir())
+            raise SavlaError(f"the RL stage keeps no checkpoint '{which}' (kept: {', '.join(kept) or 'none'}); "
+                             "pick one of those, or rl_checkpoint=last / best")
+        log.info("evaluating the RL checkpoint %s", which)
+        return str(folder / which)
     if not rl.get("best_checkpoint"):
         raise SavlaError("this RL stage records no best checkpoint (computed by an older savla); delete its folder "
                          "under OUT/stages/rl to rerun it, or set rl_checkpoint=last")
