@@ -31,6 +31,11 @@ from typing import Any
 
 import numpy as np
 import torch
+from sklearn.linear_model import RidgeCV
+from sklearn.metrics import r2_score
+from sklearn.model_selection import KFold, cross_val_predict
+from sklearn.pipeline import make_pipeline
+from sklearn.preprocessing import StandardScaler
 from tqdm import tqdm
 
 from savla import envs
@@ -122,12 +127,6 @@ def collect_probe_data(
 def probe_r2(features: np.ndarray, targets: np.ndarray, folds: int = 5, seed: int = 0) -> np.ndarray:
     """Held-out R^2 per target of a standardised ridge read-out of ``features`` (N, F), (N, T) -> (T,).
     A target that does not vary has no R^2 (NaN)."""
-    from sklearn.linear_model import RidgeCV
-    from sklearn.metrics import r2_score
-    from sklearn.model_selection import KFold, cross_val_predict
-    from sklearn.pipeline import make_pipeline
-    from sklearn.preprocessing import StandardScaler
-
     if len(features) < 2 * folds:
         raise SavlaError(f"a {folds}-fold probe needs at least {2 * folds} episodes, got {len(features)}; raise --samples")
     model = make_pipeline(StandardScaler(), RidgeCV(alphas=ALPHAS, alpha_per_target=True))
