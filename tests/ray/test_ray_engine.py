@@ -109,8 +109,10 @@ def _assert_close_to(reference: list[dict[str, Any]], run: list[dict[str, Any]],
                 assert math.isfinite(b[key]), key
                 # a gradient norm sums the squares of every weight's gradient, each rounded differently when
                 # scored in half batches, and its iteration-3 value follows two updated policies: seen
-                # 1.05e-3 apart in one of several runs; the losses, KL and ratios keep 1e-3.
-                rel = 1e-2 if key.startswith("train/grad_norm") else 1e-3
+                # 1.05e-3 apart in one of several runs; the explained variance divides the values' error by
+                # the returns' variance, small in 5-step smoke episodes (EV about -2.7), so it magnifies the
+                # same rounding: seen 1.6e-3 apart; the losses, KL and ratios keep 1e-3.
+                rel = 1e-2 if key.startswith("train/grad_norm") or key == "train/explained_variance" else 1e-3
                 assert b[key] == pytest.approx(va, rel=rel, abs=abs_tol), key
             else:
                 assert b[key] == va, key
