@@ -106,6 +106,17 @@ def test_the_long_rl_preset_is_the_measured_recipe():
     assert (cfg.rl_checkpoint, cfg.heldout_starts, cfg.train_starts, cfg.plays) == ("best", 24, 12, 3)
 
 
+def test_the_480_iteration_preset_is_long_rl_run_longer():
+    """configs/quickstart/rl_480.yaml is the long_rl recipe with 480 iterations (the runs of docs/results/rl.md)."""
+    from savla.experiments.quickstart import QuickstartConfig, rl_config
+
+    long, full = (config_lib.resolve(QuickstartConfig, ROOT / f"configs/quickstart/{name}.yaml") for name in ("long_rl", "rl_480"))
+    a, b = rl_config(long), rl_config(full)
+    assert (b.iterations, b.keep_checkpoints) == (480, 49)
+    assert config_lib.to_dict(b) == {**config_lib.to_dict(a), "iterations": 480, "keep_checkpoints": 49}
+    assert config_lib.to_dict(full) == {**config_lib.to_dict(long), "rl": config_lib.to_dict(full)["rl"]}
+
+
 def test_an_interrupted_rl_stage_goes_on_from_its_newest_checkpoint(tmp_path):
     """A quickstart started again after its RL stage was killed resumes that run (same numbers as an
     uninterrupted one) instead of training from the SFT policy again."""
