@@ -1,5 +1,6 @@
 # Spatial-encoder pretraining, the preset whose checkpoint the policy loads
-# (runs/spatial/default/checkpoint). About 50 min on one CPU thread at 64x64 (5 min of it rendering).
+# (runs/spatial/default/checkpoint). 8000 steps: about 47 min of one CPU thread at 64x64 on the AVX512-BF16
+# kind (2,793 CPU seconds, 3 min of them rendering; docs/results/spatial_encoder.md).
 # Unlisted keys keep the defaults of SpatialPretrainConfig (src/savla/train/spatial.py).
 encoder:
   image_size: 64
@@ -15,7 +16,7 @@ data:
   test_samples: 300    # other scenes and held-out azimuth bands
   azimuth_deg: 105     # +-105 deg, past the +-75 of the camera perturbations; the held-out bands
                        # [-60, -45), [0, 15), [60, 75) then lie inside the trained range
-steps: 2800
+steps: 8000         # 2800 until 2026-12-24: every test metric still fell there; by 8000 they flatten
 batch_size: 16
 lr: 1.0e-3
 warmup_steps: 50
