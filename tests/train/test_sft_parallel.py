@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from savla.models.policy import FlowMatchingPolicy, PolicyConfig
-from savla.train.sft import step_autocast
+from savla.utils.device import precision_autocast
 from savla.train.sft_parallel import ShardedStep, row_shards, shard_weights
 
 CPU = torch.device("cpu")
@@ -36,7 +36,7 @@ def _batch(b: int = 10) -> dict:
 
 def _whole_batch(policy: FlowMatchingPolicy, batch: dict, precision: str) -> tuple[float, list[torch.Tensor]]:
     torch.manual_seed(5)
-    with step_autocast(precision, CPU):
+    with precision_autocast(precision, CPU):
         loss, _ = policy.loss(batch)
     params = policy.sft_parameters()
     return float(loss.detach()), list(torch.autograd.grad(loss, params))
@@ -46,7 +46,7 @@ def _sharded(policy: FlowMatchingPolicy, batch: dict, precision: str, threads: i
     params = policy.sft_parameters()
     for p in params:
         p.grad = None
-    step = ShardedStep(policy, params, threads, lambda: step_autocast(precision, CPU))
+    step = ShardedStep(policy, params, threads, lambda: precision_autocast(precision, CPU))
     try:
         torch.manual_seed(5)
         loss = step.gradients(batch)

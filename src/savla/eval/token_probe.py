@@ -73,9 +73,11 @@ def stage_tokens(policy: FlowMatchingPolicy, batch: dict[str, Any]) -> dict[str,
     """The tokens of each stage for a batch of observations, each flattened to (B, F)."""
     captured: dict[str, torch.Tensor] = {}
     hooks = [policy.vis_proj.register_forward_hook(lambda _m, _a, out: captured.__setitem__("visual", out))]
-    if policy.fusion is not None:
-        hooks.append(policy.fusion.register_forward_hook(lambda _m, _a, out: captured.__setitem__("fused_grid", out)))
-        hooks.append(policy.fusion.global_proj.register_forward_hook(lambda _m, _a, out: captured.__setitem__("fused_glob", out)))
+    if policy.fusion is not None:  # the spatial tokens as the prefix receives them: no second encoder pass
+        hooks.append(policy.fusion.register_forward_hook(
+            lambda _m, args, out: captured.update(fused_grid=out, spatial_grid=args[1])))
+        hooks.append(policy.fusion.global_proj.register_forward_hook(
+            lambda _m, args, out: captured.update(fused_glob=out, spatial_glob=args[0])))
     try:
         prefix = policy.encode_prefix(batch)
     finally:
@@ -86,8 +88,7 @@ def stage_tokens(policy: FlowMatchingPolicy, batch: dict[str, Any]) -> dict[str,
     n_image = captured["visual"][0].numel() // captured["visual"].shape[-1]  # V*N visual tokens
     if policy.fusion is not None:
         out["fused"] = torch.cat([captured["fused_grid"].reshape(b, -1), captured["fused_glob"].reshape(b, -1)], dim=1)
-        grid, glob = policy.spatial_tokens(batch["images"])
-        out["spatial"] = torch.cat([grid.reshape(b, -1), glob.reshape(b, -1)], dim=1)
+        out["spatial"] = torch.cat([captured["spatial_grid"].reshape(b, -1), captured["spatial_glob"].reshape(b, -1)], dim=1)
         n_image += captured["fused_glob"][0].numel() // captured["fused_glob"].shape[-1]  # + V*G global tokens
     out["prefix"] = prefix.tokens[:, :n_image].reshape(b, -1)  # the image and global positions (language varies in length)
     return {k: v.float().cpu() for k, v in out.items()}

@@ -230,8 +230,6 @@ def step_precision(cfg: SFTConfig, device: torch.device) -> str:
     return resolve_precision(cfg.precision, device)
 
 
-step_autocast = precision_autocast  # the training step's autocast context (a no-op for fp32)
-
 
 def step_shards(cfg: SFTConfig, policy: FlowPolicyBase, params: dict[str, torch.nn.Parameter], precision: str,
                 device: torch.device) -> ShardedStep | None:
@@ -253,7 +251,7 @@ def step_shards(cfg: SFTConfig, policy: FlowPolicyBase, params: dict[str, torch.
         log.info("step_threads=%d applies to CPU training; the step on %s runs in one thread", cfg.step_threads, device)
         return None
     log.info("training step split over %d threads", cfg.step_threads)
-    return ShardedStep(policy, list(params.values()), cfg.step_threads, lambda: step_autocast(precision, device))
+    return ShardedStep(policy, list(params.values()), cfg.step_threads, lambda: precision_autocast(precision, device))
 
 
 def _rng_state(gen: torch.Generator) -> dict[str, Any]:
@@ -357,7 +355,7 @@ def run_sft(
                 with contextlib.nullcontext() if shards is None else torch_threads(1):
                     batch = to_device(data.sample(cfg.batch_size, gen), device)
                     if shards is None:  # the whole batch in this thread
-                        with step_autocast(precision, device):
+                        with precision_autocast(precision, device):
                             loss, _ = policy.loss(batch)
                         opt.zero_grad(set_to_none=True)
                         loss.backward()

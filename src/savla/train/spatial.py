@@ -28,7 +28,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from savla.config import check_choice, to_dict
+from savla.config import check_choice, check_choices, to_dict
 from savla.envs import SUITES, list_tasks, make_env
 from savla.errors import SavlaError
 from savla.models.spatial import (
@@ -203,8 +203,7 @@ class SpatialPretrainConfig:
             raise ValueError("log_every and ckpt_every must be >= 1, eval_every >= 0")
         if self.num_threads < 0:
             raise ValueError("num_threads must be >= 0")
-        if self.precision not in ("auto", "fp32", "bf16"):
-            raise ValueError(f"precision must be auto, fp32 or bf16, got {self.precision!r}")
+        check_choices(self)  # precision
         check_device(self.device)
         if self.encoder.max_views < len(VIEW_KEYS):
             raise ValueError(f"encoder.max_views must be >= {len(VIEW_KEYS)} (agentview + wrist)")

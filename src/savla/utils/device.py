@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import re
-from collections.abc import Iterator, Mapping
+from collections.abc import Mapping
 from typing import Any
 
 import torch
@@ -85,8 +85,9 @@ def resolve_precision(precision: str, device: torch.device) -> str:
     """A training step's ``precision`` (auto, fp32 or bf16) with ``auto`` resolved for this machine.
 
     bf16 autocasts the step's matmuls to bfloat16 (weights, gradients and optimiser state stay
-    float32): about half the CPU seconds per step where the CPU has bfloat16 units (AMX tiles on
-    Intel Sapphire Rapids and later, AVX512-BF16 on AMD Zen 4 and later), slower where it has none,
+    float32): fewer CPU seconds per step where the CPU has bfloat16 units (AMX tiles on Intel
+    Sapphire Rapids and later, AVX512-BF16 on AMD Zen 4 and later; about half for SFT, 16% for the
+    small spatial encoder: docs/results), slower where it has none,
     hence auto = bf16 on a CPU only when :func:`cpu_has_native_bf16`, and on CUDA when the GPU
     supports bfloat16. Evaluation always runs in float32.
     """
