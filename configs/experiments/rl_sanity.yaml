@@ -37,6 +37,28 @@ scales:
     curve_every: 10
     few_shot_eval: true
     eval: {perturb: "none", curve_perturb: "none", samples_per_cell: 12, epochs: 1, num_envs: 8, max_steps: 100, videos: 1, few_shot_repeats: 3}
+  # goal A at full length: the quickstart's long recipe (configs/quickstart/rl_480.yaml: 480 overlapped
+  # iterations, KL target 0.5 -> 0.15 over the first 120) on the quickstart's 48 pinned starts, with its
+  # evaluation sizes (3 plays of each training start, 24 held-out starts per task). Trains its own
+  # under-trained fused SFT policy as `savla quickstart --from-scratch` does (a third of a 3000-step
+  # schedule); `fused_sft_checkpoint=assets/quickstart/policy` starts from the shipped policy instead
+  # (the runs of docs/results/rl.md). About 54 CPU-minutes of RL per seed.
+  long:
+    seeds: [0]
+    tasks: [left-cube-plate, right-cube-tray, between-cube-plate, can-left-plate]
+    demo_episodes: 240
+    spatial_preset: configs/spatial/quick.yaml
+    sft: {steps: 3000, stop_after: 1000, warmup_steps: 200, val_every: 500, ckpt_every: 500, final_eval_episodes: 0}
+    rl:
+      iterations: 480
+      checkpoint_every: 10
+      keep_checkpoints: 49
+      rollout: {num_envs: 48, max_steps: 100, perturb: [none], train_subset: 12}
+      engine: {overlap_update: true}
+      ppo: {desired_kl_end: 0.15, desired_kl_iterations: 120}
+    curve_every: 0
+    few_shot_eval: true
+    eval: {perturb: "none", samples_per_cell: 24, epochs: 1, num_envs: 4, max_steps: 100, videos: 2, few_shot_repeats: 3}
   full:
     seeds: [0, 1, 2]
     tasks: []

@@ -126,3 +126,30 @@ def test_a_bad_diff_is_a_one_line_error_at_load(tmp_path, yaml_edit, overrides, 
     with pytest.raises(SavlaError, match=match) as err:
         load_experiment(_write(tmp_path, text), "quick", overrides)
     assert "\n" not in str(err.value)
+
+
+def _without(d: dict, *keys: str) -> dict:
+    return {k: v for k, v in d.items() if k not in keys}
+
+
+def test_the_long_scales_run_the_480_iteration_recipe_of_the_quickstart():
+    """rl_sanity's and scan_few_shot's long scales train exactly the RL of configs/quickstart/rl_480.yaml
+    (the recipe that met "RL where success exists"), apart from what each experiment fixes: the seed,
+    TensorBoard, and for scan_few_shot the perturbed training cells and the demo term beside PPO."""
+    from savla import config as config_lib
+    from savla.experiments.pipeline import rl_config
+    from savla.experiments.quickstart import QuickstartConfig
+    from savla.experiments.quickstart import rl_config as quickstart_rl_config
+
+    recipe = config_lib.to_dict(quickstart_rl_config(config_lib.resolve(QuickstartConfig, ROOT / "configs/quickstart/rl_480.yaml")))
+    sanity = load_experiment(_path("rl_sanity"), "long")
+    a = config_lib.to_dict(rl_config(sanity, sanity.arms[0], 0))
+    assert _without(a, "seed", "tensorboard") == _without(recipe, "seed", "tensorboard")
+
+    few = load_experiment(_path("scan_few_shot"), "long")
+    b = config_lib.to_dict(rl_config(few, few.arms[0], 0))
+    assert b["rollout"]["perturb"] == ["none", "camera:3", "robot_init:3", "layout:3"] and b["rollout"]["train_subset"] == 3
+    assert b["demo_loss"]["coef"] > 0 and few.run.rl_demo_perturb == ["robot_init:3"]
+    b["rollout"].update(perturb=recipe["rollout"]["perturb"], train_subset=recipe["rollout"]["train_subset"])
+    assert _without(b, "seed", "tensorboard", "demo_loss") == _without(recipe, "seed", "tensorboard", "demo_loss")
+    assert few.run.eval.samples_per_cell * len(few.run.tasks) * 10 >= 240  # camera and robot_init levels 1-5

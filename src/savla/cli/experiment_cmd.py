@@ -10,14 +10,16 @@ from pathlib import Path
 
 
 def _options(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--scale", default=None, help="smoke (end to end in a few minutes: the wiring), quick (CPU minutes, the default) or full (the method's protocol)")
+    parser.add_argument("--scale", default=None, help="smoke (end to end in a few minutes: the wiring), quick (CPU minutes, the default), full (the method's "
+                        "protocol) or another scale the experiment's file defines (rl_sanity and scan_few_shot: long, "
+                        "the 480-iteration RL recipe)")
     parser.add_argument("--out", default=None, help="run folder (default: runs/experiments/NAME/SCALE)")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     parser = sub.add_parser(
-        "experiment", help="run an experiment (rq1_fusion_zero_shot, rq2_reward_density, rq3_scan, ablation, noise_comparison)",
-        usage="savla experiment NAME [--scale smoke|quick|full] [--out DIR] [key=value ...]",
+        "experiment", help="run an experiment (rq1_fusion_zero_shot, rq2_reward_density, rq3_scan, ablation, noise_comparison, rl_sanity, scan_few_shot)",
+        usage="savla experiment NAME [--scale smoke|quick|full|long] [--out DIR] [key=value ...]",
     )
     parser.add_argument("name", help="experiment name (configs/experiments/NAME.yaml) or a path to such a YAML file")
     _options(parser)
