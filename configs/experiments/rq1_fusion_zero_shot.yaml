@@ -1,6 +1,6 @@
 # RQ1: does Spatial Token Fusion make the SFT policy more robust, zero-shot, to view and
 # initial-state shifts? Two SFT policies that differ only in `policy.fusion`, no RL.
-# `savla experiment rq1_fusion_zero_shot --scale quick|full [sft_checkpoint=DIR fused_sft_checkpoint=DIR]`
+# `savla experiment rq1_fusion_zero_shot --scale quick|full|long [sft_checkpoint=DIR fused_sft_checkpoint=DIR]`
 title: "RQ1: Spatial Token Fusion, zero-shot (SFT only)"
 description: >
   SFT without and with spatial token fusion, evaluated zero-shot on camera-viewpoint (View) and
@@ -30,6 +30,19 @@ scales:
     spatial_preset: configs/spatial/quick.yaml
     sft: {steps: 800, batch_size: 32, warmup_steps: 100, val_every: 0, ckpt_every: 400, final_eval_episodes: 0}
     eval: {perturb: "camera:1-5,robot_init:1-5", samples_per_cell: 2, epochs: 1, num_envs: 2, max_steps: 80, videos: 2}
+  # Table 1 with training seeds: each seed trains its own plain and fused SFT policy (sft_per_seed) on the
+  # same 480 demos of the quick tasks, to convergence (5000 steps, the scan_few_shot long scale's SFT, so
+  # its seed-0 fused policy is that stage), and both play the same 240 zero-shot episodes per seed
+  # (6 samples per task and camera / robot_init level). The report pairs fusion against no fusion.
+  # Pass the encoder to fuse: spatial_checkpoint=runs/spatial/default/checkpoint (configs/spatial/default.yaml).
+  long:
+    seeds: [0, 1, 2]
+    sft_per_seed: true
+    tasks: [left-cube-plate, right-cube-tray, between-cube-plate, can-left-plate]
+    demo_episodes: 480
+    spatial_preset: configs/spatial/default.yaml
+    sft: {steps: 5000, warmup_steps: 200, ema_decay: 0.995, val_every: 1000, ckpt_every: 500, final_eval_episodes: 10}
+    eval: {perturb: "camera:1-5,robot_init:1-5", samples_per_cell: 6, epochs: 1, num_envs: 4, max_steps: 100, videos: 2}
   full:
     seeds: [0, 1]
     tasks: []                 # all 12 tasks

@@ -180,6 +180,7 @@ def build_experiment_report(run_dir: str | Path) -> Path:
         family_table(zero, families),
         _overall_table(zero),
     ]
+    lines += _against_first_arm_section(results)
     few = {a["name"]: a["few_shot"] for a in summ["arms"] if "few_shot" in a}
     if few:
         lines += ["## Few-shot (RL training subset) vs zero-shot (held-out), final checkpoint", "",
@@ -211,6 +212,25 @@ def build_experiment_report(run_dir: str | Path) -> Path:
     atomic_write_text(report, "\n".join(lines) + "\n")
     atomic_write_text(run_dir / "report.json", json.dumps(summ, indent=1))
     return report
+
+
+def _against_first_arm_section(results: Mapping[str, Any]) -> list[str]:
+    """Each later arm against the first on the very same zero-shot episodes (all seeds pooled)."""
+    paired = results.get("against_first_arm") or {}
+    if not paired:
+        return []
+    first = results["arms"][0]["name"]
+    lines = [f"## Paired against {first}, zero-shot (same episodes, seeds pooled)", "",
+             "Exact sign test over the episodes where exactly one of the two succeeds; 95% Wilson intervals.", "",
+             f"| Method | cells | {first} % | this arm % | difference (points) | better / worse | p | episodes |",
+             "|---|---|---|---|---|---|---|---|"]
+    for name, cells in paired.items():
+        for cell, c in cells.items():
+            diff = 100 * (c["success_after"] - c["success_before"])
+            lines.append(f"| {name} | {cell} | {_pct(c['success_before'])} {ci_text(c['ci95_before'])} | "
+                         f"{_pct(c['success_after'])} {ci_text(c['ci95_after'])} | {diff:+.1f} | {c['better']} / {c['worse']} | "
+                         f"{c['p_value']:.2g} | {c['episodes']} |")
+    return lines + [""]
 
 
 def _provenance(results: Mapping[str, Any]) -> list[str]:

@@ -125,6 +125,9 @@ class ScaleConfig:
     collected here as a cached stage; empty = no such demos."""
     rl_demo_episodes: int = 0
     """Expert episodes collected per ``rl_demo_perturb`` cell (balanced over the tasks)."""
+    sft_per_seed: bool = False
+    """Train the SFT policies once per seed, each with that seed as its SFT seed (training seeds, as
+    Table 1 needs), instead of once for every seed (then the seeds are RL and evaluation seeds only)."""
     curve_every: int = 0
     """Evaluate RL checkpoints every this many iterations (0 = only the final policy)."""
     few_shot_eval: bool = False
@@ -189,6 +192,9 @@ class ExperimentConfig:
         for fam in self.table_families:
             config_lib.check_choice("table_families entries", fam, ("none", *PERTURBATION_FAMILIES))
         plain = [a.name for a in self.arms if not a.rl_preset]
+        if self.run.sft_per_seed and (self.sft_checkpoint or self.fused_sft_checkpoint):
+            raise ValueError("run.sft_per_seed trains an SFT policy per seed; it cannot start from a given "
+                             "sft_checkpoint / fused_sft_checkpoint (drop one of the two)")
         if self.run.eval.noise == "policy" and plain:
             raise ValueError(f"run.eval.noise=policy samples each RL run's noise, but arm '{plain[0]}' has no rl_preset "
                              "(an SFT policy has no exploration noise); use noise=ode")

@@ -67,8 +67,9 @@ def check_sft_checkpoint(path: str, kind: str) -> None:
     checkpoint_id(path)
 
 
-def sft_policies(cfg: ExperimentConfig, stages: Stages) -> dict[str, str]:
-    """The checkpoint of each SFT policy the arms need (``plain`` / ``fused``): given, or trained here."""
+def sft_policies(cfg: ExperimentConfig, stages: Stages, seed: int | None = None) -> dict[str, str]:
+    """The checkpoint of each SFT policy the arms need (``plain`` / ``fused``): given, or trained here
+    (with ``seed``: trained with that SFT seed, for ``run.sft_per_seed``)."""
     needed = sorted({a.policy for a in cfg.arms})
     given = {"plain": cfg.sft_checkpoint, "fused": cfg.fused_sft_checkpoint}
     out = {k: given[k] for k in needed if given[k]}
@@ -83,7 +84,7 @@ def sft_policies(cfg: ExperimentConfig, stages: Stages) -> dict[str, str]:
         tasks, cfg.run.demo_episodes, d / "demos.hdf5", seed=cfg.demo_seed, image_size=cfg.image_size))
     demo_file = str(demo_dir / "demos.hdf5")
     for kind in missing:
-        sft_cfg = sft_config(cfg, kind, spatial_encoder(cfg, stages) if kind == "fused" else "")
+        sft_cfg = sft_config(cfg, kind, spatial_encoder(cfg, stages) if kind == "fused" else "", seed)
 
         def train(d: Path, c: Any = sft_cfg) -> dict[str, Any]:
             resume = (d / "checkpoints" / "last" / "train_state.pt").is_file()  # an interrupted stage goes on
@@ -94,14 +95,16 @@ def sft_policies(cfg: ExperimentConfig, stages: Stages) -> dict[str, str]:
     return out
 
 
-def sft_config(cfg: ExperimentConfig, kind: str, spatial_checkpoint: str) -> Any:
+def sft_config(cfg: ExperimentConfig, kind: str, spatial_checkpoint: str, seed: int | None = None) -> Any:
     """The SFTConfig of the ``plain`` or ``fused`` policy: its preset <- the scale's ``sft`` <- the
-    experiment's image size and the fusion switch (with the spatial encoder when fused)."""
+    experiment's image size and the fusion switch (with the spatial encoder when fused) <- ``seed``
+    as the SFT seed, when given."""
     policy: dict[str, Any] = {"image_size": cfg.image_size, "fusion": "on" if kind == "fused" else "off"}
     if kind == "fused":
         policy["spatial_checkpoint"] = spatial_checkpoint
+    fixed: dict[str, Any] = {"policy": policy} if seed is None else {"policy": policy, "seed": seed}
     return config_lib.resolve(sft_class(), cfg.fused_sft_preset if kind == "fused" else cfg.sft_preset,
-                              diffs=[cfg.run.sft, {"policy": policy}])
+                              diffs=[cfg.run.sft, fixed])
 
 
 def spatial_config(cfg: ExperimentConfig) -> Any:
@@ -286,6 +289,25 @@ def before_after(arms: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
+def against_first_arm(arms: list[dict[str, Any]], families: list[str]) -> dict[str, Any]:
+    """Every later arm against the first on the same zero-shot episodes (pooled over seeds): rates,
+    95% intervals and the paired sign test, over all episodes and per table family. ``before`` is
+    the first arm (e.g. the plain SFT policy of Table 1), ``after`` the arm named."""
+    if len(arms) < 2:
+        return {}
+    base = [rec for r in arms[0]["seeds"].values() for rec in r["zero_shot"]]
+    out: dict[str, Any] = {}
+    for arm in arms[1:]:
+        other = [rec for r in arm["seeds"].values() for rec in r["zero_shot"]]
+        entry = {"all": paired_comparison(base, other).to_dict()}
+        for fam in families:
+            idx = [i for i, rec in enumerate(base) if rec.get("family") == fam]
+            if idx:
+                entry[fam] = paired_comparison([base[i] for i in idx], [other[i] for i in idx]).to_dict()
+        out[arm["name"]] = entry
+    return out
+
+
 def _rate(records: list[dict[str, Any]]) -> dict[str, Any]:
     n = len(records)
     k = sum(bool(r["success"]) for r in records)
@@ -316,12 +338,18 @@ def run_experiment(cfg: ExperimentConfig, command: str = "") -> dict[str, Any]:
     config_lib.save(cfg, folder / "config.yaml")
     stages = Stages(Path(cfg.stage_root))
     start_machine = machine()
-    policies = sft_policies(cfg, stages)
+    if cfg.run.sft_per_seed:  # the training-seed axis: every seed has SFT policies of its own
+        policies = {seed: sft_policies(cfg, stages, seed) for seed in cfg.run.seeds}
+    else:
+        shared = sft_policies(cfg, stages)
+        policies = {seed: shared for seed in cfg.run.seeds}
     exclude = excluded_specs(cfg)
     arms: list[dict[str, Any]] = []
     for arm in cfg.arms:
-        seeds = {str(seed): run_arm_seed(cfg, stages, arm, seed, policies[arm.policy], exclude) for seed in cfg.run.seeds}
-        arms.append({"name": arm.name, "policy": arm.policy, "sft_checkpoint": policies[arm.policy],
+        seeds = {str(seed): run_arm_seed(cfg, stages, arm, seed, policies[seed][arm.policy], exclude) for seed in cfg.run.seeds}
+        first = policies[cfg.run.seeds[0]][arm.policy]
+        arms.append({"name": arm.name, "policy": arm.policy, "sft_checkpoint": first,
+                     "sft_checkpoints": {str(seed): policies[seed][arm.policy] for seed in cfg.run.seeds},
                      "rl_preset": arm.rl_preset, "rl": arm.rl, "seeds": seeds})
     results = {
         "experiment": cfg.name, "title": cfg.title or cfg.name, "description": cfg.description, "scale": cfg.scale,
@@ -331,6 +359,7 @@ def run_experiment(cfg: ExperimentConfig, command: str = "") -> dict[str, Any]:
         "wall_s": round(time.time() - t0, 1),
     }
     results["before_after"] = before_after(arms)
+    results["against_first_arm"] = against_first_arm(arms, cfg.table_families)
     atomic_write_text(folder / RESULTS_FILE, json.dumps(results, indent=1, default=str))
     report = build_experiment_report(folder)
     summary = json.loads((folder / "report.json").read_text())
@@ -344,4 +373,6 @@ def run_experiment(cfg: ExperimentConfig, command: str = "") -> dict[str, Any]:
         main = first.get("few_shot") or first.get("zero_shot") or {}
         closing.update({k: main[k] for k in ("success_before", "success_after", "episodes", "p_value") if k in main})
         closing["before_after"] = results["before_after"]
+    if results["against_first_arm"]:
+        closing["against_first_arm"] = results["against_first_arm"]
     return closing
