@@ -63,8 +63,12 @@ def test_experiment_runs_reuses_and_reports(tiny_policy: Path, tmp_path: Path) -
     for arm in ("SDE + sparse", "SDE + dense"):
         zs = summary["before_after"][arm]["zero_shot"]
         assert zs["episodes"] == 8 and zs["better"] + zs["worse"] <= 8 and len(zs["ci95_after"]) == 2
+        # per training cell (few-shot) and per family (zero-shot): here one of each, so the whole set
+        assert summary["before_after"][arm]["few_shot_by_cell"] == {"camera:3": summary["before_after"][arm]["few_shot"]}
+        assert summary["before_after"][arm]["zero_shot_by_cell"] == {"camera": zs}
     report = (out / "report.md").read_text()
     assert "| SDE + sparse |" in report and "Few-shot" in report and "![curves](curves.png)" in report
+    assert "## Before and after RL, paired" in report and "| SDE + dense | few-shot camera:3 |" in report
     noisy = sorted(json.loads(p.read_text())["summary"]["noise"].get("train_step", -1)
                    for p in stages.glob("eval/*/eval.json") if json.loads(p.read_text())["summary"]["noise"]["mode"] == "policy")
     assert noisy and set(noisy) == {0, 2}  # the SFT start with the run's initial noise, and the checkpoint at iteration 2

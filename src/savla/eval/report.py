@@ -180,6 +180,7 @@ def build_experiment_report(run_dir: str | Path) -> Path:
         family_table(zero, families),
         _overall_table(zero),
     ]
+    lines += _before_after_section(results)
     lines += _against_first_arm_section(results)
     few = {a["name"]: a["few_shot"] for a in summ["arms"] if "few_shot" in a}
     if few:
@@ -214,6 +215,33 @@ def build_experiment_report(run_dir: str | Path) -> Path:
     return report
 
 
+def _paired_row(label: str, cell: str, c: Mapping[str, Any]) -> str:
+    diff = 100 * (c["success_after"] - c["success_before"])
+    return (f"| {label} | {cell} | {_pct(c['success_before'])} {ci_text(c['ci95_before'])} | "
+            f"{_pct(c['success_after'])} {ci_text(c['ci95_after'])} | {diff:+.1f} | {c['better']} / {c['worse']} | "
+            f"{c['p_value']:.2g} | {c['episodes']} |")
+
+
+def _before_after_section(results: Mapping[str, Any]) -> list[str]:
+    """Each RL arm against its own SFT policy on the very same episodes: few-shot per training cell,
+    zero-shot per perturbation family (seeds pooled)."""
+    paired = {k: v for k, v in (results.get("before_after") or {}).items() if v}
+    if not paired:
+        return []
+    lines = ["## Before and after RL, paired (same episodes, seeds pooled)", "",
+             "Before: the SFT policy the arm starts from. Exact sign test over the episodes where exactly one of the two "
+             "succeeds; 95% Wilson intervals.", "",
+             "| Method | episodes | SFT % | after RL % | difference (points) | better / worse | p | n |",
+             "|---|---|---|---|---|---|---|---|"]
+    for name, entry in paired.items():
+        for which, title in (("few_shot", "few-shot"), ("zero_shot", "zero-shot")):
+            if which not in entry:
+                continue
+            lines.append(_paired_row(name, f"**{title}, all**", entry[which]))
+            lines += [_paired_row(name, f"{title} {cell}", c) for cell, c in (entry.get(f"{which}_by_cell") or {}).items()]
+    return lines + [""]
+
+
 def _against_first_arm_section(results: Mapping[str, Any]) -> list[str]:
     """Each later arm against the first on the very same zero-shot episodes (all seeds pooled)."""
     paired = results.get("against_first_arm") or {}
@@ -225,11 +253,7 @@ def _against_first_arm_section(results: Mapping[str, Any]) -> list[str]:
              f"| Method | cells | {first} % | this arm % | difference (points) | better / worse | p | episodes |",
              "|---|---|---|---|---|---|---|---|"]
     for name, cells in paired.items():
-        for cell, c in cells.items():
-            diff = 100 * (c["success_after"] - c["success_before"])
-            lines.append(f"| {name} | {cell} | {_pct(c['success_before'])} {ci_text(c['ci95_before'])} | "
-                         f"{_pct(c['success_after'])} {ci_text(c['ci95_after'])} | {diff:+.1f} | {c['better']} / {c['worse']} | "
-                         f"{c['p_value']:.2g} | {c['episodes']} |")
+        lines += [_paired_row(name, cell, c) for cell, c in cells.items()]
     return lines + [""]
 
 
