@@ -153,3 +153,17 @@ def test_the_long_scales_run_the_480_iteration_recipe_of_the_quickstart():
     b["rollout"].update(perturb=recipe["rollout"]["perturb"], train_subset=recipe["rollout"]["train_subset"])
     assert _without(b, "seed", "tensorboard", "demo_loss") == _without(recipe, "seed", "tensorboard", "demo_loss")
     assert few.run.eval.samples_per_cell * len(few.run.tasks) * 10 >= 240  # camera and robot_init levels 1-5
+
+
+def test_the_480_iteration_rl_preset_is_the_quickstart_recipe():
+    """configs/rl/scan_dense_480.yaml trains what configs/quickstart/rl_480.yaml does, apart from the
+    training starts the quickstart pins (its tasks, unperturbed, 12 per task)."""
+    from savla import config as config_lib
+    from savla.experiments.quickstart import QuickstartConfig
+    from savla.experiments.quickstart import rl_config as quickstart_rl_config
+    from savla.rl.config import RLConfig
+
+    recipe = config_lib.to_dict(quickstart_rl_config(config_lib.resolve(QuickstartConfig, ROOT / "configs/quickstart/rl_480.yaml")))
+    preset = config_lib.to_dict(config_lib.resolve(RLConfig, ROOT / "configs/rl/scan_dense_480.yaml", diffs=[
+        {"rollout": {k: recipe["rollout"][k] for k in ("tasks", "perturb", "train_subset")}}]))
+    assert preset == recipe
