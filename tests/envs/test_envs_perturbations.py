@@ -133,3 +133,49 @@ def test_camera_reset_option_places_the_agentview_camera(small_env):
     obs0, _ = env.reset(seed=0, options={"camera": {}})
     obs1, _ = env.reset(seed=0)
     np.testing.assert_array_equal(obs0["agentview"], obs1["agentview"])
+
+
+def _scaled(env, seed: int, sample: int, perturb: str, scale: float):
+    env.reset(seed=seed, options={"sample": sample, "perturb": perturb, "perturb_scale": scale})
+    base = env.unwrapped
+    cam = np.concatenate([base.model.cam_pos[base.cam_ids["agentview"]], base.model.cam_quat[base.cam_ids["agentview"]]])
+    return cam, base.camera_offset
+
+
+def test_perturb_scale_walks_from_the_nominal_start_to_the_perturbed_one(small_env):
+    """A curriculum step: the same start's robot offset and camera change times the scale, same direction."""
+    env = small_env("left-cube-plate")
+    _, eef_none, _, cam_none = _state(env, 5, 0, None)
+    eefs = {}
+    for s in (0.0, 0.5, 1.0):
+        obs, info = env.reset(seed=5, options={"sample": 7, "perturb": "robot_init:4", "perturb_scale": s})
+        eefs[s] = info["geometry"]["eef_pos"].copy()
+    _, eef_full, _, _ = _state(env, 5, 7, "robot_init:4")
+    np.testing.assert_allclose(eefs[0.0], eef_none, atol=1e-6)  # scale 0: the unperturbed start
+    np.testing.assert_allclose(eefs[1.0], eef_full, atol=1e-9)  # scale 1: the cell's own start
+    np.testing.assert_allclose(eefs[0.5] - eef_none, 0.5 * (eef_full - eef_none), atol=2e-3)  # halfway (the reach settles it)
+
+    full = pert.camera_offset("left-cube-plate", 3, 2)
+    half = pert.scaled_camera_offset(full, 0.5)
+    assert half.azimuth == pytest.approx(full.azimuth / 2) and half.distance_scale == pytest.approx(1 + (full.distance_scale - 1) / 2)
+    cam0, _ = _scaled(env, 5, 2, "camera:3", 0.0)
+    np.testing.assert_allclose(cam0, cam_none, atol=1e-9)
+    _, off_half = _scaled(env, 5, 2, "camera:3", 0.5)
+    assert off_half == half
+
+
+@pytest.mark.parametrize("options, match", [
+    ({"perturb": "layout:3", "perturb_scale": 0.5}, "scales a camera or robot_init perturbation"),
+    ({"perturb": None, "perturb_scale": 0.5}, "not none"),
+    ({"perturb": "camera:3", "perturb_scale": 1.5}, r"must be in \[0, 1\]"),
+])
+def test_perturb_scale_outside_what_it_can_scale_is_an_error(small_env, options, match):
+    env = small_env("left-cube-plate")
+    with pytest.raises(SavlaError, match=match):
+        env.reset(seed=0, options={"sample": 0, **options})
+
+
+def test_a_scaled_spec_passes_its_scale_and_a_plain_one_passes_none():
+    spec = EpisodeSpec("left-cube-plate", "robot_init", 3, 1)
+    assert "perturb_scale" not in spec.reset_kwargs()["options"]
+    assert EpisodeSpec("left-cube-plate", "robot_init", 3, 1, scale=0.25).reset_kwargs()["options"]["perturb_scale"] == 0.25

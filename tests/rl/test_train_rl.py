@@ -218,3 +218,17 @@ def test_rl_plays_the_policy_at_its_own_image_size_and_records_it(tmp_path: Path
     saved = tmp_path / "run" / "config.yaml"
     saved.write_text(saved.read_text().replace("rollout:\n", "rollout:\n  image_size: 32\n", 1))
     assert resolve_config(None, [], tmp_path / "run", resume=True).rollout.max_steps == 6
+
+
+def test_a_curriculum_run_plays_growing_starts_and_picks_its_best_among_whole_ones(tiny_policy: Path, tmp_path: Path) -> None:
+    """With ``rollout.curriculum`` the training plays of the ramp (easier starts) never make a checkpoint
+    the best: best.json names one whose window played the cells' own starts."""
+    from savla.rl.trainer import train_rl
+
+    cfg = _smoke_cfg(tmp_path, "iterations=3", "rollout.perturb=[robot_init:3]", "rollout.max_steps=6",
+                     "rollout.curriculum.families=[robot_init]", "rollout.curriculum.start=0.0", "rollout.curriculum.iterations=2",
+                     "rollout.curriculum.step=0.5")
+    result = train_rl(cfg, tiny_policy, tmp_path / "run")
+    lines = read_metrics(tmp_path / "run")
+    assert [m["rollout/curriculum_scale"] for m in lines] == [0.0, 0.5, 1.0]
+    assert result["best_iteration"] == 3  # windows 1 and 2 played scaled starts only

@@ -76,6 +76,9 @@ class EpisodeEnv(gym.Env):
         self._final = None
         opts = dict(options or {})
         opts.update(sample=int(self.current.sample), perturb=spec_perturb(self.current))
+        scale = float(getattr(self.current, "scale", 1.0))
+        if scale != 1.0:  # a curriculum step (rollout.curriculum); absent otherwise, so every other reset is as before
+            opts["perturb_scale"] = scale
         pinned = getattr(self.current, "env_seed", None)  # a spec may fix its whole initial state
         obs, info = self._env_for(self.current).reset(seed=seed if pinned is None else int(pinned), options=opts)
         return obs, dict(info, episode_done=False, terminated=False, held=False)

@@ -11,6 +11,7 @@ its evaluation play the same starts).
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
 import numpy as np
 
@@ -31,6 +32,9 @@ class EpisodeSpec:
     sample: int
     env_seed: int | None = None
     """Reset seed that overrides the caller's (None: the caller's seed decides layout and robot jitter)."""
+    scale: float = 1.0
+    """Fraction of the perturbation's offset played (camera, robot_init; 1 = the cell's own): a step of
+    an RL training curriculum (``rollout.curriculum``), never of an evaluation set."""
 
     @property
     def perturb(self) -> str | None:
@@ -40,7 +44,10 @@ class EpisodeSpec:
     def reset_kwargs(self) -> dict:
         """Arguments for ``env.reset`` of a single env: ``env_seed`` (else the sample) seeds the layout jitter."""
         seed = self.sample if self.env_seed is None else self.env_seed
-        return {"seed": seed, "options": {"sample": self.sample, "perturb": self.perturb}}
+        options: dict[str, Any] = {"sample": self.sample, "perturb": self.perturb}
+        if self.scale != 1.0:
+            options["perturb_scale"] = self.scale
+        return {"seed": seed, "options": options}
 
     def pinned(self) -> EpisodeSpec:
         """This episode with its whole initial state fixed (``env_seed`` = the sample unless set)."""

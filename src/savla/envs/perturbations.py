@@ -116,6 +116,26 @@ class RobotInitOffset:
     drot: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
+def scaled_camera_offset(off: CameraOffset, scale: float) -> CameraOffset:
+    """``off`` with every change from the nominal pose times ``scale`` (0 = nominal, 1 = ``off``):
+    the way from the unperturbed view to a perturbed one, for a training curriculum."""
+    return CameraOffset(
+        azimuth=off.azimuth * scale, elevation=off.elevation * scale,
+        distance_scale=1.0 + (off.distance_scale - 1.0) * scale,
+        roll=off.roll * scale, pitch=off.pitch * scale, yaw=off.yaw * scale,
+    )
+
+
+def scaled_robot_init_offset(off: RobotInitOffset, scale: float) -> RobotInitOffset:
+    """``off`` with its position offset and rotation angle times ``scale`` (same direction and axis)."""
+    px, py, pz = (float(x) * scale for x in off.dpos)
+    rx, ry, rz = (float(x) * scale for x in off.drot)
+    return RobotInitOffset(dpos=(px, py, pz), drot=(rx, ry, rz))
+
+
+SCALABLE_FAMILIES: Final = ("camera", "robot_init")  # families whose offset a reset can scale (``perturb_scale``)
+
+
 def robot_init_offset(task: str, level: int, sample: int) -> RobotInitOffset:
     """The deterministic robot start change of ``(task, "robot_init", level, sample)``.
 

@@ -30,6 +30,7 @@ from savla.models.value import ValueHead
 from savla.rewards import PHASE_NAMES
 from savla.rl.buffer import RolloutBuffer
 from savla.rl.chain import StochasticSteps, sample_chain, time_grid
+from savla.rl.curriculum import CurriculumConfig
 from savla.utils.device import cpu_has_native_bf16
 from savla.utils.threads import torch_threads
 
@@ -63,6 +64,9 @@ class RolloutConfig:
     finished plays, so the plays go where the policy still fails; a start that is solved keeps
     ``start_floor`` of the weight, so it is still played and a regression on it is still seen.
     Unplayed starts count as failing (s = 0), so the first iterations sample uniformly."""
+    curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
+    """Training starts of these families played at a growing fraction of their offset (off by default;
+    e.g. ``rollout.curriculum.families=[robot_init]``): see :mod:`savla.rl.curriculum`."""
     start_floor: float = 0.1
     """failures: the weight a start the policy always solves keeps (against 1 + floor for one it never solves)."""
     start_success_decay: float = 0.8
@@ -121,6 +125,14 @@ class RolloutConfig:
             raise ValueError(f"rollout.prefix_precision must be auto, fp32 or bf16, got {self.prefix_precision!r}")
         if self.fast_render and self.suite == "tabletop":
             raise ValueError("fast_render applies to the LIBERO suites only")
+        if self.curriculum.enabled:
+            if self.suite != "tabletop":
+                raise ValueError("rollout.curriculum scales perturbations of the tabletop suite only")
+            cells = {c.split(":")[0] for c in self.perturb}
+            missing = [f for f in self.curriculum.families if f not in cells]
+            if missing:
+                raise ValueError(f"rollout.curriculum.families names '{missing[0]}', but no cell of rollout.perturb "
+                                 f"({', '.join(self.perturb)}) is of that family")
         check_choice("rollout.suite", self.suite, SUITES)
 
 
@@ -381,6 +393,7 @@ class RolloutCollector:
         self.chunks = cfg.chunks_per_iter or math.ceil(episode_steps / self.n_exec)
         self.generator = torch.Generator().manual_seed(seed)  # chain noise and stochastic-step choice
         self.rng = np.random.default_rng(seed)  # which training episode a worker plays next
+        self._iteration = 0  # the iteration being collected (the curriculum's fraction follows it)
         self.episodes_started = 0  # env seed of an episode = seed * 1_000_003 + its index
         self.start_success: dict[int, float] = {}  # start_sampling=failures: running success estimate per training-episode index
         device = next(iter(policy.parameters())).device
@@ -436,10 +449,11 @@ class RolloutCollector:
             pool = self.worker_specs[g.offset + w]
             weight = 1.0
             if mask is None and self.cfg.grouped_starts:
-                pending[w] = pool[iteration % len(pool)]
+                start = pool[iteration % len(pool)]
             else:
-                pending[w], weight = self._draw_start(pool)
-            g.current_ids[w] = self._spec_id(pending[w])
+                start, weight = self._draw_start(pool)
+            g.current_ids[w] = self._spec_id(start)  # tallied as the start it grows into
+            pending[w] = self.cfg.curriculum.apply(start, self._iteration)  # as played now
             if mask is None:
                 g.first_ids[w] = g.current_ids[w]
                 g.first_weights[w] = weight
@@ -550,6 +564,8 @@ class RolloutCollector:
         """Play ``chunks`` chunk steps from fresh episodes; returns the buffer and rollout metrics."""
         buffer, tallies, wall = self.collect_raw(iteration)
         metrics = tallies.metrics(self.noise, int(self.policy.cfg.num_steps), iteration, wall)
+        if self.cfg.curriculum.enabled:
+            metrics["rollout/curriculum_scale"] = self.cfg.curriculum.scale(iteration)
         if self.cfg.start_sampling == "failures":  # the estimates the next iteration's starts are drawn by
             estimate = np.array([self.start_success.get(i, 0.0) for i in range(len(self.specs))])
             metrics["rollout/start_estimate_mean"] = float(estimate.mean())
@@ -564,6 +580,7 @@ class RolloutCollector:
     @torch.no_grad()
     def _collect(self, iteration: int) -> tuple[RolloutBuffer, RolloutTallies, float]:
         self.policy.eval()
+        self._iteration = iteration
         acc = RolloutTallies()
         start = time.perf_counter()
         for g in self.groups:

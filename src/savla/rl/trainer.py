@@ -466,7 +466,9 @@ def train_rl(cfg: RLConfig, init: str | Path | None, out: str | Path, resume: bo
             mark, cpu_mark, startup = now, cpu_now, None
             logger.log(it, metrics)
             report(it, metrics, bar)
-            window.append(float(metrics.get(PLAY_SCORE, math.nan)))
+            # the best checkpoint is chosen on the cells' own starts: plays of a curriculum's easier ones do not count
+            ramping = cfg.rollout.curriculum.scale(it) < 1.0
+            window.append(math.nan if ramping else float(metrics.get(PLAY_SCORE, math.nan)))
             it += 1
             # ---- checkpoint: never of an iteration whose every update was skipped as non-finite
             learnt = metrics.get("train/minibatches", 1.0) > 0 or not metrics.get("train/nonfinite_skipped", 0.0)

@@ -157,15 +157,17 @@ class TabletopEnv(gym.Env):
         ``options``: ``sample`` (int, names the perturbation; drawn from the seed if absent),
         ``perturb`` ("family:level" or None, overrides the env's perturbation for this episode),
         ``camera`` (dict of :class:`~savla.envs.perturbations.CameraOffset` fields: offsets from the
-        nominal agentview pose in degrees / a distance ratio; overrides any camera perturbation).
-        In a vector env each option may also be a list with one entry per env (the same options
+        nominal agentview pose in degrees / a distance ratio; overrides any camera perturbation),
+        ``perturb_scale`` (float in [0, 1], default 1: a camera or robot_init perturbation's offset
+        times this, same direction; the steps of a training curriculum from the nominal start to the
+        perturbed one). In a vector env each option may also be a list with one entry per env (the same options
         dict reaches every worker; each env takes the entry at its ``vector_index``).
         """
         super().reset(seed=seed)
         options = dict(options or {})
-        unknown = sorted(set(options) - {"sample", "perturb", "camera"})
+        unknown = sorted(set(options) - {"sample", "perturb", "camera", "perturb_scale"})
         if unknown:
-            raise SavlaError(f"unknown reset option '{unknown[0]}'; known: sample, perturb, camera")
+            raise SavlaError(f"unknown reset option '{unknown[0]}'; known: sample, perturb, camera, perturb_scale")
         for key, value in list(options.items()):
             if isinstance(value, (list, tuple, np.ndarray)):
                 if self.vector_index is None or not 0 <= self.vector_index < len(value):
@@ -176,6 +178,11 @@ class TabletopEnv(gym.Env):
         self.sample = int(options["sample"]) if "sample" in options else int(sample_seed % (2**31 - 1))
         self.episode_perturb = pert.parse_perturb(options["perturb"]) if "perturb" in options else self.perturb
         family, level = self.episode_perturb or (None, 0)
+        scale = float(options.get("perturb_scale", 1.0))
+        if not 0.0 <= scale <= 1.0:
+            raise SavlaError(f"reset option perturb_scale must be in [0, 1], got {scale}")
+        if scale != 1.0 and family not in pert.SCALABLE_FAMILIES:
+            raise SavlaError(f"perturb_scale scales a {' or '.join(pert.SCALABLE_FAMILIES)} perturbation, not {family or 'none'}")
 
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
@@ -197,13 +204,14 @@ class TabletopEnv(gym.Env):
         pos = HOME_POS + robot_rng.uniform(-HOME_JITTER_POS, HOME_JITTER_POS, size=3)
         quat = rot.yaw_quat(float(robot_rng.uniform(-HOME_JITTER_YAW, HOME_JITTER_YAW)))
         if family == "robot_init":
-            off = pert.robot_init_offset(self.task.name, level, self.sample)
+            off = pert.scaled_robot_init_offset(pert.robot_init_offset(self.task.name, level, self.sample), scale)
             pos = pos + np.asarray(off.dpos)
             quat = rot.quat_mul(rot.axis_angle_to_quat(np.asarray(off.drot)), quat)
         pos = np.clip(pos, self.robot.low, self.robot.high)
         self.robot.reset(pos, quat)
 
-        self.camera_offset = pert.camera_offset(self.task.name, level, self.sample) if family == "camera" else pert.CameraOffset()
+        self.camera_offset = (pert.scaled_camera_offset(pert.camera_offset(self.task.name, level, self.sample), scale)
+                              if family == "camera" else pert.CameraOffset())
         if "camera" in options:
             self.camera_offset = _camera_option(options["camera"])
         cpos, cquat = cam.agentview_pose(self.camera_offset)

@@ -176,6 +176,8 @@ class ShardedCollector:
         merged = RolloutTallies.merge(tallies)
         merged.dropped += dropped
         stats = merged.metrics(self.noise, int(self.policy.cfg.num_steps), iteration, time.perf_counter() - start)
+        if self.cfg.rollout.curriculum.enabled:
+            stats["rollout/curriculum_scale"] = self.cfg.rollout.curriculum.scale(iteration)
         return RolloutBuffer.concat_envs(buffers), stats
 
     def _replace(self, k: int, err: Exception) -> int:

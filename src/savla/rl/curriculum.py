@@ -1,0 +1,63 @@
+"""A perturbation curriculum for the RL training starts: a cell the SFT policy never solves is
+played at a fraction of its offset first, and the fraction grows to the whole perturbation.
+
+On-policy RL reinforces only what the policy already does sometimes. From a robot start 6-9 cm and
+12-18 deg away from its demos' (``robot_init:3``) the SFT policy fails every play, so every play
+returns the same and PPO has nothing to push towards. The same start played at a quarter of its
+offset is one the policy often solves; as the fraction grows linearly to 1, each step asks a little
+more of a policy that has just learned the step before. The fraction depends on the iteration alone,
+so a resumed run plays the same starts, and the starts keep their identity (task, cell, sample):
+their success is logged under the cell they grow into.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+from savla.envs.perturbations import SCALABLE_FAMILIES
+
+
+@dataclass
+class CurriculumConfig:
+    """``rollout.curriculum``: off while ``families`` is empty."""
+
+    families: list[str] = field(default_factory=list)
+    """Perturbation families whose training starts grow (``camera``, ``robot_init``); empty = off."""
+    start: float = 0.25
+    """Fraction of each start's offset played at iteration 0 (0 = the unperturbed start)."""
+    iterations: int = 100
+    """Iterations over which the fraction grows linearly from ``start`` to 1 (then stays at 1)."""
+    step: float = 0.05
+    """The fraction is rounded down to a multiple of this, so a start is played at few distinct offsets."""
+
+    def __post_init__(self) -> None:
+        bad = [f for f in self.families if f not in SCALABLE_FAMILIES]
+        if bad:
+            raise ValueError(f"rollout.curriculum.families: '{bad[0]}' cannot be scaled; choose from {', '.join(SCALABLE_FAMILIES)}")
+        if not 0.0 <= self.start <= 1.0:
+            raise ValueError(f"rollout.curriculum.start must be in [0, 1], got {self.start}")
+        if self.iterations < 1:
+            raise ValueError("rollout.curriculum.iterations must be >= 1")
+        if not 0.0 < self.step <= 1.0:
+            raise ValueError(f"rollout.curriculum.step must be in (0, 1], got {self.step}")
+
+    @property
+    def enabled(self) -> bool:
+        return bool(self.families)
+
+    def scale(self, iteration: int) -> float:
+        """The fraction of the offset played at ``iteration`` (1.0 when off or finished)."""
+        if not self.enabled:
+            return 1.0
+        f = self.start + (1.0 - self.start) * min(1.0, iteration / self.iterations)
+        return min(1.0, math.floor(f / self.step + 1e-9) * self.step)
+
+    def apply(self, spec: Any, iteration: int) -> Any:
+        """``spec`` as it is played at ``iteration``: scaled when its family grows, else itself."""
+        if getattr(spec, "family", "none") not in self.families:
+            return spec
+        s = self.scale(iteration)
+        return spec if s >= 1.0 else dataclasses.replace(spec, scale=round(s, 6))

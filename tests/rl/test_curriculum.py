@@ -1,0 +1,104 @@
+"""The perturbation curriculum (``rollout.curriculum``): its schedule, its checks, and a collector
+that plays each training start at the iteration's fraction while tallying it as the cell's own."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from double import DoubleConfig, DoubleVLA
+from savla.envs.episodes import EpisodeEnv
+from savla.models.noise import ExplorationNoise, NoiseConfig
+from savla.models.value import ValueHead
+from savla.rewards import make_reward
+from savla.rl.chunk_env import ChunkEnv
+from savla.rl.curriculum import CurriculumConfig
+from savla.rl.rollout import RolloutCollector, RolloutConfig
+
+
+@dataclass(frozen=True)
+class Spec:
+    task: str
+    family: str = "none"
+    level: int = 0
+    sample: int = 0
+    env_seed: int | None = None
+    scale: float = 1.0
+
+
+def test_the_fraction_grows_linearly_in_steps_then_stays_whole():
+    c = CurriculumConfig(families=["robot_init"], start=0.25, iterations=100, step=0.05)
+    assert [c.scale(k) for k in (0, 10, 50, 99, 100, 400)] == pytest.approx([0.25, 0.30, 0.60, 0.95, 1.0, 1.0])
+    assert CurriculumConfig().scale(0) == 1.0 and not CurriculumConfig().enabled
+    grown = c.apply(Spec("t", "robot_init", 3, 1), 0)
+    assert grown == Spec("t", "robot_init", 3, 1, scale=0.25)
+    assert c.apply(Spec("t", "camera", 3, 1), 0).scale == 1.0  # other families play their own offset
+    assert c.apply(Spec("t", "robot_init", 3, 1), 100).scale == 1.0
+
+
+@pytest.mark.parametrize("kw, match", [
+    ({"families": ["layout"]}, "cannot be scaled"),
+    ({"families": ["robot_init"], "start": 1.5}, "start must be in"),
+    ({"families": ["robot_init"], "iterations": 0}, "iterations must be"),
+    ({"families": ["robot_init"], "step": 0.0}, "step must be in"),
+])
+def test_a_bad_curriculum_is_refused(kw, match):
+    with pytest.raises(ValueError, match=match):
+        CurriculumConfig(**kw)
+
+
+def test_the_curriculum_needs_a_training_cell_of_its_family_on_the_tabletop():
+    with pytest.raises(ValueError, match="no cell of rollout.perturb"):
+        RolloutConfig(perturb=["none", "camera:3"], curriculum=CurriculumConfig(families=["robot_init"]))
+    with pytest.raises(ValueError, match="tabletop suite only"):
+        RolloutConfig(suite="libero_spatial", perturb=["robot_init:3"], curriculum=CurriculumConfig(families=["robot_init"]))
+
+
+class RecordingEnv(gym.Env):
+    """Records the reset options it is given; succeeds at step 3 (so episodes restart mid-iteration)."""
+
+    seen: list[float] = []
+
+    def __init__(self, task: str, env: object = None) -> None:
+        self.observation_space = gym.spaces.Dict({"proprio": gym.spaces.Box(-np.inf, np.inf, (7,), np.float32)})
+        self.action_space = gym.spaces.Box(-1, 1, (7,), np.float32)
+
+    def _info(self, success: bool):
+        z = np.zeros(3, np.float32)
+        return {"geometry": {"eef_pos": z, "obj_pos": z, "dest_pos": z + 1, "gripper_opening": 1.0, "grasped": False,
+                             "obj_contact": False, "success": success}, "success": success}
+
+    def reset(self, *, seed=None, options=None):
+        RecordingEnv.seen.append(float((options or {}).get("perturb_scale", 1.0)))
+        self.steps = 0
+        return {"proprio": np.zeros(7, np.float32)}, self._info(False)
+
+    def step(self, action):
+        self.steps += 1
+        return {"proprio": np.full(7, self.steps / 10, np.float32)}, 0.0, self.steps == 3, False, self._info(self.steps == 3)
+
+
+def test_the_collector_plays_the_iterations_fraction_and_tallies_the_cells_own_start():
+    start = Spec("t", "robot_init", 3, 0, env_seed=0)
+    vec = gym.vector.SyncVectorEnv([lambda: ChunkEnv(EpisodeEnv(start, RecordingEnv), 5) for _ in range(2)],
+                                   autoreset_mode=gym.vector.AutoresetMode.DISABLED)
+    torch.manual_seed(0)
+    policy = DoubleVLA(DoubleConfig())
+    cfg = RolloutConfig(num_envs=2, chunks_per_iter=3, asynchronous=False, prefix_precision="fp32", perturb=["robot_init:3"],
+                        curriculum=CurriculumConfig(families=["robot_init"], start=0.0, iterations=4, step=0.25))
+    col = RolloutCollector(vec, policy, ExplorationNoise(NoiseConfig(mode="sde"), policy.cfg.dim, 7), ValueHead(policy.cfg.dim),
+                           make_reward("sparse", 2), [start], cfg, seed=0, episode_steps=12)
+    try:
+        for it, expected in ((0, 0.0), (2, 0.5), (4, 1.0)):
+            RecordingEnv.seen = []
+            _, stats = col.collect(it)
+            assert len(RecordingEnv.seen) > 2 and set(RecordingEnv.seen) == {expected}  # restarts mid-iteration too
+            assert stats["rollout/curriculum_scale"] == expected
+            assert stats["rollout/start_success/t/robot_init:3"] == 1.0  # tallied as the cell it grows into
+        assert col.specs == [start] and len(col.spec_index) == 1  # the scaled starts never become starts of their own
+    finally:
+        col.close()
