@@ -48,8 +48,11 @@ scales:
     eval: {perturb: "camera:1-5,robot_init:1-5", curve_perturb: "camera:3,robot_init:3", samples_per_cell: 1, epochs: 1, num_envs: 2, max_steps: 100, videos: 1, few_shot_repeats: 3}
   # goal B of "RL that works": the 480-iteration recipe that lifted the unperturbed training starts to
   # >= 91% (configs/quickstart/rl_480.yaml), here on the perturbed few-shot subset, from a fused SFT
-  # policy trained to convergence on 480 demos (the "matched" policy, not an under-trained one), with
-  # the scripted expert's robot_init:3 demos cloned beside PPO (that cell gives on-policy RL nothing).
+  # policy trained to convergence on 480 demos (the "matched" policy, not an under-trained one). The
+  # robot_init:3 starts, which the SFT policy never solves (so on-policy RL has nothing to reinforce
+  # there), grow from a quarter of their offset to the whole over the first 240 iterations
+  # (rollout.curriculum). The scripted expert's demos of that cell cloned beside PPO instead:
+  #   run.rl.rollout.curriculum.families=[] run.rl.demo_loss.coef=0.1 "run.rl_demo_perturb=[robot_init:3]" run.rl_demo_episodes=60
   # One seed per command (run.seeds=[N]) so seeds can run side by side once the SFT stage is cached.
   # Zero-shot: 6 held-out samples per task and camera / robot_init level (240 episodes per arm).
   long:
@@ -62,12 +65,9 @@ scales:
       iterations: 480
       checkpoint_every: 10
       keep_checkpoints: 49
-      rollout: {num_envs: 48, max_steps: 100}
+      rollout: {num_envs: 48, max_steps: 100, curriculum: {families: [robot_init], start: 0.25, iterations: 240}}
       engine: {overlap_update: true}
       ppo: {desired_kl_end: 0.15, desired_kl_iterations: 120}
-      demo_loss: {coef: 0.1}
-    rl_demo_perturb: [robot_init:3]
-    rl_demo_episodes: 60
     curve_every: 0
     few_shot_eval: true
     eval: {perturb: "camera:1-5,robot_init:1-5", samples_per_cell: 6, epochs: 1, num_envs: 4, max_steps: 100, videos: 2, few_shot_repeats: 3}

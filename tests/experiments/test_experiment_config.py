@@ -135,7 +135,7 @@ def _without(d: dict, *keys: str) -> dict:
 def test_the_long_scales_run_the_480_iteration_recipe_of_the_quickstart():
     """rl_sanity's and scan_few_shot's long scales train exactly the RL of configs/quickstart/rl_480.yaml
     (the recipe that met "RL where success exists"), apart from what each experiment fixes: the seed,
-    TensorBoard, and for scan_few_shot the perturbed training cells and the demo term beside PPO."""
+    TensorBoard, and for scan_few_shot the perturbed training cells and the robot_init curriculum."""
     from savla import config as config_lib
     from savla.experiments.pipeline import rl_config
     from savla.experiments.quickstart import QuickstartConfig
@@ -149,9 +149,10 @@ def test_the_long_scales_run_the_480_iteration_recipe_of_the_quickstart():
     few = load_experiment(_path("scan_few_shot"), "long")
     b = config_lib.to_dict(rl_config(few, few.arms[0], 0))
     assert b["rollout"]["perturb"] == ["none", "camera:3", "robot_init:3", "layout:3"] and b["rollout"]["train_subset"] == 3
-    assert b["demo_loss"]["coef"] > 0 and few.run.rl_demo_perturb == ["robot_init:3"]
-    b["rollout"].update(perturb=recipe["rollout"]["perturb"], train_subset=recipe["rollout"]["train_subset"])
-    assert _without(b, "seed", "tensorboard", "demo_loss") == _without(recipe, "seed", "tensorboard", "demo_loss")
+    assert b["rollout"]["curriculum"]["families"] == ["robot_init"] and recipe["rollout"]["curriculum"]["families"] == []
+    b["rollout"].update(perturb=recipe["rollout"]["perturb"], train_subset=recipe["rollout"]["train_subset"],
+                        curriculum=recipe["rollout"]["curriculum"])
+    assert _without(b, "seed", "tensorboard") == _without(recipe, "seed", "tensorboard")
     assert few.run.eval.samples_per_cell * len(few.run.tasks) * 10 >= 240  # camera and robot_init levels 1-5
 
 
