@@ -28,6 +28,7 @@ from typing import Any
 from savla import config as config_lib
 from savla.data.collect import collect_demos
 from savla.errors import SavlaError
+from savla.eval.paired import perturbation_text
 from savla.eval.report import build_experiment_report
 from savla.eval.runner import EvalConfig, run_evaluation
 from savla.eval.stats import paired_comparison
@@ -286,17 +287,12 @@ def before_after(arms: list[dict[str, Any]]) -> dict[str, Any]:
                 after = [rec for r in seeds for rec in r[which]]
                 entry[which] = paired_comparison(before, after).to_dict()
                 # per training cell (few-shot: none, camera:3, ...) or per perturbation family (zero-shot)
-                groups = [cell_text(rec) if which == "few_shot" else rec["family"] for rec in before]
+                groups = [perturbation_text(rec) if which == "few_shot" else rec["family"] for rec in before]
                 entry[f"{which}_by_cell"] = {
                     g: paired_comparison([b for b, k in zip(before, groups) if k == g], [a for a, k in zip(after, groups) if k == g]).to_dict()
                     for g in dict.fromkeys(groups)}
         out[arm["name"]] = entry
     return out
-
-
-def cell_text(rec: dict[str, Any]) -> str:
-    """``none`` or ``family:level`` of an episode record."""
-    return "none" if rec["family"] == "none" else f"{rec['family']}:{rec['level']}"
 
 
 def against_first_arm(arms: list[dict[str, Any]], families: list[str]) -> dict[str, Any]:
