@@ -3,8 +3,6 @@ that plays each training start at the iteration's fraction while tallying it as 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -18,16 +16,7 @@ from savla.rewards import make_reward
 from savla.rl.chunk_env import ChunkEnv
 from savla.rl.curriculum import CurriculumConfig
 from savla.rl.rollout import RolloutCollector, RolloutConfig
-
-
-@dataclass(frozen=True)
-class Spec:
-    task: str
-    family: str = "none"
-    level: int = 0
-    sample: int = 0
-    env_seed: int | None = None
-    scale: float = 1.0
+from test_rollout import Spec
 
 
 def test_the_fraction_grows_linearly_in_steps_then_stays_whole():

@@ -27,6 +27,7 @@ class Spec:
     level: int = 0
     sample: int = 0
     env_seed: int | None = None
+    scale: float = 1.0  # rollout.curriculum's fraction (tests/rl/test_curriculum.py)
 
 
 class ScriptedEnv(gym.Env):
