@@ -14,7 +14,9 @@ from savla.models.noise import ExplorationNoise, NoiseConfig
 from savla.models.value import ValueHead
 from savla.rewards import make_reward
 from savla.rl.chunk_env import ChunkEnv
+from savla.rl.config import RLConfig
 from savla.rl.curriculum import CurriculumConfig
+from savla.rl.engines.config import EngineConfig
 from savla.rl.rollout import RolloutCollector, RolloutConfig
 from test_rollout import Spec
 
@@ -23,10 +25,17 @@ def test_the_fraction_grows_linearly_in_steps_then_stays_whole():
     c = CurriculumConfig(families=["robot_init"], start=0.25, iterations=100, step=0.05)
     assert [c.scale(k) for k in (0, 10, 50, 99, 100, 400)] == pytest.approx([0.25, 0.30, 0.60, 0.95, 1.0, 1.0])
     assert CurriculumConfig().scale(0) == 1.0 and not CurriculumConfig().enabled
-    grown = c.apply(Spec("t", "robot_init", 3, 1), 0)
+    grown = c.apply(Spec("t", "robot_init", 3, 1), c.scale(0))
     assert grown == Spec("t", "robot_init", 3, 1, scale=0.25)
-    assert c.apply(Spec("t", "camera", 3, 1), 0).scale == 1.0  # other families play their own offset
-    assert c.apply(Spec("t", "robot_init", 3, 1), 100).scale == 1.0
+    assert c.apply(Spec("t", "camera", 3, 1), 0.25).scale == 1.0  # other families play their own offset
+    assert c.apply(Spec("t", "robot_init", 3, 1), c.scale(100)).scale == 1.0
+
+
+def test_the_gated_fraction_steps_up_only_after_iterations_that_succeeded_enough():
+    c = CurriculumConfig(families=["robot_init"], mode="gated", start=0.25, step=0.25, gate=0.5)
+    assert c.next_gated(0.25, 0.5) == 0.5 and c.next_gated(0.25, 0.49) == 0.25
+    assert c.next_gated(0.25, float("nan")) == 0.25  # no curriculum play ended: no step
+    assert c.next_gated(1.0, 1.0) == 1.0
 
 
 @pytest.mark.parametrize("kw, match", [
@@ -34,6 +43,8 @@ def test_the_fraction_grows_linearly_in_steps_then_stays_whole():
     ({"families": ["robot_init"], "start": 1.5}, "start must be in"),
     ({"families": ["robot_init"], "iterations": 0}, "iterations must be"),
     ({"families": ["robot_init"], "step": 0.0}, "step must be in"),
+    ({"families": ["robot_init"], "mode": "adaptive"}, "linear or gated"),
+    ({"families": ["robot_init"], "gate": 2.0}, "gate must be in"),
 ])
 def test_a_bad_curriculum_is_refused(kw, match):
     with pytest.raises(ValueError, match=match):
@@ -71,16 +82,20 @@ class RecordingEnv(gym.Env):
         return {"proprio": np.full(7, self.steps / 10, np.float32)}, 0.0, self.steps == 3, False, self._info(self.steps == 3)
 
 
-def test_the_collector_plays_the_iterations_fraction_and_tallies_the_cells_own_start():
-    start = Spec("t", "robot_init", 3, 0, env_seed=0)
+def _collector(start: Spec, curriculum: CurriculumConfig) -> RolloutCollector:
     vec = gym.vector.SyncVectorEnv([lambda: ChunkEnv(EpisodeEnv(start, RecordingEnv), 5) for _ in range(2)],
                                    autoreset_mode=gym.vector.AutoresetMode.DISABLED)
     torch.manual_seed(0)
     policy = DoubleVLA(DoubleConfig())
     cfg = RolloutConfig(num_envs=2, chunks_per_iter=3, asynchronous=False, prefix_precision="fp32", perturb=["robot_init:3"],
-                        curriculum=CurriculumConfig(families=["robot_init"], start=0.0, iterations=4, step=0.25))
-    col = RolloutCollector(vec, policy, ExplorationNoise(NoiseConfig(mode="sde"), policy.cfg.dim, 7), ValueHead(policy.cfg.dim),
-                           make_reward("sparse", 2), [start], cfg, seed=0, episode_steps=12)
+                        curriculum=curriculum)
+    return RolloutCollector(vec, policy, ExplorationNoise(NoiseConfig(mode="sde"), policy.cfg.dim, 7), ValueHead(policy.cfg.dim),
+                            make_reward("sparse", 2), [start], cfg, seed=0, episode_steps=12)
+
+
+def test_the_collector_plays_the_iterations_fraction_and_tallies_the_cells_own_start():
+    start = Spec("t", "robot_init", 3, 0, env_seed=0)
+    col = _collector(start, CurriculumConfig(families=["robot_init"], start=0.0, iterations=4, step=0.25))
     try:
         for it, expected in ((0, 0.0), (2, 0.5), (4, 1.0)):
             RecordingEnv.seen = []
@@ -91,3 +106,36 @@ def test_the_collector_plays_the_iterations_fraction_and_tallies_the_cells_own_s
         assert col.specs == [start] and len(col.spec_index) == 1  # the scaled starts never become starts of their own
     finally:
         col.close()
+
+
+def test_a_gated_collector_steps_after_successful_iterations_and_resumes_where_it_stood():
+    """RecordingEnv's episodes all succeed, so every iteration passes the gate: 0.5 -> 0.75 -> 1.0."""
+    start = Spec("t", "robot_init", 3, 0, env_seed=0)
+    gated = CurriculumConfig(families=["robot_init"], mode="gated", start=0.5, step=0.25, gate=0.9)
+    col = _collector(start, gated)
+    try:
+        played = []
+        for it in range(2):
+            RecordingEnv.seen = []
+            _, stats = col.collect(it)
+            played.append(set(RecordingEnv.seen))
+            assert stats["rollout/curriculum_success"] == 1.0
+        assert played == [{0.5}, {0.75}] and col.gated_scale == 1.0
+        state = col.state_dict()
+    finally:
+        col.close()
+    again = _collector(start, gated)  # a resumed run goes on at the fraction it had reached
+    try:
+        again.load_state_dict(state)
+        RecordingEnv.seen = []
+        _, stats = again.collect(2)
+        assert set(RecordingEnv.seen) == {1.0} and stats["rollout/curriculum_scale"] == 1.0
+    finally:
+        again.close()
+
+
+def test_a_gated_curriculum_is_refused_where_workers_split_the_rollout():
+    rollout = RolloutConfig(perturb=["robot_init:3"], curriculum=CurriculumConfig(families=["robot_init"], mode="gated"))
+    with pytest.raises(ValueError, match="env_worker"):
+        RLConfig(rollout=rollout, engine=EngineConfig(kind="ray", placement="env_worker"))
+    RLConfig(rollout=rollout)  # local: fine

@@ -5,9 +5,11 @@ On-policy RL reinforces only what the policy already does sometimes. From a robo
 12-18 deg away from its demos' (``robot_init:3``) the SFT policy fails every play, so every play
 returns the same and PPO has nothing to push towards. The same start played at a quarter of its
 offset is one the policy often solves; as the fraction grows linearly to 1, each step asks a little
-more of a policy that has just learned the step before. The fraction depends on the iteration alone,
-so a resumed run plays the same starts, and the starts keep their identity (task, cell, sample):
-their success is logged under the cell they grow into.
+more of a policy that has just learned the step before. ``linear``: the fraction depends on the
+iteration alone; ``gated``: it grows by a step only after an iteration whose plays of those cells
+succeeded often enough, so a policy that falls behind the schedule is not pushed on (the collector
+keeps the fraction in its state, so a resumed run plays the same starts either way). The starts keep
+their identity (task, cell, sample): their success is logged under the cell they grow into.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 from savla.envs.perturbations import SCALABLE_FAMILIES
 
@@ -26,12 +28,18 @@ class CurriculumConfig:
 
     families: list[str] = field(default_factory=list)
     """Perturbation families whose training starts grow (``camera``, ``robot_init``); empty = off."""
+    mode: Literal["linear", "gated"] = "linear"
+    """linear: from ``start`` to 1 over ``iterations``; gated: ``step`` up after every iteration whose
+    first plays of the curriculum's cells succeeded at least ``gate`` of the time (never down)."""
     start: float = 0.25
     """Fraction of each start's offset played at iteration 0 (0 = the unperturbed start)."""
     iterations: int = 100
-    """Iterations over which the fraction grows linearly from ``start`` to 1 (then stays at 1)."""
+    """linear: iterations over which the fraction grows from ``start`` to 1 (then stays at 1)."""
     step: float = 0.05
-    """The fraction is rounded down to a multiple of this, so a start is played at few distinct offsets."""
+    """linear: the fraction is rounded down to a multiple of this (few distinct offsets per start);
+    gated: the increment."""
+    gate: float = 0.5
+    """gated: the play success of the curriculum's cells an iteration needs for the next step."""
 
     def __post_init__(self) -> None:
         bad = [f for f in self.families if f not in SCALABLE_FAMILIES]
@@ -43,21 +51,29 @@ class CurriculumConfig:
             raise ValueError("rollout.curriculum.iterations must be >= 1")
         if not 0.0 < self.step <= 1.0:
             raise ValueError(f"rollout.curriculum.step must be in (0, 1], got {self.step}")
+        if self.mode not in ("linear", "gated"):
+            raise ValueError(f"rollout.curriculum.mode must be linear or gated, got {self.mode!r}")
+        if not 0.0 <= self.gate <= 1.0:
+            raise ValueError(f"rollout.curriculum.gate must be in [0, 1], got {self.gate}")
 
     @property
     def enabled(self) -> bool:
         return bool(self.families)
 
     def scale(self, iteration: int) -> float:
-        """The fraction of the offset played at ``iteration`` (1.0 when off or finished)."""
+        """linear: the fraction of the offset played at ``iteration`` (1.0 when off or finished)."""
         if not self.enabled:
             return 1.0
         f = self.start + (1.0 - self.start) * min(1.0, iteration / self.iterations)
         return min(1.0, math.floor(f / self.step + 1e-9) * self.step)
 
-    def apply(self, spec: Any, iteration: int) -> Any:
-        """``spec`` as it is played at ``iteration``: scaled when its family grows, else itself."""
-        if getattr(spec, "family", "none") not in self.families:
+    def next_gated(self, scale: float, success: float) -> float:
+        """gated: the fraction after an iteration played at ``scale`` whose curriculum plays succeeded
+        ``success`` of the time (NaN: none ended, so no step)."""
+        return min(1.0, round(scale + self.step, 6)) if success >= self.gate else scale
+
+    def apply(self, spec: Any, scale: float) -> Any:
+        """``spec`` as it is played at fraction ``scale``: scaled when its family grows, else itself."""
+        if getattr(spec, "family", "none") not in self.families or scale >= 1.0:
             return spec
-        s = self.scale(iteration)
-        return spec if s >= 1.0 else dataclasses.replace(spec, scale=round(s, 6))
+        return dataclasses.replace(spec, scale=round(scale, 6))

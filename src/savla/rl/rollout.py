@@ -393,7 +393,8 @@ class RolloutCollector:
         self.chunks = cfg.chunks_per_iter or math.ceil(episode_steps / self.n_exec)
         self.generator = torch.Generator().manual_seed(seed)  # chain noise and stochastic-step choice
         self.rng = np.random.default_rng(seed)  # which training episode a worker plays next
-        self._iteration = 0  # the iteration being collected (the curriculum's fraction follows it)
+        self._scale = 1.0  # the curriculum's fraction in the iteration being collected
+        self.gated_scale = cfg.curriculum.start  # rollout.curriculum.mode=gated: the fraction of the next iteration
         self.episodes_started = 0  # env seed of an episode = seed * 1_000_003 + its index
         self.start_success: dict[int, float] = {}  # start_sampling=failures: running success estimate per training-episode index
         device = next(iter(policy.parameters())).device
@@ -403,13 +404,15 @@ class RolloutCollector:
     # ------------------------------------------------------------------ state for resume
     def state_dict(self) -> dict[str, Any]:
         return {"torch_gen": self.generator.get_state(), "np_rng": self.rng.bit_generator.state,
-                "episodes_started": self.episodes_started, "start_success": dict(self.start_success)}
+                "episodes_started": self.episodes_started, "start_success": dict(self.start_success),
+                "gated_scale": self.gated_scale}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.generator.set_state(state["torch_gen"])
         self.rng.bit_generator.state = state["np_rng"]
         self.episodes_started = int(state["episodes_started"])
         self.start_success = {int(k): float(v) for k, v in state.get("start_success", {}).items()}  # older checkpoints: none
+        self.gated_scale = float(state.get("gated_scale", self.cfg.curriculum.start))
 
     # ------------------------------------------------------------------ which start next
     def _spec_id(self, spec: Any) -> int:
@@ -453,7 +456,7 @@ class RolloutCollector:
             else:
                 start, weight = self._draw_start(pool)
             g.current_ids[w] = self._spec_id(start)  # tallied as the start it grows into
-            pending[w] = self.cfg.curriculum.apply(start, self._iteration)  # as played now
+            pending[w] = self.cfg.curriculum.apply(start, self._scale)  # as played now
             if mask is None:
                 g.first_ids[w] = g.current_ids[w]
                 g.first_weights[w] = weight
@@ -564,8 +567,14 @@ class RolloutCollector:
         """Play ``chunks`` chunk steps from fresh episodes; returns the buffer and rollout metrics."""
         buffer, tallies, wall = self.collect_raw(iteration)
         metrics = tallies.metrics(self.noise, int(self.policy.cfg.num_steps), iteration, wall)
-        if self.cfg.curriculum.enabled:
-            metrics["rollout/curriculum_scale"] = self.cfg.curriculum.scale(iteration)
+        cur = self.cfg.curriculum
+        if cur.enabled:
+            metrics["rollout/curriculum_scale"] = self._scale
+            plays = [f.success for f in tallies.first_finished if f.cell.split("/")[-1].split(":")[0] in cur.families]
+            success = float(np.mean(plays)) if plays else math.nan
+            metrics["rollout/curriculum_success"] = success
+            if cur.mode == "gated":
+                self.gated_scale = cur.next_gated(self._scale, success)
         if self.cfg.start_sampling == "failures":  # the estimates the next iteration's starts are drawn by
             estimate = np.array([self.start_success.get(i, 0.0) for i in range(len(self.specs))])
             metrics["rollout/start_estimate_mean"] = float(estimate.mean())
@@ -580,7 +589,8 @@ class RolloutCollector:
     @torch.no_grad()
     def _collect(self, iteration: int) -> tuple[RolloutBuffer, RolloutTallies, float]:
         self.policy.eval()
-        self._iteration = iteration
+        cur = self.cfg.curriculum
+        self._scale = (self.gated_scale if cur.mode == "gated" else cur.scale(iteration)) if cur.enabled else 1.0
         acc = RolloutTallies()
         start = time.perf_counter()
         for g in self.groups:

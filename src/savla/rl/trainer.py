@@ -467,7 +467,7 @@ def train_rl(cfg: RLConfig, init: str | Path | None, out: str | Path, resume: bo
             logger.log(it, metrics)
             report(it, metrics, bar)
             # the best checkpoint is chosen on the cells' own starts: plays of a curriculum's easier ones do not count
-            ramping = cfg.rollout.curriculum.scale(it) < 1.0
+            ramping = metrics.get("rollout/curriculum_scale", 1.0) < 1.0
             window.append(math.nan if ramping else float(metrics.get(PLAY_SCORE, math.nan)))
             it += 1
             # ---- checkpoint: never of an iteration whose every update was skipped as non-finite
