@@ -42,7 +42,7 @@ scales:
   # evaluation sizes (3 plays of each training start, 24 held-out starts per task). Trains its own
   # under-trained fused SFT policy as `savla quickstart --from-scratch` does (a third of a 3000-step
   # schedule); `fused_sft_checkpoint=assets/quickstart/policy` starts from the shipped policy instead
-  # (the runs of docs/results/rl.md). About 54 CPU-minutes of RL per seed.
+  # (the runs of docs/results/rl.md). About 6,500 CPU seconds of RL per seed (54 min of the two cores).
   long:
     seeds: [0]
     tasks: [left-cube-plate, right-cube-tray, between-cube-plate, can-left-plate]
