@@ -11,8 +11,8 @@ from pathlib import Path
 
 def _options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scale", default=None, help="smoke (end to end in a few minutes: the wiring), quick (CPU minutes, the default), full (the method's "
-                        "protocol) or another scale the experiment's file defines (rl_sanity and scan_few_shot: long, "
-                        "the 480-iteration RL recipe)")
+                        "protocol) or another scale the experiment's file defines (long: rl_sanity and scan_few_shot with "
+                        "the 480-iteration RL recipe, rq1_fusion_zero_shot with three training seeds)")
     parser.add_argument("--out", default=None, help="run folder (default: runs/experiments/NAME/SCALE)")
 
 

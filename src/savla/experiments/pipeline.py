@@ -31,7 +31,7 @@ from savla.errors import SavlaError
 from savla.eval.paired import perturbation_text
 from savla.eval.report import build_experiment_report
 from savla.eval.runner import EvalConfig, run_evaluation
-from savla.eval.stats import paired_comparison
+from savla.eval.stats import paired_by_group, paired_comparison
 from savla.experiments.cache import Stages, config_hash
 from savla.experiments.config import ArmConfig, ExperimentConfig, rl_config, sft_class, spatial_class
 from savla.models.checkpoint import read_policy_config
@@ -287,10 +287,10 @@ def before_after(arms: list[dict[str, Any]]) -> dict[str, Any]:
                 after = [rec for r in seeds for rec in r[which]]
                 entry[which] = paired_comparison(before, after).to_dict()
                 # per training cell (few-shot: none, camera:3, ...) or per perturbation family (zero-shot)
-                groups = [perturbation_text(rec) if which == "few_shot" else rec["family"] for rec in before]
-                entry[f"{which}_by_cell"] = {
-                    g: paired_comparison([b for b, k in zip(before, groups) if k == g], [a for a, k in zip(after, groups) if k == g]).to_dict()
-                    for g in dict.fromkeys(groups)}
+                if which == "few_shot":
+                    before, after = ([dict(r, cell=perturbation_text(r)) for r in recs] for recs in (before, after))
+                by = paired_by_group(before, after, "cell" if which == "few_shot" else "family")
+                entry[f"{which}_by_cell"] = {str(k): c.to_dict() for k, c in by.items()}
         out[arm["name"]] = entry
     return out
 
@@ -305,12 +305,9 @@ def against_first_arm(arms: list[dict[str, Any]], families: list[str]) -> dict[s
     out: dict[str, Any] = {}
     for arm in arms[1:]:
         other = [rec for r in arm["seeds"].values() for rec in r["zero_shot"]]
-        entry = {"all": paired_comparison(base, other).to_dict()}
-        for fam in families:
-            idx = [i for i, rec in enumerate(base) if rec.get("family") == fam]
-            if idx:
-                entry[fam] = paired_comparison([base[i] for i in idx], [other[i] for i in idx]).to_dict()
-        out[arm["name"]] = entry
+        by_family = paired_by_group(base, other, "family")
+        out[arm["name"]] = {"all": paired_comparison(base, other).to_dict(),
+                            **{fam: by_family[fam].to_dict() for fam in families if fam in by_family}}
     return out
 
 

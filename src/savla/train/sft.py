@@ -230,7 +230,6 @@ def step_precision(cfg: SFTConfig, device: torch.device) -> str:
     return resolve_precision(cfg.precision, device)
 
 
-
 def step_shards(cfg: SFTConfig, policy: FlowPolicyBase, params: dict[str, torch.nn.Parameter], precision: str,
                 device: torch.device) -> ShardedStep | None:
     """The data-parallel step of ``cfg.step_threads`` threads, or None for the one-thread step.
