@@ -243,6 +243,35 @@ def test_failure_weighted_starts_play_the_failing_start_more_and_resume_exactly(
         resumed.close()
 
 
+def test_failure_weighted_starts_cross_cells_only_with_one_pool_for_all_workers() -> None:
+    # two cells, one start each: "t" solved (even pinned seed), "u" failing (odd); 4 workers, 2 per cell
+    specs = [Spec("t", env_seed=0), Spec("u", family="camera", level=3, env_seed=1)]
+    opts = dict(chunks=3, n=4, specs=specs, start_sampling="failures", start_floor=0.05, start_success_decay=0.5)
+    col = _collector(**opts)  # start_pool=cell: each worker's pool is one cell, so each cell keeps 2 of 4 plays
+    try:
+        dealt = _first_starts(col, range(8))
+    finally:
+        col.close()
+    assert np.mean(dealt) == 0.5
+    col = _collector(start_pool="all", **opts)
+    try:
+        first = col.collect(0)[0].group_ids.tolist()
+        pooled = _first_starts(col, range(1, 9))
+    finally:
+        col.close()
+    assert set(first) <= {0, 1} and np.mean(pooled) >= 0.8  # the plays moved to the failing cell
+    assert 0 in first + pooled  # the solved cell is still played
+
+
+def test_one_pool_for_all_workers_holds_every_episode() -> None:
+    from savla.rl.rollout import partition_specs
+
+    specs = [Spec(t, f, 1, s) for t in ("a", "b") for f in ("camera", "none") for s in range(2)]
+    assert partition_specs(specs, 3, "all") == [specs] * 3
+    with pytest.raises(ValueError, match="rollout.start_pool"):
+        RolloutConfig(start_pool="task")
+
+
 @pytest.mark.parametrize(("key", "value"), [("start_sampling", "hardest"), ("start_floor", 0.0), ("start_success_decay", 1.0)])
 def test_start_sampling_settings_are_checked(key: str, value: object) -> None:
     with pytest.raises(ValueError, match=f"rollout.{key}"):

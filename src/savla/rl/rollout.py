@@ -64,6 +64,12 @@ class RolloutConfig:
     finished plays, so the plays go where the policy still fails; a start that is solved keeps
     ``start_floor`` of the weight, so it is still played and a regression on it is still seen.
     Unplayed starts count as failing (s = 0), so the first iterations sample uniformly."""
+    start_pool: Literal["cell", "all"] = "cell"
+    """The episodes a worker draws from. cell: whole (task, perturbation) cells dealt out to workers, so
+    every cell keeps its share of workers (``num_envs / cells``) however well it is solved. all: every
+    worker draws from every training episode, so ``start_sampling=failures`` moves plays across cells, to
+    the ones the policy still fails (tabletop: a worker then holds one simulator per task; a LIBERO
+    worker rebuilds its simulator whenever the task changes)."""
     curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
     """Training starts of these families played at a growing fraction of their offset (off by default;
     e.g. ``rollout.curriculum.families=[robot_init]``): see :mod:`savla.rl.curriculum`."""
@@ -117,6 +123,8 @@ class RolloutConfig:
             raise ValueError("policy_threads must be >= 0 (0 = auto)")
         if self.start_sampling not in ("uniform", "failures"):
             raise ValueError(f"rollout.start_sampling must be uniform or failures, got {self.start_sampling!r}")
+        if self.start_pool not in ("cell", "all"):
+            raise ValueError(f"rollout.start_pool must be cell or all, got {self.start_pool!r}")
         if self.start_floor <= 0:
             raise ValueError("rollout.start_floor must be > 0 (a solved start must keep some plays)")
         if not 0.0 <= self.start_success_decay < 1.0:
@@ -151,12 +159,15 @@ def take_obs(obs: dict[str, Any], idx: Sequence[int]) -> dict[str, Any]:
     return out
 
 
-def partition_specs(specs: Sequence[Any], num_workers: int) -> list[list[Any]]:
-    """Episodes each worker draws from: whole (task, perturbation) cells dealt out round-robin.
+def partition_specs(specs: Sequence[Any], num_workers: int, pool: str = "cell") -> list[list[Any]]:
+    """Episodes each worker draws from (``rollout.start_pool``): whole (task, perturbation) cells dealt
+    out round-robin, or (``all``) every episode for every worker.
 
     A worker keeps one simulator per cell it has played, so dealing cells (not episodes) bounds
     every worker's memory to about ``cells / num_workers`` simulators while all cells stay in play.
     """
+    if pool == "all":
+        return [list(specs) for _ in range(num_workers)]
     cells: dict[tuple[str, Any, Any], list[Any]] = {}
     for s in specs:
         cells.setdefault((s.task, getattr(s, "family", None), getattr(s, "level", None)), []).append(s)
@@ -383,7 +394,7 @@ class RolloutCollector:
         self.policy, self.noise, self.value = policy, noise, value
         self.specs = list(specs)
         self.spec_index = {spec: i for i, spec in reversed(list(enumerate(self.specs)))}  # first position of each episode
-        self.worker_specs = [list(p) for p in worker_specs] if worker_specs is not None else partition_specs(self.specs, offset)
+        self.worker_specs = [list(p) for p in worker_specs] if worker_specs is not None else partition_specs(self.specs, offset, cfg.start_pool)
         if len(self.worker_specs) != offset or not all(self.worker_specs):
             raise ValueError(f"need a non-empty episode pool for each of the {offset} workers")
         self.cfg = cfg

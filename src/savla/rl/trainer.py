@@ -154,7 +154,7 @@ def check_groups(cfg: RolloutConfig, specs: list[Any], episode_steps: int, n_exe
     if chunks * n_exec < episode_steps:
         raise SavlaError(f"ppo.advantage=group scores whole episodes: rollout.chunks_per_iter={cfg.chunks_per_iter} covers "
                          f"{chunks * n_exec} of {episode_steps} steps; set it to 0 (one full episode)")
-    shared = Counter(tuple(p) for p in partition_specs(specs, cfg.num_envs))
+    shared = Counter(tuple(p) for p in partition_specs(specs, cfg.num_envs, cfg.start_pool))
     if min(shared.values()) < 2:
         cells = len({(s.task, s.family, s.level) for s in specs})
         raise SavlaError(f"ppo.advantage=group needs >= 2 workers per training cell ({cells} cells, rollout.num_envs="

@@ -137,7 +137,7 @@ class ShardedCollector:
             raise
         self.cfg, self.specs, self.steps, self.env = cfg, specs, steps, env
         self.policy, self.noise, self.value = policy, noise, value
-        pools = partition_specs(specs, cfg.rollout.num_envs)  # the same pool per env as one collector would use
+        pools = partition_specs(specs, cfg.rollout.num_envs, cfg.rollout.start_pool)  # the same pool per env as one collector would use
         self.slices = split(cfg.rollout.num_envs, e.num_env_workers)
         self.pools = [pools[lo:hi] for lo, hi in self.slices]
         self.restarts = [0] * e.num_env_workers
