@@ -38,12 +38,21 @@ def test_the_gated_fraction_steps_up_only_after_iterations_that_succeeded_enough
     assert c.next_gated(1.0, 1.0) == 1.0
 
 
+def test_a_start_steps_up_after_its_own_window_of_plays_succeeded_enough():
+    c = CurriculumConfig(families=["robot_init"], mode="per_start", start=0.5, step=0.25, gate=0.5, window=2)
+    assert c.next_per_start(0.5, [True]) == (0.5, [True])  # one play: not a window yet
+    assert c.next_per_start(0.5, [True, False]) == (0.75, [])  # 1 of 2 >= 0.5: up, with a fresh record
+    assert c.next_per_start(0.5, [True, False, False]) == (0.5, [False, False])  # reads the last 2 only
+    assert c.next_per_start(1.0, [True, True]) == (1.0, [True, True])  # whole: never past it
+
+
 @pytest.mark.parametrize("kw, match", [
     ({"families": ["layout"]}, "cannot be scaled"),
     ({"families": ["robot_init"], "start": 1.5}, "start must be in"),
     ({"families": ["robot_init"], "iterations": 0}, "iterations must be"),
     ({"families": ["robot_init"], "step": 0.0}, "step must be in"),
-    ({"families": ["robot_init"], "mode": "adaptive"}, "linear or gated"),
+    ({"families": ["robot_init"], "mode": "adaptive"}, "linear, gated or per_start"),
+    ({"families": ["robot_init"], "mode": "per_start", "window": 0}, "window must be"),
     ({"families": ["robot_init"], "gate": 2.0}, "gate must be in"),
 ])
 def test_a_bad_curriculum_is_refused(kw, match):
@@ -134,8 +143,62 @@ def test_a_gated_collector_steps_after_successful_iterations_and_resumes_where_i
         again.close()
 
 
-def test_a_gated_curriculum_is_refused_where_workers_split_the_rollout():
-    rollout = RolloutConfig(perturb=["robot_init:3"], curriculum=CurriculumConfig(families=["robot_init"], mode="gated"))
+class ParityEnv(RecordingEnv):
+    """Even pinned seeds succeed at step 3; odd ones fail at step 4 (time limit). Records (seed, fraction)."""
+
+    plays: list[tuple[int, float]] = []
+
+    def reset(self, *, seed=None, options=None):
+        self.kind = (seed or 0) % 2
+        ParityEnv.plays.append((self.kind, float((options or {}).get("perturb_scale", 1.0))))
+        return super().reset(seed=seed, options=options)
+
+    def step(self, action):
+        obs, _, term, _, info = super().step(action)
+        if self.kind:
+            return obs, 0.0, False, self.steps == 4, self._info(False)
+        return obs, 0.0, term, False, info
+
+
+def test_per_start_fractions_move_the_solved_start_on_keep_the_failing_one_and_resume():
+    easy, hard = Spec("t", "robot_init", 3, 0, env_seed=0), Spec("t", "robot_init", 3, 1, env_seed=1)
+    cur = CurriculumConfig(families=["robot_init"], mode="per_start", start=0.5, step=0.25, gate=0.5, window=2)
+
+    def make() -> RolloutCollector:
+        vec = gym.vector.SyncVectorEnv([lambda: ChunkEnv(EpisodeEnv(easy, ParityEnv), 5) for _ in range(2)],
+                                       autoreset_mode=gym.vector.AutoresetMode.DISABLED)
+        torch.manual_seed(0)
+        policy = DoubleVLA(DoubleConfig())
+        cfg = RolloutConfig(num_envs=2, chunks_per_iter=3, asynchronous=False, prefix_precision="fp32",
+                            perturb=["robot_init:3"], curriculum=cur)
+        return RolloutCollector(vec, policy, ExplorationNoise(NoiseConfig(mode="sde"), policy.cfg.dim, 7),
+                                ValueHead(policy.cfg.dim), make_reward("sparse", 2), [easy, hard], cfg, seed=0, episode_steps=12)
+
+    col = make()
+    try:
+        ParityEnv.plays = []
+        for it in range(4):
+            _, stats = col.collect(it)
+        state = col.state_dict()
+    finally:
+        col.close()
+    assert col.start_scale[0] == 1.0 and col.start_scale.get(1, 0.5) == 0.5  # solved: whole; failing: where it began
+    assert {s for k, s in ParityEnv.plays if k == 1} == {0.5}  # the failing start was only ever played at 0.5
+    assert [s for k, s in ParityEnv.plays if k == 0][:2] == [0.5, 0.5] and (0, 1.0) in ParityEnv.plays
+    assert stats["rollout/curriculum_scale"] == 0.75 and stats["rollout/curriculum_starts_whole"] == 1.0
+    again = make()  # a resumed run plays each start at the fraction it had reached
+    try:
+        again.load_state_dict(state)
+        ParityEnv.plays = []
+        again.collect(4)
+    finally:
+        again.close()
+    assert set(ParityEnv.plays) <= {(0, 1.0), (1, 0.5)} and len(ParityEnv.plays) > 2
+
+
+@pytest.mark.parametrize("mode", ["gated", "per_start"])
+def test_a_gated_curriculum_is_refused_where_workers_split_the_rollout(mode):
+    rollout = RolloutConfig(perturb=["robot_init:3"], curriculum=CurriculumConfig(families=["robot_init"], mode=mode))
     with pytest.raises(ValueError, match="env_worker"):
         RLConfig(rollout=rollout, engine=EngineConfig(kind="ray", placement="env_worker"))
     RLConfig(rollout=rollout)  # local: fine

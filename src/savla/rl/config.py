@@ -78,10 +78,10 @@ class RLConfig:
             raise ValueError("checkpoint_every and keep_checkpoints must be >= 1")
         if self.max_nonfinite_iterations < 1:
             raise ValueError("max_nonfinite_iterations must be >= 1")
-        if self.rollout.curriculum.mode == "gated" and self.rollout.curriculum.enabled and self.engine.placement == "env_worker" \
-                and self.engine.kind == "ray":
-            raise ValueError("rollout.curriculum.mode=gated steps on the whole rollout's plays; engine.placement=env_worker "
-                             "splits it over workers (use colocated or disaggregated, or mode=linear)")
+        cur = self.rollout.curriculum
+        if cur.mode != "linear" and cur.enabled and self.engine.placement == "env_worker" and self.engine.kind == "ray":
+            raise ValueError(f"rollout.curriculum.mode={cur.mode} steps on the plays the collector sees; engine.placement=env_worker "
+                             "splits them over workers (use colocated or disaggregated, or mode=linear)")
         if self.ppo.ref_kl_coef > 0 and self.engine.num_learners:
             raise ValueError("ppo.ref_kl_coef runs in the trainer's own update; set engine.num_learners=0 (or ppo.ref_kl_coef=0)")
         if self.demo_loss.enabled and self.engine.num_learners:

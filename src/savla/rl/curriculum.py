@@ -7,8 +7,11 @@ returns the same and PPO has nothing to push towards. The same start played at a
 offset is one the policy often solves; as the fraction grows linearly to 1, each step asks a little
 more of a policy that has just learned the step before. ``linear``: the fraction depends on the
 iteration alone; ``gated``: it grows by a step only after an iteration whose plays of those cells
-succeeded often enough, so a policy that falls behind the schedule is not pushed on (the collector
-keeps the fraction in its state, so a resumed run plays the same starts either way). The starts keep
+succeeded often enough, so a policy that falls behind the schedule is not pushed on; ``per_start``:
+every start has its own fraction, stepped up after its own last ``window`` plays at that fraction
+succeeded often enough, so a start the policy has mastered moves on while a harder one (another
+task, another direction of offset) keeps being played where it still succeeds sometimes (the
+collector keeps the fractions in its state, so a resumed run plays the same starts either way). The starts keep
 their identity (task, cell, sample): their success is logged under the cell they grow into.
 """
 
@@ -28,9 +31,11 @@ class CurriculumConfig:
 
     families: list[str] = field(default_factory=list)
     """Perturbation families whose training starts grow (``camera``, ``robot_init``); empty = off."""
-    mode: Literal["linear", "gated"] = "linear"
+    mode: Literal["linear", "gated", "per_start"] = "linear"
     """linear: from ``start`` to 1 over ``iterations``; gated: ``step`` up after every iteration whose
-    first plays of the curriculum's cells succeeded at least ``gate`` of the time (never down)."""
+    first plays of the curriculum's cells succeeded at least ``gate`` of the time (never down);
+    per_start: each start's own fraction ``step`` up once its last ``window`` plays at that fraction
+    succeeded at least ``gate`` of the time (never down)."""
     start: float = 0.25
     """Fraction of each start's offset played at iteration 0 (0 = the unperturbed start)."""
     iterations: int = 100
@@ -39,7 +44,10 @@ class CurriculumConfig:
     """linear: the fraction is rounded down to a multiple of this (few distinct offsets per start);
     gated: the increment."""
     gate: float = 0.5
-    """gated: the play success of the curriculum's cells an iteration needs for the next step."""
+    """gated: the play success of the curriculum's cells an iteration needs for the next step;
+    per_start: the success of a start's last ``window`` plays its next step needs."""
+    window: int = 4
+    """per_start: how many finished plays at a start's current fraction its step reads."""
 
     def __post_init__(self) -> None:
         bad = [f for f in self.families if f not in SCALABLE_FAMILIES]
@@ -51,8 +59,10 @@ class CurriculumConfig:
             raise ValueError("rollout.curriculum.iterations must be >= 1")
         if not 0.0 < self.step <= 1.0:
             raise ValueError(f"rollout.curriculum.step must be in (0, 1], got {self.step}")
-        if self.mode not in ("linear", "gated"):
-            raise ValueError(f"rollout.curriculum.mode must be linear or gated, got {self.mode!r}")
+        if self.mode not in ("linear", "gated", "per_start"):
+            raise ValueError(f"rollout.curriculum.mode must be linear, gated or per_start, got {self.mode!r}")
+        if self.window < 1:
+            raise ValueError("rollout.curriculum.window must be >= 1")
         if not 0.0 <= self.gate <= 1.0:
             raise ValueError(f"rollout.curriculum.gate must be in [0, 1], got {self.gate}")
 
@@ -71,6 +81,19 @@ class CurriculumConfig:
         """gated: the fraction after an iteration played at ``scale`` whose curriculum plays succeeded
         ``success`` of the time (NaN: none ended, so no step)."""
         return min(1.0, round(scale + self.step, 6)) if success >= self.gate else scale
+
+    def next_per_start(self, scale: float, recent: list[bool]) -> tuple[float, list[bool]]:
+        """per_start: a start's fraction and its plays at that fraction (oldest first) after one more
+        finished play was appended to ``recent``: a step up (and a fresh record) once the last
+        ``window`` plays succeeded at least ``gate`` of the time."""
+        recent = recent[-self.window:]
+        if scale < 1.0 and len(recent) == self.window and sum(recent) >= self.gate * self.window:
+            return min(1.0, round(scale + self.step, 6)), []
+        return scale, recent
+
+    def grows(self, spec: Any) -> bool:
+        """Whether ``spec``'s family is one the curriculum scales."""
+        return self.enabled and getattr(spec, "family", "none") in self.families
 
     def apply(self, spec: Any, scale: float) -> Any:
         """``spec`` as it is played at fraction ``scale``: scaled when its family grows, else itself."""

@@ -330,6 +330,7 @@ class _Group:
     current_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # training-episode index of each worker's current episode
     first_weights: np.ndarray = field(default_factory=lambda: np.ones(0))  # uniform / drawn probability of each first episode
     episodes_done: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # episodes each worker finished this iteration
+    current_scales: np.ndarray = field(default_factory=lambda: np.ones(0))  # curriculum fraction each worker's current episode is played at
     pending: Any = None  # actions sent, not yet waited for (sync vector envs)
 
     @property
@@ -406,6 +407,8 @@ class RolloutCollector:
         self.rng = np.random.default_rng(seed)  # which training episode a worker plays next
         self._scale = 1.0  # the curriculum's fraction in the iteration being collected
         self.gated_scale = cfg.curriculum.start  # rollout.curriculum.mode=gated: the fraction of the next iteration
+        self.start_scale: dict[int, float] = {}  # mode=per_start: each curriculum start's fraction (absent: ``start``)
+        self.start_recent: dict[int, list[bool]] = {}  # mode=per_start: its finished plays at that fraction
         self.episodes_started = 0  # env seed of an episode = seed * 1_000_003 + its index
         self.start_success: dict[int, float] = {}  # start_sampling=failures: running success estimate per training-episode index
         device = next(iter(policy.parameters())).device
@@ -416,7 +419,8 @@ class RolloutCollector:
     def state_dict(self) -> dict[str, Any]:
         return {"torch_gen": self.generator.get_state(), "np_rng": self.rng.bit_generator.state,
                 "episodes_started": self.episodes_started, "start_success": dict(self.start_success),
-                "gated_scale": self.gated_scale}
+                "gated_scale": self.gated_scale, "start_scale": dict(self.start_scale),
+                "start_recent": {k: list(v) for k, v in self.start_recent.items()}}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.generator.set_state(state["torch_gen"])
@@ -424,6 +428,8 @@ class RolloutCollector:
         self.episodes_started = int(state["episodes_started"])
         self.start_success = {int(k): float(v) for k, v in state.get("start_success", {}).items()}  # older checkpoints: none
         self.gated_scale = float(state.get("gated_scale", self.cfg.curriculum.start))
+        self.start_scale = {int(k): float(v) for k, v in state.get("start_scale", {}).items()}
+        self.start_recent = {int(k): [bool(x) for x in v] for k, v in state.get("start_recent", {}).items()}
 
     # ------------------------------------------------------------------ which start next
     def _spec_id(self, spec: Any) -> int:
@@ -467,7 +473,8 @@ class RolloutCollector:
             else:
                 start, weight = self._draw_start(pool)
             g.current_ids[w] = self._spec_id(start)  # tallied as the start it grows into
-            pending[w] = self.cfg.curriculum.apply(start, self._scale)  # as played now
+            g.current_scales[w] = self._scale_of(start, int(g.current_ids[w]))
+            pending[w] = self.cfg.curriculum.apply(start, float(g.current_scales[w]))  # as played now
             if mask is None:
                 g.first_ids[w] = g.current_ids[w]
                 g.first_weights[w] = weight
@@ -479,6 +486,24 @@ class RolloutCollector:
         else:
             g.obs, info = g.vec.reset(seed=seeds, options={"reset_mask": np.asarray(mask, dtype=bool)})
         g.reward.reset(info["geometry"], mask)
+
+    def _scale_of(self, spec: Any, spec_id: int) -> float:
+        """The curriculum fraction ``spec`` is played at now (1 when it does not grow)."""
+        cur = self.cfg.curriculum
+        if not cur.grows(spec):
+            return 1.0
+        return self.start_scale.get(spec_id, cur.start) if cur.mode == "per_start" else self._scale
+
+    def _record_curriculum_play(self, spec_id: int, scale: float, success: bool) -> None:
+        """mode=per_start: one finished play of a growing start; a play begun at an earlier fraction
+        (another worker stepped the start up meanwhile) does not count toward the new one."""
+        cur = self.cfg.curriculum
+        if spec_id >= len(self.specs) or not cur.grows(self.specs[spec_id]):
+            return
+        now = self.start_scale.get(spec_id, cur.start)
+        if scale != now:
+            return
+        self.start_scale[spec_id], self.start_recent[spec_id] = cur.next_per_start(now, [*self.start_recent.get(spec_id, []), success])
 
     def _cell_of(self, spec_id: int) -> str:
         """The training cell of episode ``spec_id``: ``task/none`` or ``task/family:level``."""
@@ -552,6 +577,8 @@ class RolloutCollector:
             acc.finished.append(FinishedEpisode(float(g.ep.ret[w]), int(g.ep.length[w]), bool(g.ep.success[w])))
             if self.cfg.start_sampling == "failures":
                 self._record_play(int(g.current_ids[w]), bool(g.ep.success[w]))
+            if self.cfg.curriculum.mode == "per_start":
+                self._record_curriculum_play(int(g.current_ids[w]), float(g.current_scales[w]), bool(g.ep.success[w]))
             if g.episodes_done[w] == 0:  # the iteration's first episode: one per worker, whatever its length
                 acc.first_finished.append(FirstEpisode(self._cell_of(int(g.first_ids[w])), bool(g.ep.success[w]),
                                                        float(g.first_weights[w])))
@@ -580,7 +607,12 @@ class RolloutCollector:
         metrics = tallies.metrics(self.noise, int(self.policy.cfg.num_steps), iteration, wall)
         cur = self.cfg.curriculum
         if cur.enabled:
-            metrics["rollout/curriculum_scale"] = self._scale
+            if cur.mode == "per_start":  # the mean fraction over the growing starts, and how many play whole
+                scales = [self._scale_of(spec, i) for i, spec in enumerate(self.specs) if cur.grows(spec)]
+                metrics["rollout/curriculum_scale"] = float(np.mean(scales)) if scales else 1.0
+                metrics["rollout/curriculum_starts_whole"] = float(sum(x >= 1.0 for x in scales))
+            else:
+                metrics["rollout/curriculum_scale"] = self._scale
             plays = [f.success for f in tallies.first_finished if f.cell.split("/")[-1].split(":")[0] in cur.families]
             success = float(np.mean(plays)) if plays else math.nan
             metrics["rollout/curriculum_success"] = success
@@ -610,6 +642,7 @@ class RolloutCollector:
             g.current_ids = np.zeros(g.n, dtype=np.int64)
             g.first_weights = np.ones(g.n)
             g.episodes_done = np.zeros(g.n, dtype=np.int64)
+            g.current_scales = np.ones(g.n)
             self._reset(g, None, iteration)
         rows: dict[tuple[int, int], dict[str, Any]] = {}
         inflight: deque[tuple[int, int, _Decision]] = deque()
