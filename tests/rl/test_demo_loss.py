@@ -84,6 +84,27 @@ def test_the_loss_is_coef_times_the_sft_loss_and_trains_only_the_expert(tiny_pol
     assert all(g is None for i, g in grads.items() if i not in trained)  # frozen encoders and prefix untouched
 
 
+def test_the_frozen_prefix_of_the_demos_is_encoded_once_and_gives_the_uncached_loss(tiny_policy: Path, demo_file: Path) -> None:
+    from savla.models.checkpoint import load_policy
+
+    policy = load_policy(tiny_policy)
+    policy.freeze_for_rl()
+    calls = []
+    encode = policy.encode_prefix
+    policy.encode_prefix = lambda batch, **kw: (calls.append(len(batch["proprio"])), encode(batch, **kw))[1]
+    cached = DemoFlowLoss(DemoLossConfig(coef=0.5, demos=[str(demo_file)], batch_size=6, feature_cache_dir=None), policy)
+    first = [cached(torch.Generator().manual_seed(s)) for s in range(3)]
+    assert sum(calls) == len(cached.data.train_idx)  # every chunk once, at the first call; none after
+    plain = DemoFlowLoss(DemoLossConfig(coef=0.5, demos=[str(demo_file)], batch_size=6, feature_cache_dir=None,
+                                        cache_prefix=False), policy)
+    again = [plain(torch.Generator().manual_seed(s)) for s in range(3)]
+    assert sum(calls) == len(cached.data.train_idx) + 3 * 6  # uncached: one encoding per batch
+    for a, b in zip(first, again):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-7)
+    first[0].backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in policy.trainable_expert_parameters())
+
+
 def _cfg(out: Path, demos: Path, *overrides: str):  # noqa: ANN202
     from savla.rl.trainer import resolve_config
 

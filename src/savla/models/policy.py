@@ -468,8 +468,13 @@ class FlowMatchingPolicy(FlowPolicyBase):
 
         ``draws``: this batch's rows of noise and flow times drawn beforehand (``flow_draws``);
         None draws them here."""
-        prefix = self.encode_prefix(batch)
-        a = self.normalize_actions(batch["actions"].to(self.device))  # (B, H, A)
+        return self.flow_loss(self.encode_prefix(batch), batch["actions"], batch.get("action_mask"), draws)
+
+    def flow_loss(self, prefix: Prefix, actions: Tensor, action_mask: Tensor | None = None,
+                  draws: FlowDraws | None = None) -> tuple[Tensor, dict[str, float]]:
+        """:meth:`loss` from an encoded prefix: raw ``actions`` (B, H, A), ``action_mask`` (B, H) True =
+        real step. Where the prefix is frozen (RL's demo term) it is encoded once and reused."""
+        a = self.normalize_actions(actions.to(self.device))  # (B, H, A)
         b, h, d = a.shape
         noise, t = draws if draws is not None else self.flow_draws(b, h, d)  # (B, S, H, A), (B, S)
         tt = t[:, :, None, None]
@@ -477,7 +482,7 @@ class FlowMatchingPolicy(FlowPolicyBase):
         u = noise - a[:, None]  # (B, S, H, A) target velocity
         v, _ = self.expert_velocity(prefix, x_t, t)
         err = ((v - u) ** 2).mean(-1)  # (B, S, H)
-        valid = batch.get("action_mask")
+        valid = action_mask
         if valid is None:
             loss = err.mean()
         else:
