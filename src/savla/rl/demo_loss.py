@@ -43,7 +43,7 @@ class DemoLossConfig:
     cache_prefix: bool = True
     """Encode every demo chunk's frozen prefix (fusion and prefix transformer on the cached features)
     once and reuse it in every minibatch (RL trains only the expert, so it never changes); about
-    T x D x 4 bytes per chunk (~90 KB for the small policy). False: encode each batch anew. The small
+    T x D x 4 bytes per chunk (the small fused policy: 64 MiB for 1,916 chunks). False: encode each batch anew. The small
     policy only (pi0.5 encodes each batch)."""
     feature_cache_dir: str | None = field(default_factory=lambda: cache_location("sft_features", "runs/cache/sft_features"))
     """Where the frozen encoders' outputs of the demo frames are kept (shared with SFT); None = memory only."""
