@@ -46,8 +46,25 @@ def test_a_start_steps_up_after_its_own_window_of_plays_succeeded_enough():
     assert c.next_per_start(1.0, [True, True]) == (1.0, [True, True])  # whole: never past it
 
 
+def test_with_a_down_gate_a_start_that_fails_its_window_steps_back_but_never_below_start():
+    c = CurriculumConfig(families=["robot_init"], mode="per_start", start=0.5, step=0.25, gate=0.75, window=4, down_gate=0.25)
+    assert c.next_per_start(0.75, [False, False, True]) == (0.75, [False, False, True])  # not a window yet
+    assert c.next_per_start(0.75, [False, True, False, False]) == (0.5, [])  # 1 of 4 <= 0.25: down, fresh record
+    assert c.next_per_start(0.75, [True, False, True, False]) == (0.75, [True, False, True, False])  # 2 of 4: stays
+    assert c.next_per_start(0.75, [True, True, True, False]) == (1.0, [])  # 3 of 4: up
+    assert c.next_per_start(1.0, [False] * 4) == (0.75, [])  # the whole offset lost: back a step
+    assert c.next_per_start(0.5, [False] * 4) == (0.5, [False] * 4)  # at start: never below it
+    never = CurriculumConfig(families=["robot_init"], mode="per_start", start=0.5, step=0.25, gate=0.75, window=4)
+    assert never.next_per_start(0.75, [False] * 4) == (0.75, [False] * 4)  # no down_gate: never down
+    g = CurriculumConfig(families=["robot_init"], mode="gated", start=0.25, step=0.25, gate=0.5, down_gate=0.1)
+    assert g.next_gated(0.75, 0.05) == 0.5 and g.next_gated(0.75, 0.3) == 0.75 and g.next_gated(0.25, 0.0) == 0.25
+    assert g.next_gated(0.75, float("nan")) == 0.75  # no curriculum play ended: no step
+
+
 @pytest.mark.parametrize("kw, match", [
     ({"families": ["layout"]}, "cannot be scaled"),
+    ({"families": ["robot_init"], "gate": 0.5, "down_gate": 0.5}, "down_gate must be in"),
+    ({"families": ["robot_init"], "down_gate": -0.1}, "down_gate must be in"),
     ({"families": ["robot_init"], "start": 1.5}, "start must be in"),
     ({"families": ["robot_init"], "iterations": 0}, "iterations must be"),
     ({"families": ["robot_init"], "step": 0.0}, "step must be in"),

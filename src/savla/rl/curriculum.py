@@ -11,7 +11,9 @@ succeeded often enough, so a policy that falls behind the schedule is not pushed
 every start has its own fraction, stepped up after its own last ``window`` plays at that fraction
 succeeded often enough, so a start the policy has mastered moves on while a harder one (another
 task, another direction of offset) keeps being played where it still succeeds sometimes (the
-collector keeps the fractions in its state, so a resumed run plays the same starts either way). The starts keep
+collector keeps the fractions in its state, so a resumed run plays the same starts either way). Without
+``down_gate`` both stepped modes only go up, and a start that outruns its success stays where every
+play fails (a per-start run stalled so); with it, such a start steps back down. The starts keep
 their identity (task, cell, sample): their success is logged under the cell they grow into.
 """
 
@@ -33,9 +35,9 @@ class CurriculumConfig:
     """Perturbation families whose training starts grow (``camera``, ``robot_init``); empty = off."""
     mode: Literal["linear", "gated", "per_start"] = "linear"
     """linear: from ``start`` to 1 over ``iterations``; gated: ``step`` up after every iteration whose
-    first plays of the curriculum's cells succeeded at least ``gate`` of the time (never down);
-    per_start: each start's own fraction ``step`` up once its last ``window`` plays at that fraction
-    succeeded at least ``gate`` of the time (never down)."""
+    first plays of the curriculum's cells succeeded at least ``gate`` of the time; per_start: each
+    start's own fraction ``step`` up once its last ``window`` plays at that fraction succeeded at
+    least ``gate`` of the time. Both step down only with ``down_gate``."""
     start: float = 0.25
     """Fraction of each start's offset played at iteration 0 (0 = the unperturbed start)."""
     iterations: int = 100
@@ -48,6 +50,11 @@ class CurriculumConfig:
     per_start: the success of a start's last ``window`` plays its next step needs."""
     window: int = 4
     """per_start: how many finished plays at a start's current fraction its step reads."""
+    down_gate: float | None = None
+    """gated / per_start: a step down (never below ``start``) once the success the step reads is at
+    most this (an iteration's curriculum plays, or a start's last ``window`` plays); None = never
+    down. Keeps a start the policy has lost where it still succeeds sometimes, instead of leaving
+    it at a fraction where every play fails and PPO has nothing to reinforce."""
 
     def __post_init__(self) -> None:
         bad = [f for f in self.families if f not in SCALABLE_FAMILIES]
@@ -65,6 +72,8 @@ class CurriculumConfig:
             raise ValueError("rollout.curriculum.window must be >= 1")
         if not 0.0 <= self.gate <= 1.0:
             raise ValueError(f"rollout.curriculum.gate must be in [0, 1], got {self.gate}")
+        if self.down_gate is not None and not 0.0 <= self.down_gate < self.gate:
+            raise ValueError(f"rollout.curriculum.down_gate must be in [0, gate) = [0, {self.gate}), got {self.down_gate}")
 
     @property
     def enabled(self) -> bool:
@@ -80,15 +89,25 @@ class CurriculumConfig:
     def next_gated(self, scale: float, success: float) -> float:
         """gated: the fraction after an iteration played at ``scale`` whose curriculum plays succeeded
         ``success`` of the time (NaN: none ended, so no step)."""
-        return min(1.0, round(scale + self.step, 6)) if success >= self.gate else scale
+        if success >= self.gate:
+            return min(1.0, round(scale + self.step, 6))
+        if self.down_gate is not None and success <= self.down_gate:  # NaN compares False: no step
+            return max(self.start, round(scale - self.step, 6))
+        return scale
 
     def next_per_start(self, scale: float, recent: list[bool]) -> tuple[float, list[bool]]:
         """per_start: a start's fraction and its plays at that fraction (oldest first) after one more
         finished play was appended to ``recent``: a step up (and a fresh record) once the last
-        ``window`` plays succeeded at least ``gate`` of the time."""
+        ``window`` plays succeeded at least ``gate`` of the time; with ``down_gate``, a step down
+        (and a fresh record) once they succeeded at most ``down_gate`` of the time."""
         recent = recent[-self.window:]
-        if scale < 1.0 and len(recent) == self.window and sum(recent) >= self.gate * self.window:
+        if len(recent) < self.window:
+            return scale, recent
+        wins = sum(recent)
+        if scale < 1.0 and wins >= self.gate * self.window:
             return min(1.0, round(scale + self.step, 6)), []
+        if self.down_gate is not None and scale > self.start and wins <= self.down_gate * self.window:
+            return max(self.start, round(scale - self.step, 6)), []
         return scale, recent
 
     def grows(self, spec: Any) -> bool:
