@@ -53,6 +53,8 @@ scales:
   # there), grow from a quarter of their offset to the whole over the first 240 iterations
   # (rollout.curriculum). The scripted expert's demos of that cell cloned beside PPO instead:
   #   run.rl.rollout.curriculum.families=[] run.rl.demo_loss.coef=0.1 "run.rl_demo_perturb=[robot_init:3]" run.rl_demo_episodes=60
+  # A curriculum per start that also steps back down (held where each start still succeeds sometimes):
+  #   run.rl.rollout.curriculum.mode=per_start run.rl.rollout.curriculum.gate=0.75 run.rl.rollout.curriculum.window=4 run.rl.rollout.curriculum.down_gate=0.25
   # One seed per command (run.seeds=[N]) so seeds can run side by side once the SFT stage is cached.
   # Zero-shot: 6 held-out samples per task and camera / robot_init level (240 episodes per arm).
   long:
