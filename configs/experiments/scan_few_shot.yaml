@@ -53,6 +53,9 @@ scales:
   # there), grow from a quarter of their offset to the whole over the first 240 iterations
   # (rollout.curriculum). The scripted expert's demos of that cell cloned beside PPO instead:
   #   run.rl.rollout.curriculum.families=[] run.rl.demo_loss.coef=0.1 "run.rl_demo_perturb=[robot_init:3]" run.rl_demo_episodes=60
+  # or, with no sample from outside the few-shot subset, the expert from the cell's own training starts at the
+  # curriculum's fractions (one demo each):
+  #   run.rl.demo_loss.coef=0.5 "run.rl_demo_perturb=[robot_init:3]" run.rl_demo_from=training_starts "run.rl_demo_fractions=[0.25, 0.5, 0.75, 1.0]"
   # A curriculum per start that also steps back down (held where each start still succeeds sometimes):
   #   run.rl.rollout.curriculum.mode=per_start run.rl.rollout.curriculum.gate=0.75 run.rl.rollout.curriculum.window=4 run.rl.rollout.curriculum.down_gate=0.25
   # One seed per command (run.seeds=[N]) so seeds can run side by side once the SFT stage is cached.

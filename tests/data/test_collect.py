@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from savla.data import inspect_demos, read_demos
-from savla.data.collect import collect_demos
+from savla.data.collect import collect_demos, collect_start_demos
 from savla.data.dataset import ChunkDataset
 from savla.errors import SavlaError
 
@@ -54,6 +54,22 @@ def test_collect_errors(tmp_path):
     with pytest.raises(SavlaError):
         collect_demos(["left-cube-plate"], 1, tmp_path / "x.hdf5", perturb="camera:9", progress=False)
     assert not any(tmp_path.iterdir())  # nothing written on bad input
+
+
+def test_start_demos_need_pinned_starts_and_play_each_once(tmp_path):
+    from savla.envs.eval_sets import EpisodeSpec
+
+    with pytest.raises(SavlaError, match="at least one start"):
+        collect_start_demos([], tmp_path / "x.hdf5", progress=False)
+    with pytest.raises(SavlaError, match="not pinned"):
+        collect_start_demos([EpisodeSpec("left-cube-plate", "robot_init", 3, 7)], tmp_path / "x.hdf5", progress=False)
+    assert not any(tmp_path.iterdir())
+    start = EpisodeSpec("left-cube-plate", "robot_init", 3, 7).pinned()
+    out = collect_start_demos([start, start], tmp_path / "s.hdf5", image_size=8, progress=False)
+    assert out["episodes"] == 2 and out["saved"] == 2  # the expert solves this start
+    a, b = read_demos(tmp_path / "s.hdf5")  # a pinned start and a deterministic expert: the same demo twice
+    np.testing.assert_array_equal(a.actions, b.actions)
+    assert a.perturb == "robot_init:3"
 
 
 def _savla(*args: str) -> subprocess.CompletedProcess:

@@ -107,3 +107,57 @@ def collect_demos(
         "steps": steps,
         "out": str(out),
     }
+
+
+def collect_start_demos(
+    specs: Sequence[Any],
+    out: str | Path,
+    image_size: int = 64,
+    max_steps: int | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """The scripted expert played once from each of ``specs``' own starts, its successes written to ``out``.
+
+    A spec (:class:`savla.envs.eval_sets.EpisodeSpec`) names the task, the perturbation sample, the
+    pinned scene (``env_seed``) and the fraction of the offset played (``scale``), so the demos start
+    exactly where an RL run's training starts do (for ``rl.demo_loss`` on the few-shot subset itself,
+    with no sample from outside it). Tabletop suite only. Same return value as :func:`collect_demos`.
+    """
+    if not specs:
+        raise SavlaError("collect_start_demos needs at least one start")
+    unpinned = [s for s in specs if getattr(s, "env_seed", None) is None]
+    if unpinned:
+        raise SavlaError(f"start {unpinned[0]} is not pinned (env_seed unset): its scene would depend on the caller's seed")
+    cells = sorted({s.perturb or "none" for s in specs})
+    env_args = {"suite": "tabletop", "tasks": sorted({s.task for s in specs}), "perturb": ",".join(cells),
+                "image_size": image_size, "max_steps": max_steps, "starts": len(specs)}
+    cache: dict[tuple[str, str | None], tuple[gym.Env, Any]] = {}
+    successes = saved = steps = 0
+    try:
+        with DemoWriter(out, env_args=env_args) as writer, tqdm(
+            total=len(specs), desc="collect", unit="ep", disable=not progress, dynamic_ncols=True
+        ) as bar:
+            for i, spec in enumerate(specs):
+                key = (spec.task, spec.perturb)
+                if key not in cache:
+                    env = envs.make_env(spec.task, perturb=spec.perturb, image_size=image_size, max_steps=max_steps)
+                    cache[key] = (env, envs.make_expert(env))
+                    fingerprint = getattr(env.unwrapped, "fingerprint", None)
+                    if fingerprint:
+                        writer.env_args.setdefault("env_fingerprints", {})[spec.task] = fingerprint
+                env, expert = cache[key]
+                episode, played = record_expert_episode(env, expert, task=spec.task, perturb=spec.perturb, **spec.reset_kwargs())
+                successes += played.success
+                if played.success:
+                    writer.add(episode)
+                    saved += 1
+                    steps += len(episode)
+                bar.set_postfix(success=f"{successes}/{i + 1}", refresh=False)
+                bar.update(1)
+    finally:
+        for env, _ in cache.values():
+            env.close()
+    if saved == 0:
+        log.warning("no episode was kept: %s holds no demos", out)
+    return {"episodes": len(specs), "successes": successes, "success_rate": successes / len(specs), "saved": saved,
+            "steps": steps, "out": str(out)}

@@ -18,6 +18,7 @@ from typing import Any, Literal
 
 from savla import config as config_lib
 from savla.envs import PERTURBATION_FAMILIES
+from savla.envs.perturbations import SCALABLE_FAMILIES
 from savla.errors import SavlaError
 from savla.eval.runner import parse_perturb_cells
 from savla.rl.config import RLConfig
@@ -124,7 +125,16 @@ class ScaleConfig:
     behaviour-cloning term (``rl.demo_loss``, on when its ``coef`` > 0): one demo file per cell,
     collected here as a cached stage; empty = no such demos."""
     rl_demo_episodes: int = 0
-    """Expert episodes collected per ``rl_demo_perturb`` cell (balanced over the tasks)."""
+    """Expert episodes collected per ``rl_demo_perturb`` cell (balanced over the tasks); ``rl_demo_from: samples`` only."""
+    rl_demo_from: Literal["samples", "training_starts"] = "samples"
+    """samples: ``rl_demo_episodes`` expert demos of other perturbation samples of each
+    ``rl_demo_perturb`` cell; training_starts: one expert demo from each RL training start of those
+    cells (its pinned scene and sample) at each of ``rl_demo_fractions`` of its offset, so the demos
+    add no sample from outside the few-shot subset and the zero-shot sets stay unseen."""
+    rl_demo_fractions: list[float] = field(default_factory=lambda: [1.0])
+    """training_starts: the fractions of each start's offset the expert plays it at (one demo each;
+    below 1 only for ``camera`` / ``robot_init`` cells), e.g. ``[0.25, 0.5, 0.75, 1.0]`` to follow a
+    ``rollout.curriculum`` from a quarter of the offset."""
     sft_per_seed: bool = False
     """Train the SFT policies once per seed, each with that seed as its SFT seed (training seeds, as
     Table 1 needs), instead of once for every seed (then the seeds are RL and evaluation seeds only)."""
@@ -144,8 +154,21 @@ class ScaleConfig:
             raise ValueError("curve_every must be >= 0 and demo_episodes >= 1")
         for cell in self.rl_demo_perturb:
             parse_perturb_cells(cell)
-        if bool(self.rl_demo_perturb) != (self.rl_demo_episodes > 0):
-            raise ValueError("rl_demo_perturb and rl_demo_episodes go together: name the cells and how many demos each")
+        if self.rl_demo_from not in ("samples", "training_starts"):
+            raise ValueError(f"rl_demo_from must be samples or training_starts, got {self.rl_demo_from!r}")
+        if self.rl_demo_from == "samples":
+            if bool(self.rl_demo_perturb) != (self.rl_demo_episodes > 0):
+                raise ValueError("rl_demo_perturb and rl_demo_episodes go together: name the cells and how many demos each")
+        else:
+            if not self.rl_demo_perturb or self.rl_demo_episodes:
+                raise ValueError("rl_demo_from=training_starts takes rl_demo_perturb (the cells) and rl_demo_fractions, "
+                                 "not rl_demo_episodes (one demo per start and fraction)")
+            if not self.rl_demo_fractions or any(not 0.0 < f <= 1.0 for f in self.rl_demo_fractions):
+                raise ValueError(f"rl_demo_fractions must be in (0, 1], got {self.rl_demo_fractions}")
+            if min(self.rl_demo_fractions) < 1.0:
+                fixed = [c for c in self.rl_demo_perturb if c.split(":")[0] not in SCALABLE_FAMILIES]
+                if fixed:
+                    raise ValueError(f"rl_demo_fractions below 1 scale camera / robot_init cells only, not {fixed[0]}")
 
 
 @dataclass

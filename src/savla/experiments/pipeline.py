@@ -17,6 +17,7 @@ The run folder gets ``results.json`` (every episode record and curve point behin
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import os
@@ -26,7 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from savla import config as config_lib
-from savla.data.collect import collect_demos
+from savla.data.collect import collect_demos, collect_start_demos
 from savla.errors import SavlaError
 from savla.eval.paired import perturbation_text
 from savla.eval.report import build_experiment_report
@@ -202,8 +203,12 @@ def train_curve(run_dir: Path) -> list[dict[str, Any]]:
     return [{"step": r["step"], **{k: r[k] for k in keep if k in r}} for r in read_metrics(run_dir)]
 
 
-def rl_demo_files(cfg: ExperimentConfig, stages: Stages) -> list[str]:
-    """The demo files of ``run.rl_demo_perturb`` (one cached stage per cell), for ``rl.demo_loss``."""
+def rl_demo_files(cfg: ExperimentConfig, stages: Stages, rl_cfg: Any = None) -> list[str]:
+    """The demo files of ``run.rl_demo_perturb`` (one cached stage per cell), for ``rl.demo_loss``.
+
+    ``rl_cfg`` (the arm's RL config) names the training starts ``rl_demo_from: training_starts`` plays."""
+    if cfg.run.rl_demo_from == "training_starts":
+        return _training_start_demo_files(cfg, stages, rl_cfg)
     tasks = list(cfg.run.tasks) or None
     files = []
     for i, cell in enumerate(cfg.run.rl_demo_perturb):
@@ -212,6 +217,28 @@ def rl_demo_files(cfg: ExperimentConfig, stages: Stages) -> list[str]:
                    "perturb": cell}
         d, _ = stages("demos", f"rl_demos_{cell}", payload, lambda d, c=cell, s=seed: collect_demos(
             tasks, cfg.run.rl_demo_episodes, d / "demos.hdf5", perturb=c, seed=s, image_size=cfg.image_size))
+        files.append(str(d / "demos.hdf5"))
+    return files
+
+
+def _training_start_demo_files(cfg: ExperimentConfig, stages: Stages, rl_cfg: Any) -> list[str]:
+    """One demo file per ``rl_demo_perturb`` cell: the expert from each of its RL training starts, at each fraction."""
+    if rl_cfg is None:
+        raise SavlaError("rl_demo_from=training_starts needs the RL arm's config (its training starts)")
+    if not rl_cfg.rollout.pin_starts:
+        raise SavlaError("rl_demo_from=training_starts needs pinned training starts (rollout.pin_starts=true)")
+    starts = training_specs(rl_cfg.rollout)
+    files = []
+    for cell in cfg.run.rl_demo_perturb:
+        own = [s for s in starts if s.perturb == cell]
+        if not own:
+            raise SavlaError(f"rl_demo_perturb names {cell}, but no RL training start is of that cell "
+                             f"(rollout.perturb: {', '.join(rl_cfg.rollout.perturb)})")
+        played = [s if f >= 1.0 else dataclasses.replace(s, scale=round(f, 6)) for f in cfg.run.rl_demo_fractions for s in own]
+        payload = {"from": "training_starts", "image_size": cfg.image_size,
+                   "starts": [[s.task, s.family, s.level, s.sample, s.env_seed, s.scale] for s in played]}
+        d, _ = stages("demos", f"rl_demos_{cell}", payload, lambda d, p=played: collect_start_demos(
+            p, d / "demos.hdf5", image_size=cfg.image_size))
         files.append(str(d / "demos.hdf5"))
     return files
 
@@ -227,7 +254,7 @@ def run_arm_seed(
     if arm.rl_preset:
         rl_cfg = rl_config(cfg, arm, seed)
         if cfg.run.rl_demo_perturb and rl_cfg.demo_loss.enabled:  # the cells' expert demos, collected once
-            rl_cfg.demo_loss.demos = [*rl_cfg.demo_loss.demos, *rl_demo_files(cfg, stages)]
+            rl_cfg.demo_loss.demos = [*rl_cfg.demo_loss.demos, *rl_demo_files(cfg, stages, rl_cfg)]
 
         def train(d: Path, c: Any = rl_cfg) -> dict[str, Any]:
             resume = latest_checkpoint(d / "run" / "checkpoints") is not None  # an interrupted stage goes on
