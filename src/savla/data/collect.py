@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -70,23 +71,41 @@ def collect_demos(
     if perturb is not None:
         envs.parse_perturb(perturb)  # fail before building any env
     env_args = {"suite": suite, "tasks": task_list, "perturb": perturb, "image_size": image_size, "max_steps": max_steps, "seed": seed}
-    cache: dict[str, tuple[gym.Env, Any]] = {}
+    plays = [_Play(task_list[i % len(task_list)], perturb, seed + i, {"sample": i // len(task_list)}) for i in range(episodes)]
+    return _record_plays(plays, out, env_args, suite=suite, image_size=image_size, max_steps=max_steps,
+                         progress=progress, keep_failures=keep_failures)
+
+
+@dataclass(frozen=True)
+class _Play:
+    """One expert episode to record: its task, perturbation cell, reset seed and reset options."""
+
+    task: str
+    perturb: str | None
+    seed: int
+    options: dict[str, Any]
+
+
+def _record_plays(plays: Sequence[_Play], out: str | Path, env_args: dict[str, Any], *, suite: str, image_size: int,
+                  max_steps: int | None, progress: bool, keep_failures: bool) -> dict[str, Any]:
+    """Play the expert once per entry of ``plays`` (one env per task and cell) and write the kept episodes to ``out``."""
+    cache: dict[tuple[str, str | None], tuple[gym.Env, Any]] = {}
     successes = saved = steps = 0
     try:
         with DemoWriter(out, env_args=env_args) as writer, tqdm(
-            total=episodes, desc="collect", unit="ep", disable=not progress, dynamic_ncols=True
+            total=len(plays), desc="collect", unit="ep", disable=not progress, dynamic_ncols=True
         ) as bar:
-            for i in range(episodes):
-                task = task_list[i % len(task_list)]
-                if task not in cache:
-                    env = envs.make_env(task, suite=suite, perturb=perturb, image_size=image_size, max_steps=max_steps)
-                    cache[task] = (env, envs.make_expert(env))
+            for i, play in enumerate(plays):
+                key = (play.task, play.perturb)
+                if key not in cache:
+                    env = envs.make_env(play.task, suite=suite, perturb=play.perturb, image_size=image_size, max_steps=max_steps)
+                    cache[key] = (env, envs.make_expert(env))
                     fingerprint = getattr(env.unwrapped, "fingerprint", None)
                     if fingerprint:  # lets training notice demos from another version of the env
-                        writer.env_args.setdefault("env_fingerprints", {})[task] = fingerprint
-                env, expert = cache[task]
-                episode, played = record_expert_episode(env, expert, task=task, seed=seed + i,
-                                                        options={"sample": i // len(task_list)}, perturb=perturb)
+                        writer.env_args.setdefault("env_fingerprints", {})[play.task] = fingerprint
+                env, expert = cache[key]
+                episode, played = record_expert_episode(env, expert, task=play.task, seed=play.seed, options=play.options,
+                                                        perturb=play.perturb)
                 successes += played.success
                 if played.success or keep_failures:
                     writer.add(episode)
@@ -100,9 +119,9 @@ def collect_demos(
     if saved == 0:
         log.warning("no episode was kept: %s holds no demos", out)
     return {
-        "episodes": episodes,
+        "episodes": len(plays),
         "successes": successes,
-        "success_rate": successes / episodes,
+        "success_rate": successes / len(plays),
         "saved": saved,
         "steps": steps,
         "out": str(out),
@@ -131,33 +150,6 @@ def collect_start_demos(
     cells = sorted({s.perturb or "none" for s in specs})
     env_args = {"suite": "tabletop", "tasks": sorted({s.task for s in specs}), "perturb": ",".join(cells),
                 "image_size": image_size, "max_steps": max_steps, "starts": len(specs)}
-    cache: dict[tuple[str, str | None], tuple[gym.Env, Any]] = {}
-    successes = saved = steps = 0
-    try:
-        with DemoWriter(out, env_args=env_args) as writer, tqdm(
-            total=len(specs), desc="collect", unit="ep", disable=not progress, dynamic_ncols=True
-        ) as bar:
-            for i, spec in enumerate(specs):
-                key = (spec.task, spec.perturb)
-                if key not in cache:
-                    env = envs.make_env(spec.task, perturb=spec.perturb, image_size=image_size, max_steps=max_steps)
-                    cache[key] = (env, envs.make_expert(env))
-                    fingerprint = getattr(env.unwrapped, "fingerprint", None)
-                    if fingerprint:
-                        writer.env_args.setdefault("env_fingerprints", {})[spec.task] = fingerprint
-                env, expert = cache[key]
-                episode, played = record_expert_episode(env, expert, task=spec.task, perturb=spec.perturb, **spec.reset_kwargs())
-                successes += played.success
-                if played.success:
-                    writer.add(episode)
-                    saved += 1
-                    steps += len(episode)
-                bar.set_postfix(success=f"{successes}/{i + 1}", refresh=False)
-                bar.update(1)
-    finally:
-        for env, _ in cache.values():
-            env.close()
-    if saved == 0:
-        log.warning("no episode was kept: %s holds no demos", out)
-    return {"episodes": len(specs), "successes": successes, "success_rate": successes / len(specs), "saved": saved,
-            "steps": steps, "out": str(out)}
+    plays = [_Play(s.task, s.perturb, **s.reset_kwargs()) for s in specs]
+    return _record_plays(plays, out, env_args, suite="tabletop", image_size=image_size, max_steps=max_steps,
+                         progress=progress, keep_failures=False)
