@@ -5,9 +5,10 @@
 
 Renders ``--samples`` training scenes of the preset's data config once (not cached, not timed), then
 per precision trains a fresh model of the preset for ``--steps`` steps at its batch size and thread
-count, the first 5 steps left out (one-off set-up). Reports wall seconds and process CPU seconds per
-step (CPU seconds count all threads and are disturbed less by other jobs on a shared machine) and the
-last loss; the last line is one JSON object.
+count (``step_threads=2``: the step split by rows over two threads, as in training), the first 5
+steps left out (one-off set-up). Reports wall seconds and process CPU seconds per step (CPU seconds
+count all threads and are disturbed less by other jobs on a shared machine) and the last loss; the
+last line is one JSON object.
 """
 
 from __future__ import annotations
@@ -27,7 +28,8 @@ import torch  # noqa: E402
 from savla import config as config_lib  # noqa: E402
 from savla.models.spatial.heads import SpatialPretrainModel  # noqa: E402
 from savla.models.spatial.losses import spatial_losses  # noqa: E402
-from savla.train.spatial import SpatialPretrainConfig, _batch_indices, _param_groups, generate_dataset, make_batch  # noqa: E402
+from savla.train.sharded import ShardPool  # noqa: E402
+from savla.train.spatial import SpatialPretrainConfig, _batch_indices, _param_groups, generate_dataset, make_batch, sharded_gradients  # noqa: E402
 from savla.utils.device import cpu_bf16_matmul, precision_autocast  # noqa: E402
 from savla.utils.threads import torch_threads  # noqa: E402
 
@@ -39,20 +41,26 @@ def time_steps(cfg: SpatialPretrainConfig, data, precision: str, steps: int) -> 
     model = SpatialPretrainModel(cfg.encoder, cfg.heads).train()
     opt = torch.optim.AdamW(_param_groups(model, cfg.weight_decay), lr=cfg.lr, betas=(0.9, 0.95))
     cpu = torch.device("cpu")
+    shards = ShardPool(list(model.parameters()), cfg.step_threads) if cfg.step_threads > 1 else None
     wall, proc, loss = [], [], float("nan")
     for step in range(steps + WARMUP):
         images, tgt = make_batch(data, _batch_indices(cfg, step, len(data)), cfg.data.max_depth, cpu)
         t, c = time.perf_counter(), time.process_time()
-        with precision_autocast(precision, cpu):
-            total, parts = spatial_losses(model(images), tgt, w_points=cfg.w_points, w_pose=cfg.w_pose, w_world=cfg.w_world)
         opt.zero_grad(set_to_none=True)
-        total.backward()
+        if shards is None:
+            with precision_autocast(precision, cpu):
+                total, parts = spatial_losses(model(images), tgt, w_points=cfg.w_points, w_pose=cfg.w_pose, w_world=cfg.w_world)
+            total.backward()
+        else:  # the training run's split step (step_threads)
+            total, parts = sharded_gradients(shards, model, images, tgt, cfg, precision)
         torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
         opt.step()
         if step >= WARMUP:
             wall.append(time.perf_counter() - t)
             proc.append(time.process_time() - c)
         loss = float(parts["loss"])
+    if shards is not None:
+        shards.close()
     return {"sec_per_step": statistics.median(wall), "cpu_s_per_step": statistics.median(proc),
             "steps_per_s": 1.0 / statistics.median(wall), "last_loss": loss}
 
@@ -75,7 +83,7 @@ def main() -> None:
             r = rows[precision]
             print(f"{precision}: {r['sec_per_step'] * 1e3:.0f} ms/step wall, {r['cpu_s_per_step'] * 1e3:.0f} CPU ms/step, "
                   f"loss {r['last_loss']:.3f} (load {load:.1f})", flush=True)
-    print(json.dumps({"config": args.config, "batch_size": cfg.batch_size, "threads": cfg.num_threads,
+    print(json.dumps({"config": args.config, "batch_size": cfg.batch_size, "threads": cfg.num_threads, "step_threads": cfg.step_threads,
                       "bf16_units": cpu_bf16_matmul(), "torch": torch.__version__, "rows": rows}))
 
 

@@ -269,3 +269,72 @@ def test_cli_prints_result_json_last(tmp_path):
     assert {k: again[k] for k in last} == last  # deterministic re-evaluation
     bad = _cli("--config", str(tmp_path / "nope.yaml"), cwd=tmp_path)
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1
+
+
+def _invalid_here_and_there(data: SpatialDataset) -> SpatialDataset:
+    """Some pixels without depth, unevenly over the samples, so the shards' valid counts differ."""
+    data.depth[0, 0, :20] = np.inf
+    data.depth[3, 1, 10:40, 5:] = 0.0
+    return data
+
+
+@pytest.mark.parametrize("precision", ["fp64", "bf16"])
+def test_sharded_step_gives_the_whole_batchs_loss_parts_and_gradient(precision):
+    """In float64 the split step is the whole batch's to 1e-9 (so any fp32 difference is rounding);
+    under bf16 autocast each shard rounds its own matmuls."""
+    import dataclasses
+
+    from savla.models.spatial import SpatialPretrainModel, spatial_losses
+    from savla.train.sharded import ShardPool
+    from savla.train.spatial import sharded_gradients
+    from savla.utils.device import precision_autocast
+
+    cfg = config_lib.resolve(SpatialPretrainConfig, None, [*TINY, "batch_size=6"])
+    data = _invalid_here_and_there(_distinct_synthetic(6, 0))
+    images, tgt = make_batch(data, np.arange(6), cfg.data.max_depth)
+    torch.manual_seed(0)
+    model = SpatialPretrainModel(cfg.encoder, cfg.heads).train()
+    if precision == "fp64":
+        model, images = model.double(), images.double()
+        tgt = dataclasses.replace(tgt, **{f.name: getattr(tgt, f.name).double() for f in dataclasses.fields(tgt)
+                                          if getattr(tgt, f.name).is_floating_point()})
+        precision = "fp32"  # no autocast
+        tol, atol = 1e-9, 1e-12
+    else:
+        tol, atol = 2e-2, 1e-3
+    params = list(model.parameters())
+    with precision_autocast(precision, torch.device("cpu")):
+        whole, whole_parts = spatial_losses(model(images), tgt, w_points=cfg.w_points, w_pose=cfg.w_pose, w_world=cfg.w_world)
+    expected = torch.autograd.grad(whole, params, allow_unused=True)
+    for threads in (2, 4):
+        pool = ShardPool(params, threads)
+        try:
+            loss, parts = sharded_gradients(pool, model, images, tgt, cfg, precision)
+        finally:
+            pool.close()
+        assert float(loss) == pytest.approx(float(whole.detach()), rel=tol)
+        assert parts.keys() == whole_parts.keys()
+        for k in parts:
+            assert parts[k] == pytest.approx(whole_parts[k], rel=tol, abs=atol), k
+        assert all((p.grad is None) == (e is None) for p, e in zip(params, expected))
+        got = torch.cat([p.grad.flatten() for p in params if p.grad is not None])
+        want = torch.cat([e.flatten() for e in expected if e is not None])
+        if precision == "fp32":  # float64 here: element by element
+            torch.testing.assert_close(got, want, rtol=tol, atol=atol)
+        else:  # bf16: a few elements differ by a rounding step, the gradient as a whole does not
+            assert float((got - want).norm() / want.norm()) < 1e-2
+
+
+def test_a_run_with_a_split_step_trains_like_the_plain_step(tmp_path):
+    runs = {}
+    for threads in (1, 2):
+        cfg = _cfg(tmp_path, "steps=4", f"step_threads={threads}", "data.train_samples=8", "data.val_samples=4",
+                   "data.test_samples=4", "precision=fp32")
+        _write_cache(cfg)
+        torch.manual_seed(0)
+        pretrain(cfg, tmp_path / f"t{threads}", progress=False)
+        runs[threads] = [r["loss"] for r in read_metrics(tmp_path / f"t{threads}") if "loss" in r]
+    assert len(runs[1]) == len(runs[2]) >= 2
+    np.testing.assert_allclose(runs[2], runs[1], rtol=1e-4)
+    with pytest.raises(SavlaError, match="step_threads"):
+        config_lib.resolve(SpatialPretrainConfig, None, ["step_threads=0"])

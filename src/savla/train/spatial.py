@@ -26,6 +26,7 @@ from typing import Any, Literal
 
 import numpy as np
 import torch
+from torch import nn
 from tqdm import tqdm
 
 from savla.config import check_choice, check_choices, to_dict
@@ -47,6 +48,8 @@ from savla.models.spatial.geometry import (
     transform_points,
     unproject,
 )
+from savla.models.spatial.losses import loss_norm
+from savla.train.sharded import ShardPool, row_shards
 from savla.utils.atomic import atomic_dir, atomic_write_bytes, atomic_write_text
 from savla.utils.cache_dir import cache_location
 from savla.utils.device import check_device, precision_autocast, resolve_device, resolve_precision, to_device
@@ -176,6 +179,10 @@ class SpatialPretrainConfig:
     """Batch size of evaluation."""
     num_threads: int = 1
     """torch CPU threads (0 = leave torch's default)."""
+    step_threads: int = 1
+    """CPU only: split each step's batch by rows over this many threads, each with a whole forward
+    and backward at one intra-op thread (:mod:`savla.train.sharded`; the summed gradient is the
+    whole batch's up to float rounding); 1 = the plain step at ``num_threads``."""
     device: str = "auto"
     """Where the model trains and is evaluated: auto (CUDA when available), cpu, cuda or cuda:N.
     Targets are computed on the CPU (float64 geometry) and copied over through pinned memory."""
@@ -203,6 +210,8 @@ class SpatialPretrainConfig:
             raise ValueError("log_every and ckpt_every must be >= 1, eval_every >= 0")
         if self.num_threads < 0:
             raise ValueError("num_threads must be >= 0")
+        if self.step_threads < 1:
+            raise ValueError("step_threads must be >= 1")
         check_choices(self)  # precision
         check_device(self.device)
         if self.encoder.max_views < len(VIEW_KEYS):
@@ -433,6 +442,27 @@ def make_batch(
     return moved.pop("images"), SpatialTargets(**moved)
 
 
+def sharded_gradients(shards: ShardPool, model: nn.Module, images: torch.Tensor, tgt: SpatialTargets,
+                      cfg: SpatialPretrainConfig, precision: str) -> tuple[torch.Tensor, dict[str, float]]:
+    """One step's loss gradient, row shard by row shard in ``shards``' threads, left in ``.grad``.
+
+    Each shard's losses divide by the whole batch's valid pixels and scenes (``loss_norm``), so the
+    shards' losses and logged parts add up to the whole batch's; returns both (the parts summed)."""
+    norm = loss_norm(tgt)
+    params = shards.params
+
+    def job(rows: slice) -> tuple[torch.Tensor, tuple[torch.Tensor | None, ...], dict[str, float]]:
+        with torch.enable_grad():
+            with precision_autocast(precision, images.device):
+                loss, parts = spatial_losses(model(images[rows]), tgt.rows(rows), w_points=cfg.w_points, w_pose=cfg.w_pose,
+                                             w_world=cfg.w_world, norm=norm)
+            grads = torch.autograd.grad(loss, params, allow_unused=True)  # backward outside autocast, as the plain step's
+        return loss.detach(), grads, parts
+
+    loss, parts = shards.gradients([lambda r=rows: job(r) for rows in row_shards(len(images), shards.threads)])
+    return loss, {k: sum(p[k] for p in parts) for k in parts[0]}
+
+
 def mean_depth_map(data: SpatialDataset, max_depth: float) -> np.ndarray:
     """Per-view, per-pixel mean of valid training depth (the trivial baseline). (V, H, W)."""
     d = data.depth.astype(np.float64)
@@ -656,6 +686,13 @@ def _pretrain(cfg: SpatialPretrainConfig, out: Path, resume: bool, progress: boo
 
     precision = resolve_precision(cfg.precision, device)
     log.info("training step precision: %s", precision)
+    shards = None
+    if cfg.step_threads > 1:
+        if device.type == "cpu":
+            log.info("training step split over %d threads", cfg.step_threads)
+            shards = ShardPool(list(model.parameters()), cfg.step_threads, name="spatial-shard")
+        else:
+            log.info("step_threads=%d applies to CPU training; the step on %s runs in one thread", cfg.step_threads, device)
     bar = tqdm(range(start, cfg.steps), desc="spatial", disable=not progress, initial=start, total=cfg.steps)
     t0 = time.time()
     try:
@@ -664,10 +701,13 @@ def _pretrain(cfg: SpatialPretrainConfig, out: Path, resume: bool, progress: boo
             for group in opt.param_groups:
                 group["lr"] = lr
             images, tgt = make_batch(train, _batch_indices(cfg, step, len(train)), cfg.data.max_depth, device)
-            with precision_autocast(precision, device):
-                loss, parts = spatial_losses(model(images), tgt, w_points=cfg.w_points, w_pose=cfg.w_pose, w_world=cfg.w_world)
             opt.zero_grad(set_to_none=True)
-            loss.backward()
+            if shards is None:
+                with precision_autocast(precision, device):
+                    loss, parts = spatial_losses(model(images), tgt, w_points=cfg.w_points, w_pose=cfg.w_pose, w_world=cfg.w_world)
+                loss.backward()
+            else:
+                loss, parts = sharded_gradients(shards, model, images, tgt, cfg, precision)
             grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
             opt.step()
             done = step + 1
@@ -685,6 +725,8 @@ def _pretrain(cfg: SpatialPretrainConfig, out: Path, resume: bool, progress: boo
     finally:
         bar.close()
         logger.close()
+        if shards is not None:
+            shards.close()
     ckpt = out / "checkpoint"
     with atomic_dir(ckpt) as tmp:
         write_spatial(model, tmp, extra={"step": cfg.steps, "eval": result})
