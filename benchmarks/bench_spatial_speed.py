@@ -1,7 +1,7 @@
 """Spatial-encoder pretraining steps per second: the real step (forward, losses, backward, AdamW) timed.
 
     MUJOCO_GL=egl .venv/bin/python benchmarks/bench_spatial_speed.py [--config configs/spatial/default.yaml] \
-        [--steps 40] [--samples 64] [--precision fp32 bf16] [key=value ...]
+        [--steps 40] [--samples 64] [--precision fp32,bf16] [key=value ...]
 
 Renders ``--samples`` training scenes of the preset's data config once (not cached, not timed), then
 per precision trains a fresh model of the preset for ``--steps`` steps at its batch size and thread
@@ -70,14 +70,19 @@ def main() -> None:
     ap.add_argument("--config", default="configs/spatial/default.yaml")
     ap.add_argument("--steps", type=int, default=40)
     ap.add_argument("--samples", type=int, default=64)
-    ap.add_argument("--precision", nargs="+", default=["fp32", "bf16"])
+    ap.add_argument("--precision", default="fp32,bf16",
+                    help="comma-separated (one value, so key=value overrides may follow it)")
     ap.add_argument("overrides", nargs="*", metavar="key=value")
     args = ap.parse_args()
+    precisions = args.precision.split(",")
+    bad = [p for p in precisions if p not in ("fp32", "bf16")]
+    if bad:
+        raise SystemExit(f"--precision takes fp32 and/or bf16, comma-separated; got {bad[0]!r}")
     cfg = config_lib.resolve(SpatialPretrainConfig, args.config, args.overrides)
     data = generate_dataset(cfg.data, "train", args.samples, progress=False)
     rows = {}
     with torch_threads(cfg.num_threads):
-        for precision in args.precision:
+        for precision in precisions:
             load = os.getloadavg()[0]
             rows[precision] = {**time_steps(cfg, data, precision, args.steps), "load_before": load}
             r = rows[precision]
