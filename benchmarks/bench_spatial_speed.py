@@ -27,10 +27,9 @@ import torch  # noqa: E402
 
 from savla import config as config_lib  # noqa: E402
 from savla.models.spatial.heads import SpatialPretrainModel  # noqa: E402
-from savla.models.spatial.losses import spatial_losses  # noqa: E402
 from savla.train.sharded import ShardPool  # noqa: E402
-from savla.train.spatial import SpatialPretrainConfig, _batch_indices, _param_groups, generate_dataset, make_batch, sharded_gradients  # noqa: E402
-from savla.utils.device import cpu_bf16_matmul, precision_autocast  # noqa: E402
+from savla.train.spatial import SpatialPretrainConfig, _batch_indices, _param_groups, generate_dataset, make_batch, step_gradients  # noqa: E402
+from savla.utils.device import cpu_bf16_matmul  # noqa: E402
 from savla.utils.threads import torch_threads  # noqa: E402
 
 WARMUP = 5
@@ -47,12 +46,7 @@ def time_steps(cfg: SpatialPretrainConfig, data, precision: str, steps: int) -> 
         images, tgt = make_batch(data, _batch_indices(cfg, step, len(data)), cfg.data.max_depth, cpu)
         t, c = time.perf_counter(), time.process_time()
         opt.zero_grad(set_to_none=True)
-        if shards is None:
-            with precision_autocast(precision, cpu):
-                total, parts = spatial_losses(model(images), tgt, w_points=cfg.w_points, w_pose=cfg.w_pose, w_world=cfg.w_world)
-            total.backward()
-        else:  # the training run's split step (step_threads)
-            total, parts = sharded_gradients(shards, model, images, tgt, cfg, precision)
+        _, parts = step_gradients(model, images, tgt, cfg, precision, shards)  # the training run's step (split with step_threads)
         torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
         opt.step()
         if step >= WARMUP:

@@ -442,6 +442,18 @@ def make_batch(
     return moved.pop("images"), SpatialTargets(**moved)
 
 
+def step_gradients(model: nn.Module, images: torch.Tensor, tgt: SpatialTargets, cfg: SpatialPretrainConfig,
+                   precision: str, shards: ShardPool | None = None) -> tuple[torch.Tensor, dict[str, float]]:
+    """One training step's loss and logged parts, its gradient left in ``.grad``: the plain step, or
+    split over ``shards``' threads (``step_threads``)."""
+    if shards is not None:
+        return sharded_gradients(shards, model, images, tgt, cfg, precision)
+    with precision_autocast(precision, images.device):
+        loss, parts = spatial_losses(model(images), tgt, w_points=cfg.w_points, w_pose=cfg.w_pose, w_world=cfg.w_world)
+    loss.backward()  # outside autocast
+    return loss, parts
+
+
 def sharded_gradients(shards: ShardPool, model: nn.Module, images: torch.Tensor, tgt: SpatialTargets,
                       cfg: SpatialPretrainConfig, precision: str) -> tuple[torch.Tensor, dict[str, float]]:
     """One step's loss gradient, row shard by row shard in ``shards``' threads, left in ``.grad``.
@@ -702,12 +714,7 @@ def _pretrain(cfg: SpatialPretrainConfig, out: Path, resume: bool, progress: boo
                 group["lr"] = lr
             images, tgt = make_batch(train, _batch_indices(cfg, step, len(train)), cfg.data.max_depth, device)
             opt.zero_grad(set_to_none=True)
-            if shards is None:
-                with precision_autocast(precision, device):
-                    loss, parts = spatial_losses(model(images), tgt, w_points=cfg.w_points, w_pose=cfg.w_pose, w_world=cfg.w_world)
-                loss.backward()
-            else:
-                loss, parts = sharded_gradients(shards, model, images, tgt, cfg, precision)
+            loss, parts = step_gradients(model, images, tgt, cfg, precision, shards)
             grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
             opt.step()
             done = step + 1
