@@ -10,8 +10,10 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import multiprocessing
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -68,7 +70,32 @@ class Stages:
     def __call__(self, stage: str, label: str, payload: dict[str, Any], fn: Callable[[Path], dict[str, Any]]) -> tuple[Path, dict[str, Any]]:
         t0 = time.time()
         folder, result, reused = run_stage(self.root, stage, payload, fn)
-        wall = round(time.time() - t0, 1)
+        return self._record(label, folder, result, reused, round(time.time() - t0, 1))
+
+    def side_by_side(self, calls: Sequence[StageCall], workers: int) -> list[tuple[Path, dict[str, Any]]]:
+        """Run independent stages in up to ``workers`` processes at once; results in the order of ``calls``.
+
+        Why: an evaluation pins one torch thread (its outcomes depend on float summation order),
+        so on a 2-core machine one evaluation leaves a core idle; two side by side, each in its
+        own process (own RNG, own thread count), give the very outcomes of a serial run in about
+        half the time. Finished stages are looked up here, without a process; ``workers <= 1``
+        runs everything here, in turn. Each ``fn`` must pickle (a module-level function or a
+        ``functools.partial`` of one): the processes are spawned, never forked from a process
+        whose thread pools already run.
+        """
+        todo = [i for i, c in enumerate(calls) if not (self.root / c.stage / config_hash(c.payload) / "stage.json").is_file()]
+        if workers <= 1 or len(todo) <= 1:
+            return [self(c.stage, c.label, c.payload, c.fn) for c in calls]
+        out: dict[int, tuple[Path, dict[str, Any]]] = {}
+        ctx = multiprocessing.get_context("spawn")
+        level = logging.getLogger().getEffectiveLevel()
+        with ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=ctx, initializer=_child_logging, initargs=(level,)) as pool:
+            futures = {i: pool.submit(_timed_stage, self.root, calls[i].stage, calls[i].payload, calls[i].fn) for i in todo}
+            for i, c in enumerate(calls):  # reused ones now; computed ones as they finish (the first error is raised)
+                out[i] = self(c.stage, c.label, c.payload, c.fn) if i not in futures else self._record(c.label, *futures[i].result())
+        return [out[i] for i in range(len(calls))]
+
+    def _record(self, label: str, folder: Path, result: dict[str, Any], reused: bool, wall: float) -> tuple[Path, dict[str, Any]]:
         self.timings[label] = round(self.timings.get(label, 0.0) + wall, 1)
         first = json.loads((folder / "stage.json").read_text()).get("wall_s", wall)
         self.computed[label] = round(self.computed.get(label, 0.0) + float(first), 1)
@@ -76,3 +103,25 @@ class Stages:
             self.ran.add(label)
         log.info("[%s] %s in %.1fs -> %s", label, "reused" if reused else "done", wall, folder)
         return folder, result
+
+
+@dataclass(frozen=True)
+class StageCall:
+    """One stage for :meth:`Stages.side_by_side`: the arguments of a :class:`Stages` call."""
+
+    stage: str
+    label: str
+    payload: dict[str, Any]
+    fn: Callable[[Path], dict[str, Any]]
+
+
+def _timed_stage(root: Path, stage: str, payload: dict[str, Any], fn: Callable[[Path], dict[str, Any]]) -> tuple[Path, dict[str, Any], bool, float]:
+    """:func:`run_stage` in a side-by-side process, with its wall time there."""
+    t0 = time.time()
+    folder, result, reused = run_stage(root, stage, payload, fn)
+    return folder, result, reused, round(time.time() - t0, 1)
+
+
+def _child_logging(level: int) -> None:
+    """A spawned stage process logs as the CLI does (a spawned process starts with no handlers)."""
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")

@@ -16,6 +16,7 @@ checked before it is used.
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import re
@@ -35,7 +36,7 @@ from savla.eval.paired import PairedSet
 from savla.eval.runner import EvalConfig, run_evaluation
 from savla.eval.stats import paired_comparison
 from savla.eval.summary import paired_sentence
-from savla.experiments.cache import Stages
+from savla.experiments.cache import StageCall, Stages
 from savla.experiments.config import rl_class, sft_class, spatial_class
 from savla.experiments.pipeline import checkpoint_id
 from savla.models.spatial.source import file_sha256
@@ -89,6 +90,9 @@ class QuickstartConfig:
     heldout_starts: int = 6  # held-out starts per task and cell, evaluated once each
     eval_num_envs: int = 4
     eval_max_steps: int = 100
+    eval_workers: int = 2
+    """Evaluations played side by side, each in its own process on one torch thread (the outcomes of
+    playing them in turn, in about half the wall time on 2 cores); 1 = in turn, in this process."""
     videos: int = 2  # recorded episodes per evaluation (the same starts before and after)
     video_size: int = 192  # recorded episodes' agentview rendered at this size for the report (the policy sees image_size)
 
@@ -98,7 +102,7 @@ class QuickstartConfig:
             raise ValueError("demo_episodes must give every task at least one episode")
         if not self.tasks:
             raise ValueError("tasks must name at least one task")
-        for name in ("train_starts", "plays", "heldout_starts", "eval_num_envs", "eval_max_steps"):
+        for name in ("train_starts", "plays", "heldout_starts", "eval_num_envs", "eval_max_steps", "eval_workers"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.videos < 0:
@@ -236,9 +240,8 @@ def run_quickstart(cfg: QuickstartConfig, export: str | Path | None = None) -> d
         "training starts": {"specs": train_set * cfg.plays, "exclude": [], "samples": cfg.train_starts},
         "held-out starts": {"specs": None, "exclude": train_set, "samples": cfg.heldout_starts},
     }
-    evals: dict[str, dict[str, Any]] = {}
+    calls, keys = [], []
     for set_name, spec in sets.items():
-        evals[set_name] = {}
         for arm, ckpt in (("before", sft_ckpt), ("after", rl_ckpt)):
             ev_cfg = EvalConfig(
                 checkpoint=ckpt, tasks=list(cfg.tasks), perturb=",".join(cfg.rl_perturb), samples_per_cell=spec["samples"],
@@ -248,7 +251,12 @@ def run_quickstart(cfg: QuickstartConfig, export: str | Path | None = None) -> d
             payload = {"eval": config_lib.to_dict(ev_cfg), "policy": checkpoint_id(ckpt), "set": set_name,
                        "rl": config_lib.to_dict(rl_cfg.rollout)}
             stage = f"eval_{set_name.split()[0].replace('-', '')}_{arm}"
-            _, evals[set_name][arm] = stages(stage, stage, payload, lambda d, c=ev_cfg, s=spec: _eval_into(c, d, run_evaluation, s))
+            calls.append(StageCall(stage, stage, payload, functools.partial(_eval_into, ev_cfg, spec=spec)))
+            keys.append((set_name, arm))
+    evals: dict[str, dict[str, Any]] = {name: {} for name in sets}
+    for (set_name, arm), (_, result) in zip(keys, stages.side_by_side(calls, cfg.eval_workers), strict=True):
+        evals[set_name][arm] = result
+    for set_name in sets:
         records = {arm: json.loads((Path(evals[set_name][arm]["out_dir"]) / "eval.json").read_text())["episodes"]["0"]
                    for arm in ("before", "after")}
         evals[set_name]["paired"] = paired_comparison(records["before"], records["after"]).to_dict()
@@ -295,7 +303,7 @@ def chosen_rl_checkpoint(rl: dict[str, Any], which: str) -> str:
     return str(rl["best_checkpoint"])
 
 
-def _eval_into(ev_cfg: Any, folder: Path, run_evaluation: Any, spec: dict[str, Any]) -> dict[str, Any]:
+def _eval_into(ev_cfg: Any, folder: Path, spec: dict[str, Any]) -> dict[str, Any]:
     ev_cfg.out_dir = str(folder)
     summary = run_evaluation(ev_cfg, exclude=spec["exclude"], specs=spec["specs"])
     return {**summary, "out_dir": str(folder)}
