@@ -6,6 +6,7 @@ subset, and the report rebuilds from the run folder alone.
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -95,9 +96,14 @@ def test_experiment_runs_reuses_and_reports(tiny_policy: Path, tmp_path: Path) -
                 assert p["few_shot_noisy"]["episodes"] == p["few_shot"]["episodes"]
             assert seen.setdefault(seed, eps) == eps
 
+    # the evaluations that do not wait on each other were played side by side (eval.workers=2)
+    assert "[eval_final] done side by side" in first.stderr and "[eval_curve] done side by side" in first.stderr
     second = _savla(*args)
     for stage in ("rl:SDE + sparse", "rl:SDE + dense", "eval_final", "eval_curve"):
         assert f"[{stage}] reused" in second.stderr and f"[{stage}] done" not in second.stderr
+    # ... and none was played that the experiment does not read: the lookups of a rerun cover every folder
+    looked_up = set(re.findall(r"\[eval_\w+\] reused in [\d.]+s -> (\S+)", second.stderr))
+    assert looked_up == {str(p) for p in (stages / "eval").iterdir()}
     assert json.loads(second.stdout.strip().splitlines()[-1])["success"] == summary["success"]
     report = (out / "report.md").read_text()
 

@@ -92,16 +92,18 @@ class Stages:
         with ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=ctx, initializer=_child_logging, initargs=(level,)) as pool:
             futures = {i: pool.submit(_timed_stage, self.root, calls[i].stage, calls[i].payload, calls[i].fn) for i in todo}
             for i, c in enumerate(calls):  # reused ones now; computed ones as they finish (the first error is raised)
-                out[i] = self(c.stage, c.label, c.payload, c.fn) if i not in futures else self._record(c.label, *futures[i].result())
+                out[i] = self(c.stage, c.label, c.payload, c.fn) if i not in futures else self._record(c.label, *futures[i].result(),
+                                                                                                       how="done side by side")
         return [out[i] for i in range(len(calls))]
 
-    def _record(self, label: str, folder: Path, result: dict[str, Any], reused: bool, wall: float) -> tuple[Path, dict[str, Any]]:
+    def _record(self, label: str, folder: Path, result: dict[str, Any], reused: bool, wall: float,
+                how: str = "done") -> tuple[Path, dict[str, Any]]:
         self.timings[label] = round(self.timings.get(label, 0.0) + wall, 1)
         first = json.loads((folder / "stage.json").read_text()).get("wall_s", wall)
         self.computed[label] = round(self.computed.get(label, 0.0) + float(first), 1)
         if not reused:
             self.ran.add(label)
-        log.info("[%s] %s in %.1fs -> %s", label, "reused" if reused else "done", wall, folder)
+        log.info("[%s] %s in %.1fs -> %s", label, "reused" if reused else how, wall, folder)
         return folder, result
 
 

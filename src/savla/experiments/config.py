@@ -74,6 +74,10 @@ class EvalSizes:
     """Non-repeating sampling epochs: each draws fresh samples of every cell."""
     num_envs: int = 2
     """Parallel evaluation workers."""
+    workers: int = 2
+    """Evaluations that do not wait on each other (an arm's before and after, the SFT arms of every
+    seed, an RL curve's points) played this many at a time, each in its own process on one torch
+    thread: the outcomes of playing them in turn, in about half the wall time on 2 cores; 1 = in turn."""
     max_steps: int | None = None
     """Episode step limit (None = the env default)."""
     videos: int = 1
@@ -96,8 +100,8 @@ class EvalSizes:
         for cells in (self.perturb, self.curve_perturb):
             if cells:
                 parse_perturb_cells(cells)
-        if self.samples_per_cell < 1 or self.epochs < 1 or self.num_envs < 1 or self.few_shot_repeats < 1:
-            raise ValueError("eval samples_per_cell, epochs, num_envs and few_shot_repeats must be >= 1")
+        if min(self.samples_per_cell, self.epochs, self.num_envs, self.few_shot_repeats, self.workers) < 1:
+            raise ValueError("eval samples_per_cell, epochs, num_envs, few_shot_repeats and workers must be >= 1")
         if self.videos < 0:
             raise ValueError("eval videos must be >= 0")
 

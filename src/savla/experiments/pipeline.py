@@ -18,6 +18,7 @@ The run folder gets ``results.json`` (every episode record and curve point behin
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import logging
 import os
@@ -33,7 +34,7 @@ from savla.eval.paired import perturbation_text
 from savla.eval.report import build_experiment_report
 from savla.eval.runner import EvalConfig, run_evaluation
 from savla.eval.stats import paired_by_group, paired_comparison
-from savla.experiments.cache import Stages, config_hash
+from savla.experiments.cache import StageCall, Stages, config_hash
 from savla.experiments.config import ArmConfig, ExperimentConfig, rl_config, sft_class, spatial_class
 from savla.models.checkpoint import read_policy_config
 from savla.rl.checkpoint import latest_checkpoint
@@ -152,9 +153,8 @@ def specs_key(specs: list[Any]) -> str:
     return config_hash(sorted(one(s) for s in specs))
 
 
-def evaluate_checkpoint(
+def eval_call(
     cfg: ExperimentConfig,
-    stages: Stages,
     checkpoint: str,
     seed: int,
     *,
@@ -165,11 +165,8 @@ def evaluate_checkpoint(
     label: str = "eval",
     noise: str = "ode",
     noise_run: str = "",
-) -> dict[str, Any]:
-    """One cached evaluation of a checkpoint for one seed; returns its folder and episode records.
-
-    ``noise``: ``ode`` or ``policy`` (see :class:`savla.eval.runner.EvalConfig`); ``noise_run``: the RL
-    run whose starting noise samples a checkpoint without a noise head (the SFT policy)."""
+) -> StageCall:
+    """The cached evaluation stage of a checkpoint for one seed (see :func:`evaluate_checkpoint`)."""
     ev_cfg = _eval_cfg(cfg, checkpoint, seed, perturb, videos, noise)
     payload = {
         "eval": config_lib.to_dict(ev_cfg), "policy": checkpoint_id(checkpoint),
@@ -177,15 +174,32 @@ def evaluate_checkpoint(
     }
     if noise_run:  # only then, so the keys of every other evaluation stay as they were
         payload["noise_run"] = str(Path(noise_run).resolve())
+    return StageCall("eval", label, payload, functools.partial(_evaluate_into, ev_cfg, exclude=exclude, specs=specs, noise_run=noise_run))
 
-    def run(d: Path) -> dict[str, Any]:
-        ev_cfg.out_dir = str(d)
-        summary = run_evaluation(ev_cfg, exclude=exclude, specs=specs, noise_run=noise_run)
-        return {"success_rate": summary["success_rate"], "episodes": summary["episodes"]}
 
-    folder, _ = stages("eval", label, payload, run)
+def _evaluate_into(ev_cfg: Any, folder: Path, *, exclude: list[Any], specs: list[Any] | None, noise_run: str) -> dict[str, Any]:
+    ev_cfg = dataclasses.replace(ev_cfg, out_dir=str(folder))
+    summary = run_evaluation(ev_cfg, exclude=exclude, specs=specs, noise_run=noise_run)
+    return {"success_rate": summary["success_rate"], "episodes": summary["episodes"]}
+
+
+def evaluate_checkpoint(cfg: ExperimentConfig, stages: Stages, checkpoint: str, seed: int, **kw: Any) -> dict[str, Any]:
+    """One cached evaluation of a checkpoint for one seed; returns its folder and episode records.
+
+    ``noise``: ``ode`` or ``policy`` (see :class:`savla.eval.runner.EvalConfig`); ``noise_run``: the RL
+    run whose starting noise samples a checkpoint without a noise head (the SFT policy)."""
+    call = eval_call(cfg, checkpoint, seed, **kw)
+    folder, _ = stages(call.stage, call.label, call.payload, call.fn)
     records = json.loads((folder / "eval.json").read_text())["episodes"]
     return {"dir": str(folder), "records": records[str(seed)]}
+
+
+def play_side_by_side(cfg: ExperimentConfig, stages: Stages, calls: list[StageCall]) -> None:
+    """Play evaluations that do not wait on each other ``eval.workers`` at a time, each in its own
+    process (each pins one torch thread, so the outcomes are those of playing them in turn); the
+    :func:`evaluate_checkpoint` calls after it then find them finished."""
+    unique = list({config_hash(c.payload): c for c in calls}.values())  # the same stage asked for twice plays once
+    stages.side_by_side(unique, cfg.run.eval.workers)
 
 
 def _rl_checkpoints(run_dir: Path) -> list[tuple[int, str]]:
@@ -270,6 +284,8 @@ def run_arm_seed(
             points = [(0, init), *_rl_checkpoints(rl_dir / "run")]
             curve_perturb = ev.curve_perturb or ev.perturb
             out["eval_curve"] = []
+            play_side_by_side(cfg, stages, [c for step, ckpt in points for c in _curve_calls(cfg, ckpt, seed, step, exclude, curve_perturb,
+                                                                                           train_set, run_dir)])
             for step, ckpt in points:
                 point: dict[str, Any] = {"step": step}
                 for noise, suffix in (("ode", ""), ("policy", "_noisy"))[: 2 if ev.curve_noisy else 1]:  # the same episodes, both chains
@@ -280,6 +296,7 @@ def run_arm_seed(
                         point["few_shot" + suffix] = _rate(evaluate_checkpoint(
                             cfg, stages, ckpt, seed, exclude=[], specs=train_set, **kw)["records"])
                 out["eval_curve"].append(point)
+    play_side_by_side(cfg, stages, _final_calls(cfg, arm, seed, init, final, run_dir, exclude))
     res = evaluate_checkpoint(cfg, stages, final, seed, exclude=exclude, perturb=ev.perturb, videos=ev.videos,
                               label="eval_final", noise=ev.noise)
     out.update(checkpoint=final, zero_shot_dir=res["dir"], zero_shot=res["records"], eval_noise=ev.noise)
@@ -297,6 +314,38 @@ def run_arm_seed(
             cfg, stages, init, seed, exclude=[], perturb=(ev.curve_perturb or ev.perturb) if cfg.run.curve_every else ev.perturb,
             specs=training_specs(rl_config(cfg, arm, seed).rollout) * ev.few_shot_repeats, label="eval_final", **before_noise)["records"]
     return out
+
+
+def _curve_calls(cfg: ExperimentConfig, ckpt: str, seed: int, step: int, exclude: list[Any], perturb: str,
+                 train_set: list[Any], run_dir: str) -> list[StageCall]:
+    """The evaluations of one RL curve point, as :func:`run_arm_seed` asks for them."""
+    ev = cfg.run.eval
+    calls = []
+    for noise in ("ode", "policy")[: 2 if ev.curve_noisy else 1]:
+        kw: dict[str, Any] = {"perturb": perturb, "label": "eval_curve", "noise": noise,
+                              "noise_run": run_dir if noise == "policy" and step == 0 else ""}
+        calls.append(eval_call(cfg, ckpt, seed, exclude=exclude, **kw))
+        if cfg.run.few_shot_eval:
+            calls.append(eval_call(cfg, ckpt, seed, exclude=[], specs=train_set, **kw))
+    return calls
+
+
+def _final_calls(cfg: ExperimentConfig, arm: ArmConfig, seed: int, init: str, final: str, run_dir: str,
+                 exclude: list[Any]) -> list[StageCall]:
+    """The final evaluations of one arm and seed, as :func:`run_arm_seed` asks for them: zero-shot
+    after (and, for an RL arm, before), few-shot after and before."""
+    ev = cfg.run.eval
+    calls = [eval_call(cfg, final, seed, exclude=exclude, perturb=ev.perturb, videos=ev.videos, label="eval_final", noise=ev.noise)]
+    if not arm.rl_preset:
+        return calls
+    before_noise = {"noise": ev.noise, "noise_run": run_dir if ev.noise == "policy" else ""}
+    calls.append(eval_call(cfg, init, seed, exclude=exclude, perturb=ev.perturb, label="eval_final", **before_noise))
+    if cfg.run.few_shot_eval:
+        perturb = (ev.curve_perturb or ev.perturb) if cfg.run.curve_every else ev.perturb
+        specs = training_specs(rl_config(cfg, arm, seed).rollout) * ev.few_shot_repeats
+        calls.append(eval_call(cfg, final, seed, exclude=[], perturb=perturb, specs=specs, label="eval_final", noise=ev.noise))
+        calls.append(eval_call(cfg, init, seed, exclude=[], perturb=perturb, specs=specs, label="eval_final", **before_noise))
+    return calls
 
 
 def before_after(arms: list[dict[str, Any]]) -> dict[str, Any]:
@@ -374,6 +423,8 @@ def run_experiment(cfg: ExperimentConfig, command: str = "") -> dict[str, Any]:
         shared = sft_policies(cfg, stages)
         policies = {seed: shared for seed in cfg.run.seeds}
     exclude = excluded_specs(cfg)
+    play_side_by_side(cfg, stages, [c for arm in cfg.arms if not arm.rl_preset for seed in cfg.run.seeds  # nothing to train first
+                                    for c in _final_calls(cfg, arm, seed, policies[seed][arm.policy], policies[seed][arm.policy], "", exclude)])
     arms: list[dict[str, Any]] = []
     for arm in cfg.arms:
         seeds = {str(seed): run_arm_seed(cfg, stages, arm, seed, policies[seed][arm.policy], exclude) for seed in cfg.run.seeds}
