@@ -166,7 +166,10 @@ def eval_call(
     noise: str = "ode",
     noise_run: str = "",
 ) -> StageCall:
-    """The cached evaluation stage of a checkpoint for one seed (see :func:`evaluate_checkpoint`)."""
+    """The cached evaluation stage of a checkpoint for one seed.
+
+    ``noise``: ``ode`` or ``policy`` (see :class:`savla.eval.runner.EvalConfig`); ``noise_run``: the RL
+    run whose starting noise samples a checkpoint without a noise head (the SFT policy)."""
     ev_cfg = _eval_cfg(cfg, checkpoint, seed, perturb, videos, noise)
     payload = {
         "eval": config_lib.to_dict(ev_cfg), "policy": checkpoint_id(checkpoint),
@@ -183,12 +186,8 @@ def _evaluate_into(ev_cfg: Any, folder: Path, *, exclude: list[Any], specs: list
     return {"success_rate": summary["success_rate"], "episodes": summary["episodes"]}
 
 
-def evaluate_checkpoint(cfg: ExperimentConfig, stages: Stages, checkpoint: str, seed: int, **kw: Any) -> dict[str, Any]:
-    """One cached evaluation of a checkpoint for one seed; returns its folder and episode records.
-
-    ``noise``: ``ode`` or ``policy`` (see :class:`savla.eval.runner.EvalConfig`); ``noise_run``: the RL
-    run whose starting noise samples a checkpoint without a noise head (the SFT policy)."""
-    call = eval_call(cfg, checkpoint, seed, **kw)
+def _played(stages: Stages, call: StageCall, seed: int) -> dict[str, Any]:
+    """Run (or look up) one evaluation stage; its folder and the seed's episode records."""
     folder, _ = stages(call.stage, call.label, call.payload, call.fn)
     records = json.loads((folder / "eval.json").read_text())["episodes"]
     return {"dir": str(folder), "records": records[str(seed)]}
@@ -196,8 +195,8 @@ def evaluate_checkpoint(cfg: ExperimentConfig, stages: Stages, checkpoint: str, 
 
 def play_side_by_side(cfg: ExperimentConfig, stages: Stages, calls: list[StageCall]) -> None:
     """Play evaluations that do not wait on each other ``eval.workers`` at a time, each in its own
-    process (each pins one torch thread, so the outcomes are those of playing them in turn); the
-    :func:`evaluate_checkpoint` calls after it then find them finished."""
+    process (each pins one torch thread, so the outcomes are those of playing them in turn); reading
+    them afterwards (:func:`_played`) finds them finished."""
     unique = list({config_hash(c.payload): c for c in calls}.values())  # the same stage asked for twice plays once
     stages.side_by_side(unique, cfg.run.eval.workers)
 
@@ -282,69 +281,53 @@ def run_arm_seed(
         if cfg.run.curve_every:
             train_set = training_specs(rl_cfg.rollout) * ev.few_shot_repeats
             points = [(0, init), *_rl_checkpoints(rl_dir / "run")]
-            curve_perturb = ev.curve_perturb or ev.perturb
-            out["eval_curve"] = []
-            play_side_by_side(cfg, stages, [c for step, ckpt in points for c in _curve_calls(cfg, ckpt, seed, step, exclude, curve_perturb,
-                                                                                           train_set, run_dir)])
-            for step, ckpt in points:
-                point: dict[str, Any] = {"step": step}
-                for noise, suffix in (("ode", ""), ("policy", "_noisy"))[: 2 if ev.curve_noisy else 1]:  # the same episodes, both chains
-                    kw: dict[str, Any] = {"perturb": curve_perturb, "label": "eval_curve", "noise": noise,
-                                          "noise_run": run_dir if noise == "policy" and step == 0 else ""}
-                    point["zero_shot" + suffix] = _rate(evaluate_checkpoint(cfg, stages, ckpt, seed, exclude=exclude, **kw)["records"])
-                    if cfg.run.few_shot_eval:
-                        point["few_shot" + suffix] = _rate(evaluate_checkpoint(
-                            cfg, stages, ckpt, seed, exclude=[], specs=train_set, **kw)["records"])
-                out["eval_curve"].append(point)
-    play_side_by_side(cfg, stages, _final_calls(cfg, arm, seed, init, final, run_dir, exclude))
-    res = evaluate_checkpoint(cfg, stages, final, seed, exclude=exclude, perturb=ev.perturb, videos=ev.videos,
-                              label="eval_final", noise=ev.noise)
-    out.update(checkpoint=final, zero_shot_dir=res["dir"], zero_shot=res["records"], eval_noise=ev.noise)
-    before_noise = {"noise": ev.noise, "noise_run": run_dir if ev.noise == "policy" else ""}  # the SFT policy, same chain kind
-    if arm.rl_preset:  # the SFT policy on the very same episodes: the pairs of the before/after test
-        out["zero_shot_before"] = evaluate_checkpoint(cfg, stages, init, seed, exclude=exclude, perturb=ev.perturb,
-                                                      label="eval_final", **before_noise)["records"]
-    if cfg.run.few_shot_eval and arm.rl_preset:
-        # the same payload as the curve's last point (its cells only name the table's families): reused
-        few = evaluate_checkpoint(cfg, stages, final, seed, exclude=[], perturb=(ev.curve_perturb or ev.perturb) if cfg.run.curve_every else ev.perturb,
-                                  specs=training_specs(rl_config(cfg, arm, seed).rollout) * ev.few_shot_repeats, label="eval_final",
-                                  noise=ev.noise)
-        out["few_shot"] = few["records"]
-        out["few_shot_before"] = evaluate_checkpoint(
-            cfg, stages, init, seed, exclude=[], perturb=(ev.curve_perturb or ev.perturb) if cfg.run.curve_every else ev.perturb,
-            specs=training_specs(rl_config(cfg, arm, seed).rollout) * ev.few_shot_repeats, label="eval_final", **before_noise)["records"]
+            curve = [(step, _curve_calls(cfg, ckpt, seed, step, exclude, ev.curve_perturb or ev.perturb, train_set, run_dir))
+                     for step, ckpt in points]
+            play_side_by_side(cfg, stages, [c for _, calls in curve for c in calls.values()])
+            out["eval_curve"] = [{"step": step, **{k: _rate(_played(stages, c, seed)["records"]) for k, c in calls.items()}}
+                                 for step, calls in curve]
+    finals = _final_calls(cfg, arm, seed, init, final, run_dir, exclude)
+    play_side_by_side(cfg, stages, list(finals.values()))
+    played = {k: _played(stages, c, seed) for k, c in finals.items()}
+    out.update(checkpoint=final, zero_shot_dir=played["zero_shot"]["dir"], eval_noise=ev.noise)
+    out.update({k: p["records"] for k, p in played.items()})  # zero_shot (+ zero_shot_before, few_shot, few_shot_before)
     return out
 
 
 def _curve_calls(cfg: ExperimentConfig, ckpt: str, seed: int, step: int, exclude: list[Any], perturb: str,
-                 train_set: list[Any], run_dir: str) -> list[StageCall]:
-    """The evaluations of one RL curve point, as :func:`run_arm_seed` asks for them."""
+                 train_set: list[Any], run_dir: str) -> dict[str, StageCall]:
+    """The evaluations of one RL curve point by the key it fills: both chains on the same episodes,
+    ``zero_shot`` (held-out) and with ``few_shot_eval`` ``few_shot`` (the training starts); ``_noisy``:
+    the chain sampled with the run's noise (the SFT policy at step 0: with the noise the run started with)."""
     ev = cfg.run.eval
-    calls = []
-    for noise in ("ode", "policy")[: 2 if ev.curve_noisy else 1]:
+    calls = {}
+    for noise, suffix in (("ode", ""), ("policy", "_noisy"))[: 2 if ev.curve_noisy else 1]:
         kw: dict[str, Any] = {"perturb": perturb, "label": "eval_curve", "noise": noise,
                               "noise_run": run_dir if noise == "policy" and step == 0 else ""}
-        calls.append(eval_call(cfg, ckpt, seed, exclude=exclude, **kw))
+        calls["zero_shot" + suffix] = eval_call(cfg, ckpt, seed, exclude=exclude, **kw)
         if cfg.run.few_shot_eval:
-            calls.append(eval_call(cfg, ckpt, seed, exclude=[], specs=train_set, **kw))
+            calls["few_shot" + suffix] = eval_call(cfg, ckpt, seed, exclude=[], specs=train_set, **kw)
     return calls
 
 
 def _final_calls(cfg: ExperimentConfig, arm: ArmConfig, seed: int, init: str, final: str, run_dir: str,
-                 exclude: list[Any]) -> list[StageCall]:
-    """The final evaluations of one arm and seed, as :func:`run_arm_seed` asks for them: zero-shot
-    after (and, for an RL arm, before), few-shot after and before."""
+                 exclude: list[Any]) -> dict[str, StageCall]:
+    """The final evaluations of one arm and seed by the key they fill: ``zero_shot``; for an RL arm
+    also the SFT policy on the very same episodes (``zero_shot_before``, the pairs of the before/after
+    test, with the same chain kind) and with ``few_shot_eval`` both on the training starts."""
     ev = cfg.run.eval
-    calls = [eval_call(cfg, final, seed, exclude=exclude, perturb=ev.perturb, videos=ev.videos, label="eval_final", noise=ev.noise)]
+    calls = {"zero_shot": eval_call(cfg, final, seed, exclude=exclude, perturb=ev.perturb, videos=ev.videos, label="eval_final",
+                                    noise=ev.noise)}
     if not arm.rl_preset:
         return calls
     before_noise = {"noise": ev.noise, "noise_run": run_dir if ev.noise == "policy" else ""}
-    calls.append(eval_call(cfg, init, seed, exclude=exclude, perturb=ev.perturb, label="eval_final", **before_noise))
+    calls["zero_shot_before"] = eval_call(cfg, init, seed, exclude=exclude, perturb=ev.perturb, label="eval_final", **before_noise)
     if cfg.run.few_shot_eval:
+        # the same payload as the curve's last point (its cells only name the table's families): reused
         perturb = (ev.curve_perturb or ev.perturb) if cfg.run.curve_every else ev.perturb
         specs = training_specs(rl_config(cfg, arm, seed).rollout) * ev.few_shot_repeats
-        calls.append(eval_call(cfg, final, seed, exclude=[], perturb=perturb, specs=specs, label="eval_final", noise=ev.noise))
-        calls.append(eval_call(cfg, init, seed, exclude=[], perturb=perturb, specs=specs, label="eval_final", **before_noise))
+        calls["few_shot"] = eval_call(cfg, final, seed, exclude=[], perturb=perturb, specs=specs, label="eval_final", noise=ev.noise)
+        calls["few_shot_before"] = eval_call(cfg, init, seed, exclude=[], perturb=perturb, specs=specs, label="eval_final", **before_noise)
     return calls
 
 
@@ -424,7 +407,8 @@ def run_experiment(cfg: ExperimentConfig, command: str = "") -> dict[str, Any]:
         policies = {seed: shared for seed in cfg.run.seeds}
     exclude = excluded_specs(cfg)
     play_side_by_side(cfg, stages, [c for arm in cfg.arms if not arm.rl_preset for seed in cfg.run.seeds  # nothing to train first
-                                    for c in _final_calls(cfg, arm, seed, policies[seed][arm.policy], policies[seed][arm.policy], "", exclude)])
+                                    for c in _final_calls(cfg, arm, seed, policies[seed][arm.policy], policies[seed][arm.policy], "",
+                                                          exclude).values()])
     arms: list[dict[str, Any]] = []
     for arm in cfg.arms:
         seeds = {str(seed): run_arm_seed(cfg, stages, arm, seed, policies[seed][arm.policy], exclude) for seed in cfg.run.seeds}
