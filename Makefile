@@ -56,7 +56,7 @@ quickstart: $(STAMP)
 	$(BIN)/savla quickstart
 
 test-main: $(DEV_STAMP)
-	OMP_NUM_THREADS=1 $(BIN)/python -m pytest -q
+	OMP_NUM_THREADS=1 $(BIN)/python -m pytest -q --durations=15
 
 test-libero: $(LIBERO_STAMP)
 	SAVLA_REQUIRE_LIBERO=1 OMP_NUM_THREADS=1 LP_NUM_THREADS=1 $(LIBERO_VENV)/bin/python -m pytest -q tests/envs/libero

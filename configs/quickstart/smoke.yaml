@@ -12,3 +12,4 @@ heldout_starts: 1
 eval_num_envs: 1
 eval_max_steps: 10
 videos: 1
+eval_workers: 1  # evaluations of 1-2 short episodes: starting processes for them costs more than it saves (tests/experiments/test_cache.py plays them side by side)

@@ -62,3 +62,41 @@ def test_reused_stage_reports_the_time_it_was_computed_in(tmp_path):
     assert second.reused == ["label"]
     assert second.computed["label"] == recorded == first.computed["label"]
     assert second.timings["label"] < 0.3  # this run only looked it up
+
+
+def test_evaluations_side_by_side_play_the_episodes_of_playing_them_in_turn(tmp_path):
+    """Two evaluations in their own spawned processes (one reused pool) give every episode of the
+    same two played in turn in this process; a finished one is looked up, never played again."""
+    import functools
+    import json
+
+    from savla.eval.runner import EvalConfig
+    from savla.experiments.cache import StageCall, Stages
+    from savla.experiments.quickstart import _eval_into
+    from savla.models.checkpoint import save_policy
+    from savla.models.policy import FlowMatchingPolicy, PolicyConfig
+
+    pcfg = PolicyConfig(vision="vit", vit_width=32, vit_depth=1, width=32, heads=2, prefix_depth=1, expert_depth=1,
+                        max_lang_tokens=8, fusion_heads=2)
+    ckpt = str(save_policy(FlowMatchingPolicy(pcfg), tmp_path / "policy"))
+
+    def calls() -> list[StageCall]:
+        out = []
+        for seed in (0, 1):
+            ev = EvalConfig(checkpoint=ckpt, tasks=["left-cube-plate"], perturb="camera:2", samples_per_cell=2, seeds=[seed],
+                            num_envs=1, max_steps=6, videos=0, out_dir="(stage)")
+            spec = {"exclude": [], "specs": None}
+            out.append(StageCall("eval", "eval", {"seed": seed}, functools.partial(_eval_into, ev, spec=spec)))
+        return out
+
+    side, turn = Stages(tmp_path / "side"), Stages(tmp_path / "turn")
+    try:
+        played = side.side_by_side(calls(), workers=2)
+        again = side.side_by_side(calls(), workers=2)  # both finished: looked up here
+    finally:
+        side.close()
+    in_turn = turn.side_by_side(calls(), workers=1)
+    for (a, _), (b, _), (c, _) in zip(played, again, in_turn, strict=True):
+        episodes = [json.loads((f / "eval.json").read_text())["episodes"] for f in (a, b, c)]
+        assert a == b and episodes[0] == episodes[2] and len(next(iter(episodes[0].values()))) == 2
+    assert side.ran == {"eval"} and len(list((tmp_path / "side" / "eval").iterdir())) == 2

@@ -2,7 +2,6 @@
 
 import json
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -53,15 +52,6 @@ def test_quickstart_runs_every_stage_then_reuses_them(tmp_path):
     timings = json.loads((out / "summary.json").read_text())["timings"]
     evals = {f"eval_{s}_{a}" for s in ("training", "heldout") for a in ("before", "after")}
     assert set(timings) == {"demos", "spatial", "sft", "rl"} | evals and timings["sft"] > 0
-    # the evaluations ran side by side in two processes (eval_workers=2): played in turn here instead,
-    # every episode's outcome, length and return is the same
-    serial = tmp_path / "serial"
-    shutil.copytree(out, serial, ignore=shutil.ignore_patterns("eval_*"))
-    _, serial_log = _run(serial, "eval_workers=1")
-    assert "[rl] reused" in serial_log and "[eval_training_before] done" in serial_log
-    for stage in evals:
-        side, turn = (json.loads(next(root.glob(f"stages/{stage}/*/eval.json")).read_text())["episodes"] for root in (out, serial))
-        assert side == turn and len(side["0"]) >= 1
     second, log = _run(out)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["timings"] == timings  # the wall times each stage was computed in, not its lookup

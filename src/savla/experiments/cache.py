@@ -13,7 +13,7 @@ import logging
 import multiprocessing
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -61,6 +61,9 @@ class Stages:
     timings: dict[str, float] = field(default_factory=dict)
     computed: dict[str, float] = field(default_factory=dict)
     ran: set[str] = field(default_factory=set)  # labels that computed (did not reuse) in this run
+    _pools: dict[int, ProcessPoolExecutor] = field(default_factory=dict, init=False, repr=False)
+    """:meth:`side_by_side`'s processes by their count, started once and kept for the run: each start
+    imports torch and the project again, a few seconds that an experiment would pay per arm and seed."""
 
     @property
     def reused(self) -> list[str]:
@@ -87,14 +90,31 @@ class Stages:
         if workers <= 1 or len(todo) <= 1:
             return [self(c.stage, c.label, c.payload, c.fn) for c in calls]
         out: dict[int, tuple[Path, dict[str, Any]]] = {}
-        ctx = multiprocessing.get_context("spawn")
-        level = logging.getLogger().getEffectiveLevel()
-        with ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=ctx, initializer=_child_logging, initargs=(level,)) as pool:
-            futures = {i: pool.submit(_timed_stage, self.root, calls[i].stage, calls[i].payload, calls[i].fn) for i in todo}
+        pool = self._pool(workers)
+        futures = {i: pool.submit(_timed_stage, self.root, calls[i].stage, calls[i].payload, calls[i].fn) for i in todo}
+        try:
             for i, c in enumerate(calls):  # reused ones now; computed ones as they finish (the first error is raised)
                 out[i] = self(c.stage, c.label, c.payload, c.fn) if i not in futures else self._record(c.label, *futures[i].result(),
                                                                                                        how="done side by side")
+        except BaseException:
+            for f in futures.values():
+                f.cancel()
+            wait(list(futures.values()))  # nothing left running under a stage folder when the error surfaces
+            raise
         return [out[i] for i in range(len(calls))]
+
+    def _pool(self, workers: int) -> ProcessPoolExecutor:
+        if workers not in self._pools:
+            ctx = multiprocessing.get_context("spawn")
+            level = logging.getLogger().getEffectiveLevel()
+            self._pools[workers] = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_child_logging, initargs=(level,))
+        return self._pools[workers]
+
+    def close(self) -> None:
+        """Stop :meth:`side_by_side`'s processes (they would also stop when this process exits)."""
+        for pool in self._pools.values():
+            pool.shutdown(wait=True)
+        self._pools.clear()
 
     def _record(self, label: str, folder: Path, result: dict[str, Any], reused: bool, wall: float,
                 how: str = "done") -> tuple[Path, dict[str, Any]]:

@@ -399,6 +399,14 @@ def run_experiment(cfg: ExperimentConfig, command: str = "") -> dict[str, Any]:
     folder.mkdir(parents=True, exist_ok=True)
     config_lib.save(cfg, folder / "config.yaml")
     stages = Stages(Path(cfg.stage_root))
+    try:
+        return _run_stages(cfg, stages, command, t0, folder)
+    finally:
+        stages.close()
+
+
+def _run_stages(cfg: ExperimentConfig, stages: Stages, command: str, t0: float, folder: Path) -> dict[str, Any]:
+    """:func:`run_experiment`'s stages, in order (``stages`` closed by the caller)."""
     start_machine = machine()
     if cfg.run.sft_per_seed:  # the training-seed axis: every seed has SFT policies of its own
         policies = {seed: sft_policies(cfg, stages, seed) for seed in cfg.run.seeds}

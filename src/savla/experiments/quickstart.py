@@ -218,6 +218,14 @@ def run_quickstart(cfg: QuickstartConfig, export: str | Path | None = None) -> d
     root.mkdir(parents=True, exist_ok=True)
     config_lib.save(cfg, root / "config.yaml")
     stages = Stages(root / "stages")  # a reused stage reports the wall time it was computed in
+    try:
+        return _run_stages(cfg, stages, root, export, t0)
+    finally:
+        stages.close()
+
+
+def _run_stages(cfg: QuickstartConfig, stages: Stages, root: Path, export: str | Path | None, t0: float) -> dict[str, Any]:
+    """:func:`run_quickstart`'s stages, in order (``stages`` closed by the caller)."""
 
     # 1. the fused SFT policy: shipped (hash-checked) or trained here ---------------------------
     if cfg.sft_policy and export is None:
