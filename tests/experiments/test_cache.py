@@ -66,13 +66,13 @@ def test_reused_stage_reports_the_time_it_was_computed_in(tmp_path):
 
 def test_evaluations_side_by_side_play_the_episodes_of_playing_them_in_turn(tmp_path):
     """Two evaluations in their own spawned processes (one reused pool) give every episode of the
-    same two played in turn in this process; a finished one is looked up, never played again."""
+    same two played in turn in this process; a finished one, or one asked for twice, is played once."""
     import functools
     import json
 
     from savla.eval.runner import EvalConfig
     from savla.experiments.cache import StageCall, Stages
-    from savla.experiments.quickstart import _eval_into
+    from savla.experiments.pipeline import evaluate_into
     from savla.models.checkpoint import save_policy
     from savla.models.policy import FlowMatchingPolicy, PolicyConfig
 
@@ -85,18 +85,18 @@ def test_evaluations_side_by_side_play_the_episodes_of_playing_them_in_turn(tmp_
         for seed in (0, 1):
             ev = EvalConfig(checkpoint=ckpt, tasks=["left-cube-plate"], perturb="camera:2", samples_per_cell=2, seeds=[seed],
                             num_envs=1, max_steps=6, videos=0, out_dir="(stage)")
-            spec = {"exclude": [], "specs": None}
-            out.append(StageCall("eval", "eval", {"seed": seed}, functools.partial(_eval_into, ev, spec=spec)))
+            out.append(StageCall("eval", "eval", {"seed": seed}, functools.partial(evaluate_into, ev, exclude=[], specs=None)))
         return out
 
     side, turn = Stages(tmp_path / "side"), Stages(tmp_path / "turn")
     try:
-        played = side.side_by_side(calls(), workers=2)
+        played = side.side_by_side([*calls(), calls()[0]], workers=2)  # the first asked for twice: played once
         again = side.side_by_side(calls(), workers=2)  # both finished: looked up here
     finally:
         side.close()
     in_turn = turn.side_by_side(calls(), workers=1)
-    for (a, _), (b, _), (c, _) in zip(played, again, in_turn, strict=True):
+    assert played[2][0] == played[0][0]
+    for (a, _), (b, _), (c, _) in zip(played[:2], again, in_turn, strict=True):
         episodes = [json.loads((f / "eval.json").read_text())["episodes"] for f in (a, b, c)]
         assert a == b and episodes[0] == episodes[2] and len(next(iter(episodes[0].values()))) == 2
     assert side.ran == {"eval"} and len(list((tmp_path / "side" / "eval").iterdir())) == 2

@@ -29,6 +29,11 @@ def config_hash(payload: Any) -> str:
     return hashlib.sha256(blob).hexdigest()[:12]
 
 
+def stage_folder(root: str | Path, stage: str, payload: dict[str, Any]) -> Path:
+    """Where a stage with this payload lives (finished once its ``stage.json`` exists)."""
+    return Path(root) / stage / config_hash(payload)
+
+
 def run_stage(
     root: str | Path,
     stage: str,
@@ -39,7 +44,7 @@ def run_stage(
 
     Returns (folder, result, reused).
     """
-    folder = Path(root) / stage / config_hash(payload)
+    folder = stage_folder(root, stage, payload)
     marker = folder / "stage.json"
     if marker.is_file():
         log.info("reusing %s from %s", stage, folder)
@@ -80,28 +85,32 @@ class Stages:
 
         Why: an evaluation pins one torch thread (its outcomes depend on float summation order),
         so on a 2-core machine one evaluation leaves a core idle; two side by side, each in its
-        own process (own RNG, own thread count), give the very outcomes of a serial run in about
-        half the time. Finished stages are looked up here, without a process; ``workers <= 1``
-        runs everything here, in turn. Each ``fn`` must pickle (a module-level function or a
-        ``functools.partial`` of one): the processes are spawned, never forked from a process
-        whose thread pools already run.
+        own process (own RNG, own thread count), give the very outcomes of a serial run (the
+        quickstart's four evaluations: 1.3x faster, since each also steps its env workers).
+        Finished stages are looked up here, without a process, and a stage asked for twice runs
+        once; ``workers <= 1`` runs everything here, in turn. Each ``fn`` must pickle (a
+        module-level function or a ``functools.partial`` of one): the processes are spawned,
+        never forked from a process whose thread pools already run.
         """
-        todo = [i for i, c in enumerate(calls) if not (self.root / c.stage / config_hash(c.payload) / "stage.json").is_file()]
+        folders = [stage_folder(self.root, c.stage, c.payload) for c in calls]
+        todo = {f: i for i, f in reversed(list(enumerate(folders))) if not (f / "stage.json").is_file()}  # first call per folder
         if workers <= 1 or len(todo) <= 1:
             return [self(c.stage, c.label, c.payload, c.fn) for c in calls]
-        out: dict[int, tuple[Path, dict[str, Any]]] = {}
         pool = self._pool(workers)
-        futures = {i: pool.submit(_timed_stage, self.root, calls[i].stage, calls[i].payload, calls[i].fn) for i in todo}
+        futures = {i: pool.submit(_timed_stage, self.root, calls[i].stage, calls[i].payload, calls[i].fn) for i in todo.values()}
+        out: list[tuple[Path, dict[str, Any]]] = []
         try:
             for i, c in enumerate(calls):  # reused ones now; computed ones as they finish (the first error is raised)
-                out[i] = self(c.stage, c.label, c.payload, c.fn) if i not in futures else self._record(c.label, *futures[i].result(),
-                                                                                                       how="done side by side")
+                if i in futures:
+                    out.append(self._record(c.label, *futures[i].result(), how="done side by side"))
+                else:  # finished before, or computed above for an earlier call
+                    out.append(self(c.stage, c.label, c.payload, c.fn))
         except BaseException:
             for f in futures.values():
                 f.cancel()
             wait(list(futures.values()))  # nothing left running under a stage folder when the error surfaces
             raise
-        return [out[i] for i in range(len(calls))]
+        return out
 
     def _pool(self, workers: int) -> ProcessPoolExecutor:
         if workers not in self._pools:

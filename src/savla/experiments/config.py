@@ -77,7 +77,7 @@ class EvalSizes:
     workers: int = 2
     """Evaluations that do not wait on each other (an arm's before and after, the SFT arms of every
     seed, an RL curve's points) played this many at a time, each in its own process on one torch
-    thread: the outcomes of playing them in turn, in about half the wall time on 2 cores; 1 = in turn."""
+    thread: the outcomes of playing them in turn, in less wall time on 2 cores; 1 = in turn."""
     max_steps: int | None = None
     """Episode step limit (None = the env default)."""
     videos: int = 1

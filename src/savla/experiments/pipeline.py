@@ -177,13 +177,13 @@ def eval_call(
     }
     if noise_run:  # only then, so the keys of every other evaluation stay as they were
         payload["noise_run"] = str(Path(noise_run).resolve())
-    return StageCall("eval", label, payload, functools.partial(_evaluate_into, ev_cfg, exclude=exclude, specs=specs, noise_run=noise_run))
+    return StageCall("eval", label, payload, functools.partial(evaluate_into, ev_cfg, exclude=exclude, specs=specs, noise_run=noise_run))
 
 
-def _evaluate_into(ev_cfg: Any, folder: Path, *, exclude: list[Any], specs: list[Any] | None, noise_run: str) -> dict[str, Any]:
-    ev_cfg = dataclasses.replace(ev_cfg, out_dir=str(folder))
-    summary = run_evaluation(ev_cfg, exclude=exclude, specs=specs, noise_run=noise_run)
-    return {"success_rate": summary["success_rate"], "episodes": summary["episodes"]}
+def evaluate_into(ev_cfg: Any, folder: Path, *, exclude: list[Any], specs: list[Any] | None, noise_run: str = "") -> dict[str, Any]:
+    """An evaluation stage's work: ``ev_cfg`` played into the stage ``folder``; its summary and folder."""
+    summary = run_evaluation(dataclasses.replace(ev_cfg, out_dir=str(folder)), exclude=exclude, specs=specs, noise_run=noise_run)
+    return {**summary, "out_dir": str(folder)}
 
 
 def _played(stages: Stages, call: StageCall, seed: int) -> dict[str, Any]:
@@ -197,8 +197,7 @@ def play_side_by_side(cfg: ExperimentConfig, stages: Stages, calls: list[StageCa
     """Play evaluations that do not wait on each other ``eval.workers`` at a time, each in its own
     process (each pins one torch thread, so the outcomes are those of playing them in turn); reading
     them afterwards (:func:`_played`) finds them finished."""
-    unique = list({config_hash(c.payload): c for c in calls}.values())  # the same stage asked for twice plays once
-    stages.side_by_side(unique, cfg.run.eval.workers)
+    stages.side_by_side(calls, cfg.run.eval.workers)
 
 
 def _rl_checkpoints(run_dir: Path) -> list[tuple[int, str]]:

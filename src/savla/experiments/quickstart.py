@@ -33,12 +33,12 @@ from savla.data.collect import collect_demos
 from savla.errors import SavlaError
 from savla.eval import quickstart_report as qr
 from savla.eval.paired import PairedSet
-from savla.eval.runner import EvalConfig, run_evaluation
+from savla.eval.runner import EvalConfig
 from savla.eval.stats import paired_comparison
 from savla.eval.summary import paired_sentence
 from savla.experiments.cache import StageCall, Stages
 from savla.experiments.config import rl_class, sft_class, spatial_class
-from savla.experiments.pipeline import checkpoint_id
+from savla.experiments.pipeline import checkpoint_id, evaluate_into
 from savla.models.spatial.source import file_sha256
 from savla.rl.checkpoint import latest_checkpoint
 from savla.rl.trainer import train_rl, training_specs
@@ -92,7 +92,7 @@ class QuickstartConfig:
     eval_max_steps: int = 100
     eval_workers: int = 2
     """Evaluations played side by side, each in its own process on one torch thread (the outcomes of
-    playing them in turn, in about half the wall time on 2 cores); 1 = in turn, in this process."""
+    playing them in turn; the four evaluations 1.3x faster on 2 cores); 1 = in turn, in this process."""
     videos: int = 2  # recorded episodes per evaluation (the same starts before and after)
     video_size: int = 192  # recorded episodes' agentview rendered at this size for the report (the policy sees image_size)
 
@@ -259,7 +259,7 @@ def _run_stages(cfg: QuickstartConfig, stages: Stages, root: Path, export: str |
             payload = {"eval": config_lib.to_dict(ev_cfg), "policy": checkpoint_id(ckpt), "set": set_name,
                        "rl": config_lib.to_dict(rl_cfg.rollout)}
             stage = f"eval_{set_name.split()[0].replace('-', '')}_{arm}"
-            calls.append(StageCall(stage, stage, payload, functools.partial(_eval_into, ev_cfg, spec=spec)))
+            calls.append(StageCall(stage, stage, payload, functools.partial(evaluate_into, ev_cfg, exclude=spec["exclude"], specs=spec["specs"])))
             keys.append((set_name, arm))
     evals: dict[str, dict[str, Any]] = {name: {} for name in sets}
     for (set_name, arm), (_, result) in zip(keys, stages.side_by_side(calls, cfg.eval_workers), strict=True):
@@ -309,12 +309,6 @@ def chosen_rl_checkpoint(rl: dict[str, Any], which: str) -> str:
     log.info("evaluating the best RL checkpoint: iteration %s (training-play success %s)",
              rl.get("best_iteration"), rl.get("best_play_success"))
     return str(rl["best_checkpoint"])
-
-
-def _eval_into(ev_cfg: Any, folder: Path, spec: dict[str, Any]) -> dict[str, Any]:
-    ev_cfg.out_dir = str(folder)
-    summary = run_evaluation(ev_cfg, exclude=spec["exclude"], specs=spec["specs"])
-    return {**summary, "out_dir": str(folder)}
 
 
 def write_report(
