@@ -152,3 +152,46 @@ def test_run_evaluation_pins_the_policy_thread_count(tmp_path, threads):
         assert torch.get_num_threads() == 2  # restored afterwards
     finally:
         torch.set_num_threads(before)
+
+
+def test_eval_n_exec_plays_as_a_checkpoint_saved_with_it(tmp_path):
+    """``n_exec`` overrides the checkpoint's at evaluation: the same episode records as the same
+    weights saved with that ``n_exec``, and fewer decisions per episode than the checkpoint's own."""
+    import dataclasses
+
+    import torch
+
+    from savla.errors import SavlaError
+    from savla.models.checkpoint import load_policy, save_policy
+    from savla.models.policy import FlowMatchingPolicy, PolicyConfig
+
+    torch.manual_seed(0)
+    cfg = PolicyConfig(vision="vit", vit_width=32, vit_depth=1, vit_patch=16, width=32, heads=2, prefix_depth=1,
+                       expert_depth=1, max_lang_tokens=8, fusion_heads=2, image_size=32)
+    policy = FlowMatchingPolicy(cfg)
+    five = save_policy(policy, tmp_path / "n5")
+    policy.cfg = dataclasses.replace(cfg, n_exec=8)
+    eight = save_policy(policy, tmp_path / "n8")
+    decisions = []
+
+    def counted(path, n_exec=0):
+        loaded = load_policy(path)
+        act = loaded.act
+        loaded.act = lambda obs, noise=None: decisions.append(1) or act(obs, noise)
+        ev = EvalConfig(tasks=["left-cube-plate"], perturb="none", samples_per_cell=2, num_envs=2, max_steps=16,
+                        videos=0, n_exec=n_exec, out_dir=str(tmp_path / f"ev_{path.name}_{n_exec}"))
+        run_evaluation(ev, policy=loaded)
+        decisions_made = len(decisions)
+        decisions.clear()
+        return json.loads((tmp_path / f"ev_{path.name}_{n_exec}" / "eval.json").read_text())["episodes"], decisions_made
+
+    saved, saved_calls = counted(eight)
+    overridden, overridden_calls = counted(five, n_exec=8)
+    own, own_calls = counted(five)
+    assert overridden == saved and overridden_calls == saved_calls == 2  # 2 decisions of 8 steps, 2 envs batched
+    assert own_calls == 4  # ceil(16 / 5)
+    with pytest.raises(SavlaError, match="exceeds the policy's horizon"):
+        run_evaluation(EvalConfig(tasks=["left-cube-plate"], perturb="none", samples_per_cell=1, n_exec=9,
+                                  out_dir=str(tmp_path / "bad")), policy=load_policy(five))
+    with pytest.raises(ValueError, match="n_exec must be >= 0"):
+        EvalConfig(n_exec=-1)

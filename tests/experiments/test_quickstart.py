@@ -30,6 +30,19 @@ def test_stage_diffs_are_typed_mappings():
         config_lib.resolve(QuickstartConfig, None, ["rl.ppo.lr_polcy=1e-4"])
 
 
+def test_n_exec_reaches_rl_and_every_evaluation_arm():
+    """``n_exec`` plays RL and both arms of both sets alike (0, the default: each checkpoint's own)."""
+    from savla.experiments.quickstart import QuickstartConfig, eval_config, rl_config
+
+    default = config_lib.resolve(QuickstartConfig, None, [])
+    assert rl_config(default).rollout.n_exec == 0 and eval_config(default, "ckpt", 12).n_exec == 0
+    eight = config_lib.resolve(QuickstartConfig, None, ["n_exec=8"])
+    assert rl_config(eight).rollout.n_exec == 8
+    assert {eval_config(eight, ckpt, n).n_exec for ckpt in ("sft", "rl") for n in (eight.train_starts, eight.heldout_starts)} == {8}
+    with pytest.raises(SavlaError, match="n_exec must be >= 0"):
+        config_lib.resolve(QuickstartConfig, None, ["n_exec=-1"])
+
+
 def _run(out, *extra):
     cmd = [sys.executable, "-m", "savla.cli.main", "quickstart", "--config", str(ROOT / "configs/quickstart/smoke.yaml"),
            f"out_dir={out}", f"spatial_preset={ROOT / 'configs/spatial/quick.yaml'}",

@@ -232,3 +232,23 @@ def test_a_curriculum_run_plays_growing_starts_and_picks_its_best_among_whole_on
     lines = read_metrics(tmp_path / "run")
     assert [m["rollout/curriculum_scale"] for m in lines] == [0.0, 0.5, 1.0]
     assert result["best_iteration"] == 3  # windows 1 and 2 played scaled starts only
+
+
+def test_rollout_n_exec_executes_that_many_actions_per_decision_and_the_checkpoint_records_it(tiny_policy: Path, tmp_path: Path) -> None:
+    """``rollout.n_exec`` overrides the checkpoint's (5 here): 2 chunks of 8 actions play 16 steps per worker
+    and the RL checkpoint says 8; past the horizon is a one-line error before anything is written."""
+    from savla.errors import SavlaError
+    from savla.models.checkpoint import load_policy
+    from savla.rl.trainer import train_rl
+
+    assert load_policy(tiny_policy).cfg.n_exec == 5
+    cfg = _smoke_cfg(tmp_path, "iterations=1", "rollout.num_envs=2", "rollout.chunks_per_iter=2", "rollout.max_steps=50",
+                     "rollout.n_exec=8")
+    result = train_rl(cfg, tiny_policy, tmp_path / "run")
+    (metrics,) = read_metrics(tmp_path / "run")
+    assert metrics["rollout/env_steps"] == 2 * 2 * 8  # no episode ends in 16 of 50 steps
+    assert load_policy(result["checkpoint"]).cfg.n_exec == 8
+    too_long = _smoke_cfg(tmp_path, "iterations=1", "rollout.n_exec=9")
+    with pytest.raises(SavlaError, match="n_exec=9 exceeds the policy's horizon of 8") as err:
+        train_rl(too_long, tiny_policy, tmp_path / "run9")
+    assert "\n" not in str(err.value) and not (tmp_path / "run9").exists()  # nothing written

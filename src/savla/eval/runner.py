@@ -51,6 +51,7 @@ class EvalConfig:
     seeds: list[int] = field(default_factory=lambda: [0])  # evaluation seeds (mean +- std over them)
     num_envs: int = 2  # parallel env workers (the camera resolution is the policy's own, from its checkpoint)
     max_steps: int | None = None  # episode step limit; None = the env default
+    n_exec: int = 0  # actions of each chunk executed before the next decision; 0 = the checkpoint's own (at most its horizon)
     fast_render: bool = False  # LIBERO suites only: MSAA and reflections off (use the demos' setting)
     videos: int = 2  # episodes per seed saved as video + keyframe strip, spread over the set
     video_size: int | None = None  # tabletop: render the saved videos' agentview at this size (the policy still sees its own); None = the observation frames
@@ -70,6 +71,8 @@ class EvalConfig:
             raise ValueError("max_steps must be positive (or null)")
         if self.num_envs < 1:
             raise ValueError("num_envs must be >= 1")
+        if self.n_exec < 0:
+            raise ValueError("n_exec must be >= 0 (0 = the checkpoint's)")
         if not self.seeds:
             raise ValueError("seeds must name at least one seed")
         if self.torch_threads < 0:
@@ -181,6 +184,8 @@ def run_evaluation(
     exclude = list(exclude)
     if policy is None:
         policy = load_policy(cfg.checkpoint, device=resolve_device(cfg.device))
+    if cfg.n_exec:  # a policy passed in is set to it too
+        policy.set_n_exec(cfg.n_exec)
 
     act, exploration, noise_info = _actor(cfg, policy, noise_run)
 

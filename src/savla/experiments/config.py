@@ -80,6 +80,10 @@ class EvalSizes:
     thread: the outcomes of playing them in turn, in less wall time on 2 cores; 1 = in turn."""
     max_steps: int | None = None
     """Episode step limit (None = the env default)."""
+    n_exec: int = 0
+    """Actions of each chunk executed before the next decision in every evaluation; 0 = each
+    checkpoint's own (an RL checkpoint records its ``rollout.n_exec``, an SFT one its policy's):
+    set it beside ``rl.rollout.n_exec`` so that the before and after arms play alike."""
     videos: int = 1
     """Episodes per seed saved as a video and an 8-keyframe strip."""
     curve_perturb: str = ""
@@ -97,6 +101,8 @@ class EvalSizes:
 
     def __post_init__(self) -> None:
         config_lib.check_choices(self)
+        if self.n_exec < 0:
+            raise ValueError("eval.n_exec must be >= 0 (0 = each checkpoint's own)")
         for cells in (self.perturb, self.curve_perturb):
             if cells:
                 parse_perturb_cells(cells)

@@ -139,7 +139,7 @@ def _eval_cfg(cfg: ExperimentConfig, checkpoint: str, seed: int, perturb: str, v
     ev = cfg.run.eval
     return EvalConfig(
         checkpoint=checkpoint, tasks=list(cfg.run.tasks), perturb=perturb, samples_per_cell=ev.samples_per_cell,
-        epochs=ev.epochs, seeds=[seed], num_envs=ev.num_envs, max_steps=ev.max_steps,
+        epochs=ev.epochs, seeds=[seed], num_envs=ev.num_envs, max_steps=ev.max_steps, n_exec=ev.n_exec,
         videos=videos, noise=noise, out_dir="(stage)",
     )
 

@@ -79,6 +79,10 @@ class QuickstartConfig:
     """Diff over ``rl_preset`` (an RLConfig mapping, e.g. ``rl.iterations=25``): 35 iterations of 48 envs x 100 steps
     with the preset's KL-adaptive step, each update beside the next rollout (its lag handled by the proximal
     ratio; about 15 s per iteration on 2 quiet AMD EPYC cores, 10 s on the Intel kind; docs/results/performance.md)."""
+    n_exec: int = 0
+    """Actions of each chunk executed before the next decision, in RL and in both evaluations alike;
+    0 = the SFT checkpoint's own (5 of 8). All 8 make a third fewer decisions and the RL stage about a
+    quarter cheaper, but RL gained less in the measured run (+16.7 against +26.4: docs/results/rl.md)."""
     rl_checkpoint: str = "last"
     """The RL policy evaluated "after": ``last`` (the run's last checkpoint), ``best`` (its best one by the
     training plays of each checkpoint's window of iterations, ``rollout/start_success_rate``; never by an
@@ -107,6 +111,8 @@ class QuickstartConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.videos < 0:
             raise ValueError("videos must be >= 0")
+        if self.n_exec < 0:
+            raise ValueError("n_exec must be >= 0 (0 = the policy checkpoint's)")
         if not self.rl_perturb:
             raise ValueError("rl_perturb must name at least one cell (e.g. [none])")
         if not re.fullmatch(r"last|best|iter_\d{6}", self.rl_checkpoint):
@@ -128,8 +134,17 @@ def sft_config(cfg: QuickstartConfig, spatial_checkpoint: str) -> Any:
 
 def rl_config(cfg: QuickstartConfig) -> Any:
     """The RLConfig: ``rl_preset`` <- the pinned starts <- ``rl`` (the image size is the policy's own)."""
-    rollout = {"tasks": list(cfg.tasks), "perturb": list(cfg.rl_perturb), "train_subset": cfg.train_starts}
+    rollout = {"tasks": list(cfg.tasks), "perturb": list(cfg.rl_perturb), "train_subset": cfg.train_starts, "n_exec": cfg.n_exec}
     return config_lib.resolve(rl_class(), cfg.rl_preset, diffs=[{"rollout": rollout}, cfg.rl])
+
+
+def eval_config(cfg: QuickstartConfig, checkpoint: str, samples: int) -> EvalConfig:
+    """One evaluation arm's EvalConfig (the stage fills in ``out_dir``): every arm plays alike."""
+    return EvalConfig(
+        checkpoint=checkpoint, tasks=list(cfg.tasks), perturb=",".join(cfg.rl_perturb), samples_per_cell=samples,
+        num_envs=cfg.eval_num_envs, max_steps=cfg.eval_max_steps, n_exec=cfg.n_exec, videos=cfg.videos,
+        video_size=cfg.video_size, out_dir="(stage)",
+    )
 
 
 # ----------------------------------------------------------------------------- the SFT policy
@@ -251,11 +266,7 @@ def _run_stages(cfg: QuickstartConfig, stages: Stages, root: Path, export: str |
     calls, keys = [], []
     for set_name, spec in sets.items():
         for arm, ckpt in (("before", sft_ckpt), ("after", rl_ckpt)):
-            ev_cfg = EvalConfig(
-                checkpoint=ckpt, tasks=list(cfg.tasks), perturb=",".join(cfg.rl_perturb), samples_per_cell=spec["samples"],
-                num_envs=cfg.eval_num_envs, max_steps=cfg.eval_max_steps, videos=cfg.videos,
-                video_size=cfg.video_size, out_dir="(stage)",
-            )
+            ev_cfg = eval_config(cfg, ckpt, spec["samples"])
             payload = {"eval": config_lib.to_dict(ev_cfg), "policy": checkpoint_id(ckpt), "set": set_name,
                        "rl": config_lib.to_dict(rl_cfg.rollout)}
             stage = f"eval_{set_name.split()[0].replace('-', '')}_{arm}"

@@ -192,6 +192,19 @@ class FlowPolicyBase(nn.Module):
         """Width of the expert features ``expert_velocity`` returns, what learned noise heads read."""
         raise NotImplementedError
 
+    def set_n_exec(self, n_exec: int) -> None:
+        """Execute ``n_exec`` actions of each predicted chunk before the next decision (0: keep the
+        checkpoint's ``n_exec``). How much of a chunk runs open-loop is a choice of deployment, not of
+        the weights: the network predicts ``horizon`` actions either way, and fewer decisions per
+        episode cost proportionally less inference (RL's ``rollout.n_exec``, evaluation's ``n_exec``)."""
+        if n_exec < 0:
+            raise SavlaError(f"n_exec must be >= 0 (0 = the checkpoint's {self.cfg.n_exec}), got {n_exec}")
+        if n_exec > self.cfg.horizon:
+            raise SavlaError(f"n_exec={n_exec} exceeds the policy's horizon of {self.cfg.horizon} actions per chunk; "
+                             f"pick 1..{self.cfg.horizon} (0 = the checkpoint's {self.cfg.n_exec})")
+        if n_exec:
+            self.cfg.n_exec = n_exec
+
     def cache_instructions(self, instructions: list[str]) -> None:
         """Precompute whatever the prefix derives from instruction text alone (default: nothing)."""
 

@@ -83,6 +83,11 @@ class RolloutConfig:
     """Chunk steps per iteration; 0 = enough for one full episode (ceil(max_steps / n_exec))."""
     max_steps: int | None = None
     """Episode step limit (None = the env's default)."""
+    n_exec: int = 0
+    """Actions of each sampled chunk the env executes before the next decision; 0 = the policy
+    checkpoint's own. At most the policy's horizon; the RL checkpoints record it. More actions per
+    decision, fewer decisions: the quickstart executes all 8 of its chunks (13 decisions per 100 steps
+    instead of 20)."""
     fast_render: bool = False
     """LIBERO suites only: MSAA and reflections off (about 3x faster; use the setting of the demos)."""
     asynchronous: bool = True
@@ -115,6 +120,8 @@ class RolloutConfig:
             raise ValueError("num_envs must be >= 1")
         if self.chunks_per_iter < 0:
             raise ValueError("chunks_per_iter must be >= 0 (0 = one episode)")
+        if self.n_exec < 0:
+            raise ValueError("rollout.n_exec must be >= 0 (0 = the policy checkpoint's)")
         if self.max_steps is not None and self.max_steps < 1:
             raise ValueError("max_steps must be positive (or null)")
         if self.stochastic_steps not in ("all", "one", "last"):

@@ -276,6 +276,7 @@ def start_run(cfg: RLConfig, saved_cfg: RLConfig, init: str | Path | None, out: 
             raise SavlaError(f"'{out}' already holds an RL run; pass --resume to continue it or pick another --out")
         policy = load_policy(init, device=cfg.device)
         policy_env = read_env_config(init)
+    policy.set_n_exec(cfg.rollout.n_exec)  # before anything sizes itself by it (chunk envs, PPO, discount)
     env = rollout_env(cfg.rollout, policy_env)
     n_exec = int(policy.cfg.n_exec)
     needs_length = cfg.ppo.advantage == "group" or not cfg.rollout.chunks_per_iter
