@@ -27,16 +27,16 @@ export MUJOCO_GL ?= egl
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PY) -m venv $(VENV) || python3 -m venv $(VENV)
-	# CPU build of PyTorch first, so the range in pyproject.toml pulls nothing bigger. --no-compile:
-	# no bytecode for every file of every package at install (about 35 s of a 100 s install here);
-	# Python writes it on first import, for the modules a run imports.
-	$(BIN)/pip install -q --no-compile torch==2.13.0
-	$(BIN)/pip install -q --no-compile -e .
+	# CPU build of PyTorch first, so the range in pyproject.toml pulls nothing bigger. The bytecode is
+	# compiled here on purpose: where PYTHONDONTWRITEBYTECODE is set (as on our VMs) Python never writes
+	# it later, and every process would compile torch from source (docs/results/performance.md).
+	$(BIN)/pip install -q torch==2.13.0
+	$(BIN)/pip install -q -e .
 	@touch $(STAMP)
 
 # The test tools and Ray (its engine's tests) on top, for `make test` only: the quickstart needs neither.
 $(DEV_STAMP): $(STAMP)
-	$(BIN)/pip install -q --no-compile -e '.[dev]'
+	$(BIN)/pip install -q -e '.[dev]'
 	@touch $(DEV_STAMP)
 
 $(LIBERO_STAMP): pyproject.toml scripts/install_libero.sh
