@@ -211,8 +211,10 @@ def _preset_class(path: Path) -> type | None:
     from savla.rl.config import RLConfig
     from savla.train.sft import SFTConfig
     from savla.train.spatial import SpatialPretrainConfig
+    from savla.train.spatial_distill import SpatialDistillConfig
 
-    return {"rl": RLConfig, "sft": SFTConfig, "spatial": SpatialPretrainConfig, "quickstart": QuickstartConfig}.get(path.parent.name)
+    return {"rl": RLConfig, "sft": SFTConfig, "spatial": SpatialPretrainConfig, "spatial_distill": SpatialDistillConfig,
+            "quickstart": QuickstartConfig}.get(path.parent.name)
 
 
 PRESETS = sorted((ROOT / "configs").rglob("*.yaml"))

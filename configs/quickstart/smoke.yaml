@@ -4,6 +4,7 @@ sft_policy: ""
 tasks: [left-cube-plate]
 demo_episodes: 4
 spatial: {steps: 2, data: {train_samples: 8, test_samples: 4}, batch_size: 4, ckpt_every: 1}
+distill: {steps: 2, batch_size: 4, val_frames: 8, num_threads: 1}
 sft: {steps: 4, batch_size: 4, warmup_steps: 1, val_every: 0, ckpt_every: 2, final_eval_episodes: 0}
 rl: {iterations: 1, rollout: {num_envs: 2, chunks_per_iter: 2, max_steps: 10}}
 train_starts: 1

@@ -46,7 +46,8 @@ def test_n_exec_reaches_rl_and_every_evaluation_arm():
 def _run(out, *extra):
     cmd = [sys.executable, "-m", "savla.cli.main", "quickstart", "--config", str(ROOT / "configs/quickstart/smoke.yaml"),
            f"out_dir={out}", f"spatial_preset={ROOT / 'configs/spatial/quick.yaml'}",
-           f"sft_preset={ROOT / 'configs/sft/quick.yaml'}", f"rl_preset={ROOT / 'configs/rl/scan_dense.yaml'}", *extra]
+           f"sft_preset={ROOT / 'configs/sft/quick.yaml'}", f"rl_preset={ROOT / 'configs/rl/scan_dense.yaml'}",
+           f"distill_preset={ROOT / 'configs/spatial_distill/default.yaml'}", *extra]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=dict(os.environ, OMP_NUM_THREADS="1"))
     assert proc.returncode == 0, proc.stderr[-3000:]
     return json.loads(proc.stdout.strip().splitlines()[-1]), proc.stderr
@@ -64,7 +65,7 @@ def test_quickstart_runs_every_stage_then_reuses_them(tmp_path):
     assert list(out.glob("stages/eval_training_after/*/videos/*.mp4"))
     timings = json.loads((out / "summary.json").read_text())["timings"]
     evals = {f"eval_{s}_{a}" for s in ("training", "heldout") for a in ("before", "after")}
-    assert set(timings) == {"demos", "spatial", "sft", "rl"} | evals and timings["sft"] > 0
+    assert set(timings) == {"demos", "spatial", "sft", "distill", "rl"} | evals and timings["sft"] > 0
     second, log = _run(out)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["timings"] == timings  # the wall times each stage was computed in, not its lookup
@@ -81,7 +82,7 @@ def test_quickstart_runs_every_stage_then_reuses_them(tmp_path):
     assert f"| sft | {timings['sft']} (reused) |" in Path(second["report"]).read_text()
     assert second["success_before"] == first["success_before"]
     assert second["success_after"] == first["success_after"]
-    for stage in ("demos", "spatial", "sft", "rl", *evals):
+    for stage in ("demos", "spatial", "sft", "distill", "rl", *evals):
         assert f"[{stage}] reused" in log
 
 
@@ -94,6 +95,9 @@ def test_exported_policy_is_used_hash_checked_and_tampering_is_refused(tmp_path)
     assert prov["command"].startswith("savla quickstart") and "--export-policy" in prov["command"]
     assert {"sft", "spatial", "demos", "seed", "files", "code"} <= set(prov) and len(prov["demos"]["sha256"]) == 64
     assert "model.safetensors" in prov["files"] and any(f.startswith("spatial/") for f in prov["files"])
+    # RL starts from the SFT policy with its encoder distilled to depth 2, and that is what is exported
+    assert prov["distill"]["depth"] == 2 and set(prov["distill_result"]) >= {"token_rel_mse", "action_rmse"}
+    assert json.loads((ship / "spatial" / "config.json").read_text())["encoder"]["depth"] == 2
     summary, log = _run(tmp_path / "b", f"sft_policy={ship}", "rl_checkpoint=best")
     assert summary["policy"] == str(ship)
     assert "evaluating the best RL checkpoint: iteration 1" in log  # the smoke run's one iteration is its best

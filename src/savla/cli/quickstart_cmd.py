@@ -13,7 +13,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser = sub.add_parser("quickstart", help="fused SFT policy -> SA-VLA RL -> SFT vs RL on the same episodes -> report")
     parser.add_argument("--config", default=None, help="optional YAML preset, e.g. configs/quickstart/smoke.yaml (a seconds-scale run); default: the built-in main job")
     parser.add_argument("--from-scratch", action="store_true",
-                        help="train the SFT policy here (demos -> spatial encoder -> fused SFT) instead of using the shipped one")
+                        help="train the SFT policy here (demos -> spatial encoder -> fused SFT -> its encoder distilled to depth 2) "
+                             "instead of using the shipped one")
     parser.add_argument("--export-policy", default=None, metavar="DIR",
                         help="with --from-scratch: also copy the trained SFT policy to DIR with its PROVENANCE.json")
     parser.add_argument("overrides", nargs="*", metavar="key=value", help="e.g. out_dir=runs/qs2 demo_episodes=80")

@@ -1,4 +1,4 @@
-"""``savla train {spatial,sft,rl}``: each trainer adds its own sub-command from its module."""
+"""``savla train {spatial,spatial-distill,sft,rl}``: each trainer adds its own sub-command from its module."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ import importlib
 
 TRAIN_MODULES: list[str] = [
     "savla.cli.train_spatial_cmd",
+    "savla.cli.train_spatial_distill_cmd",
     "savla.cli.train_sft_cmd",
     "savla.cli.train_rl_cmd",
 ]

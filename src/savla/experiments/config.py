@@ -24,6 +24,7 @@ from savla.eval.runner import parse_perturb_cells
 from savla.rl.config import RLConfig
 from savla.train.sft import SFTConfig
 from savla.train.spatial import SpatialPretrainConfig
+from savla.train.spatial_distill import SpatialDistillConfig
 
 EXPERIMENTS_DIR = Path("configs/experiments")
 SCALES = ("smoke", "quick", "full")  # every committed experiment defines all three
@@ -40,6 +41,10 @@ def sft_class() -> type:
 
 def spatial_class() -> type:
     return SpatialPretrainConfig
+
+
+def distill_class() -> type:
+    return SpatialDistillConfig
 
 
 @dataclass

@@ -1,17 +1,19 @@
 """The main job: the SA-VLA method end to end on the built-in tabletop suite, in minutes.
 
 A fused SFT policy (the one shipped in ``assets/quickstart/policy``, or with ``--from-scratch``:
-collect demos -> pretrain the spatial encoder -> SFT with fusion) -> SA-VLA RL (SCAN noise on the
+collect demos -> pretrain the spatial encoder -> SFT with fusion -> that encoder distilled to depth 2
+and swapped in) -> SA-VLA RL (SCAN noise on the
 last denoising step + dense phase reward) on pinned starts -> the SFT and the RL policy evaluated
 on the very same episodes (the training starts, several plays each, and held-out starts of the same
 cells) -> a report (paired before/after tables, RL curve, dense reward of one episode, the
 same starts before and after RL). Every stage is cached by its config
 (:mod:`savla.experiments.cache`), so a second run reuses what it can.
 
-The shipped policy is produced by this module's own from-scratch path
-(``savla quickstart --from-scratch --export-policy assets/quickstart/policy``); ``PROVENANCE.json``
-beside it records the command, configs, seed, the demos' content hash and the hash of every file,
-checked before it is used.
+The shipped policy is the project's own: the fused SFT policy of this module's from-scratch path
+(``savla quickstart --from-scratch --export-policy DIR``), its spatial encoder then distilled to
+depth 2 on the same demos (``savla train spatial-distill ... --export-policy assets/quickstart/policy``,
+what the from-scratch path now does itself); ``PROVENANCE.json`` beside it records both commands,
+configs, seeds, the demos' content hash and the hash of every file, checked before it is used.
 """
 
 from __future__ import annotations
@@ -37,13 +39,14 @@ from savla.eval.runner import EvalConfig
 from savla.eval.stats import paired_comparison
 from savla.eval.summary import paired_sentence
 from savla.experiments.cache import StageCall, Stages
-from savla.experiments.config import rl_class, sft_class, spatial_class
+from savla.experiments.config import distill_class, rl_class, sft_class, spatial_class
 from savla.experiments.pipeline import checkpoint_id, evaluate_into
 from savla.models.spatial.source import file_sha256
 from savla.rl.checkpoint import latest_checkpoint
 from savla.rl.trainer import train_rl, training_specs
 from savla.train.sft import run_sft
 from savla.train.spatial import pretrain
+from savla.train.spatial_distill import SpatialDistillConfig, distill
 
 log = logging.getLogger(__name__)
 
@@ -72,6 +75,14 @@ class QuickstartConfig:
     })
     """From scratch: diff over ``sft_preset`` (an SFTConfig mapping): a fused SFT run stopped at a third of its
     schedule, a policy that solves some starts, not all."""
+    distill_spatial: bool = True
+    """From scratch: distil the SFT policy's depth-4 spatial encoder to depth 2 on the demo frames and swap it
+    in before RL (``savla train spatial-distill``), as the shipped policy was made; ``--export-policy`` then
+    exports that policy. An RL decision costs about 30% less (docs/results/performance.md). False: RL starts
+    from the SFT policy as it is."""
+    distill_preset: str = "configs/spatial_distill/default.yaml"
+    distill: dict[str, Any] = config_lib.diff_field(distill_class)
+    """From scratch: diff over ``distill_preset`` (a SpatialDistillConfig mapping, e.g. ``distill.steps=200``)."""
     rl_preset: str = "configs/rl/scan_dense.yaml"
     rl: dict[str, Any] = config_lib.diff_field(rl_class, lambda: {
         "iterations": 35, "rollout": {"num_envs": 48, "max_steps": 100}, "engine": {"overlap_update": True},
@@ -130,6 +141,11 @@ def sft_config(cfg: QuickstartConfig, spatial_checkpoint: str) -> Any:
     """The fused SFT policy's SFTConfig: ``sft_preset`` <- ``sft`` <- fusion on over the given encoder."""
     policy = {"fusion": "on", "spatial_checkpoint": spatial_checkpoint, "image_size": cfg.image_size}
     return config_lib.resolve(sft_class(), cfg.sft_preset, diffs=[cfg.sft, {"policy": policy}])
+
+
+def distill_config(cfg: QuickstartConfig, policy: str, demos: str) -> SpatialDistillConfig:
+    """The distillation's SpatialDistillConfig: ``distill_preset`` <- ``distill`` <- the SFT policy and its demos."""
+    return config_lib.resolve(SpatialDistillConfig, cfg.distill_preset, diffs=[cfg.distill, {"checkpoint": policy, "demos": demos}])
 
 
 def rl_config(cfg: QuickstartConfig) -> Any:
@@ -200,7 +216,33 @@ def trained_policy(cfg: QuickstartConfig, stages: Stages) -> tuple[str, dict[str
         "spatial_encoder": {k: spatial.get(k) for k in ("abs_rel", "abs_rel_baseline") if k in spatial},
         "sft_result": {k: sft.get(k) for k in ("final_loss", "val_loss", "steps") if k in sft},
     }
-    return str(sft["checkpoint"]), prov
+    if not cfg.distill_spatial:
+        return str(sft["checkpoint"]), prov
+    d_cfg = distill_config(cfg, str(sft["checkpoint"]), str(demo_file))
+    _, distilled = stages("distill", "distill", {"cfg": config_lib.to_dict(d_cfg), "sft": checkpoint_id(str(sft["checkpoint"]))},
+                          lambda d: distill(d_cfg, d))
+    prov["distill"] = config_lib.to_dict(d_cfg)
+    prov["distill_result"] = {k: distilled.get(k) for k in DISTILL_KEYS if k in distilled}
+    return str(distilled["policy"]), prov
+
+
+DISTILL_KEYS = ("token_rel_mse", "token_rel_mse_init", "token_cosine", "action_rmse", "action_rel_rmse")
+
+
+def distill_provenance(cfg: SpatialDistillConfig, result: dict[str, Any]) -> dict[str, Any]:
+    """The PROVENANCE record of a policy whose spatial encoder ``savla train spatial-distill`` replaced:
+    the distillation (config, seed, demos' hash, agreement) and the teacher policy's own record."""
+    teacher = Path(cfg.checkpoint)
+    record = teacher / PROVENANCE
+    return {
+        "produced_by": "savla train spatial-distill",
+        "code": source_revision(),
+        "distill": config_lib.to_dict(cfg),
+        "seed": cfg.seed,
+        "demos": {"path": cfg.demos, "sha256": file_sha256(Path(cfg.demos))},
+        "distill_result": {k: result.get(k) for k in DISTILL_KEYS if k in result},
+        "teacher": {"files": file_hashes(teacher), "provenance": json.loads(record.read_text()) if record.is_file() else None},
+    }
 
 
 def source_revision() -> str:
@@ -280,7 +322,8 @@ def _run_stages(cfg: QuickstartConfig, stages: Stages, root: Path, export: str |
                    for arm in ("before", "after")}
         evals[set_name]["paired"] = paired_comparison(records["before"], records["after"]).to_dict()
 
-    shown = {k: provenance[k] for k in ("command", "produced_by", "seed", "demos", "spatial_encoder", "sft_result") if k in provenance}
+    shown = {k: provenance[k] for k in ("command", "produced_by", "seed", "demos", "spatial_encoder", "sft_result", "distill_result")
+             if k in provenance}
     report = write_report(root, cfg, evals, rl_dir / "run", stages, {"checkpoint": sft_ckpt, **shown})
     main = evals["training starts"]["paired"]
     return {
