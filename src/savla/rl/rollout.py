@@ -86,8 +86,8 @@ class RolloutConfig:
     n_exec: int = 0
     """Actions of each sampled chunk the env executes before the next decision; 0 = the policy
     checkpoint's own. At most the policy's horizon; the RL checkpoints record it. More actions per
-    decision, fewer decisions: all 8 of the quickstart policy's chunk make 13 decisions per 100 steps
-    instead of 20 (a quarter off its RL stage, but a smaller gain: docs/results/rl.md)."""
+    decision, fewer decisions: executing all 8 actions of the quickstart policy's chunks makes 13 decisions
+    per 100 steps instead of 20 (a quarter off its RL stage, but a smaller gain: docs/results/rl.md)."""
     fast_render: bool = False
     """LIBERO suites only: MSAA and reflections off (about 3x faster; use the setting of the demos)."""
     asynchronous: bool = True

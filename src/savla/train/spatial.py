@@ -22,7 +22,7 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, Protocol
 
 import numpy as np
 import torch
@@ -615,7 +615,16 @@ def _param_groups(model: torch.nn.Module, weight_decay: float) -> list[dict[str,
     return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
 
 
-def lr_at(step: int, cfg: SpatialPretrainConfig) -> float:
+class WarmupCosine(Protocol):
+    """The fields :func:`lr_at` reads (SpatialPretrainConfig, SpatialDistillConfig)."""
+
+    lr: float
+    warmup_steps: int
+    steps: int
+    min_lr_ratio: float
+
+
+def lr_at(step: int, cfg: WarmupCosine) -> float:
     """Linear warm-up, then cosine decay from ``lr`` to ``lr * min_lr_ratio``."""
     if step < cfg.warmup_steps:
         return cfg.lr * (step + 1) / cfg.warmup_steps

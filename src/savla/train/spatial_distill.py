@@ -36,6 +36,7 @@ from savla.models.policy import FlowPolicyBase
 from savla.models.spatial import SpatialEncoder, load_spatial_encoder, write_spatial
 from savla.models.spatial.checkpoint import read_extra
 from savla.models.spatial.source import describe
+from savla.train.spatial import lr_at
 from savla.utils.atomic import atomic_dir, atomic_write_text
 from savla.utils.run_dir import MetricsLogger, prepare_run_dir
 from savla.utils.threads import torch_threads
@@ -174,14 +175,6 @@ def action_agreement(teacher_policy: FlowPolicyBase, student_policy: FlowPolicyB
 
 
 # ----------------------------------------------------------------------------- train loop
-def lr_at(step: int, cfg: SpatialDistillConfig) -> float:
-    """Linear warm-up, then cosine decay from ``lr`` to ``lr * min_lr_ratio``."""
-    if step < cfg.warmup_steps:
-        return cfg.lr * (step + 1) / cfg.warmup_steps
-    progress = (step - cfg.warmup_steps) / max(cfg.steps - cfg.warmup_steps, 1)
-    return cfg.lr * (cfg.min_lr_ratio + (1.0 - cfg.min_lr_ratio) * 0.5 * (1.0 + math.cos(math.pi * min(progress, 1.0))))
-
-
 def _batch(cfg: SpatialDistillConfig, step: int, train: np.ndarray) -> np.ndarray:
     """Batch of ``step``: a function of (seed, step) only, so a resumed run sees the same batches."""
     return train[np.random.default_rng([cfg.seed, step]).integers(0, len(train), size=cfg.batch_size)]
