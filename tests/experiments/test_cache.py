@@ -1,5 +1,7 @@
 """A finished stage is reused for the same payload and rerun for a different one."""
 
+from pathlib import Path
+
 from savla.experiments.cache import config_hash, run_stage
 
 
@@ -100,3 +102,54 @@ def test_evaluations_side_by_side_play_the_episodes_of_playing_them_in_turn(tmp_
         episodes = [json.loads((f / "eval.json").read_text())["episodes"] for f in (a, b, c)]
         assert a == b and episodes[0] == episodes[2] and len(next(iter(episodes[0].values()))) == 2
     assert side.ran == {"eval"} and len(list((tmp_path / "side" / "eval").iterdir())) == 2
+
+
+def test_a_moved_stage_root_reuses_its_stages_and_reads_them_where_they_are(tmp_path):
+    import shutil
+
+    calls = []
+
+    def fn(folder):
+        calls.append(folder)
+        (folder / "weights.bin").write_text("w")
+        return {"checkpoint": str(folder / "weights.bin"), "nested": [{"dir": folder}], "other": "/elsewhere/x"}
+
+    old = tmp_path / "a" / "stages"
+    folder, result, reused = run_stage(old, "train", {"demos": str(old / "demos" / "d.hdf5"), "n": 1}, fn)
+    assert not reused and result["checkpoint"] == str(folder / "weights.bin")
+    new = tmp_path / "b" / "stages"
+    shutil.copytree(old, new)
+    shutil.rmtree(tmp_path / "a")
+    moved, again, reused = run_stage(new, "train", {"demos": str(new / "demos" / "d.hdf5"), "n": 1}, fn)
+    assert reused and len(calls) == 1 and moved.name == folder.name
+    assert again["checkpoint"] == str(moved / "weights.bin") and Path(again["checkpoint"]).read_text() == "w"
+    assert again["nested"] == [{"dir": str(moved)}] and again["other"] == "/elsewhere/x"
+    assert str(tmp_path / "a") not in (moved / "stage.json").read_text()
+    # a path outside the root is part of the identity as written
+    _, _, reused = run_stage(new, "train", {"demos": str(tmp_path / "c" / "d.hdf5"), "n": 1}, fn)
+    assert not reused and len(calls) == 2
+
+
+def test_checkpoint_identity_is_its_content_not_its_place(tmp_path):
+    import os
+    import shutil
+
+    import pytest
+
+    from savla.errors import SavlaError
+    from savla.experiments.pipeline import checkpoint_id
+
+    ckpt = tmp_path / "final"
+    (ckpt / "spatial").mkdir(parents=True)
+    for name, text in (("model.safetensors", "weights"), ("config.json", "{}"), ("spatial/model.safetensors", "enc")):
+        (ckpt / name).write_text(text)
+    copy = tmp_path / "copy"
+    shutil.copytree(ckpt, copy)
+    os.utime(copy / "model.safetensors", ns=(1, 1))
+    assert checkpoint_id(ckpt) == checkpoint_id(copy)
+    (copy / "trainer.pt").write_text("optimizer state: not what the policy plays with")
+    assert checkpoint_id(ckpt) == checkpoint_id(copy)
+    (copy / "spatial" / "model.safetensors").write_text("another encoder")
+    assert checkpoint_id(ckpt) != checkpoint_id(copy)
+    with pytest.raises(SavlaError, match="not a policy checkpoint folder"):
+        checkpoint_id(tmp_path)

@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -84,6 +85,14 @@ def test_quickstart_runs_every_stage_then_reuses_them(tmp_path):
     assert second["success_after"] == first["success_after"]
     for stage in ("demos", "spatial", "sft", "distill", "rl", *evals):
         assert f"[{stage}] reused" in log
+    # the run folder moved elsewhere: every stage is still its own, read where it now is
+    moved = tmp_path / "moved" / "qs"
+    shutil.move(str(out), str(moved))
+    third, log = _run(moved)
+    assert third["success_after"] == first["success_after"] and third["success_before"] == first["success_before"]
+    for stage in ("demos", "spatial", "sft", "distill", "rl", *evals):
+        assert f"[{stage}] reused" in log
+    assert not [f for f in moved.rglob("stage.json") if str(out) in f.read_text()]
 
 
 def test_exported_policy_is_used_hash_checked_and_tampering_is_refused(tmp_path):

@@ -61,14 +61,14 @@ def _vec(n: int) -> gym.vector.VectorEnv:
                                     autoreset_mode=gym.vector.AutoresetMode.DISABLED)
 
 
-def _collector(chunks: int = 4, mode: str = "sde", pipeline: bool = False, n: int = 2, specs=None, **rollout):
+def _collector(chunks: int = 4, mode: str = "sde", pipeline: bool = False, n: int = 2, specs=None, value_cfg=None, **rollout):
     rollout.setdefault("prefix_precision", "fp32")  # the same numbers on every CPU (auto follows the CPU's AMX)
     torch.manual_seed(0)
     vec = [_vec(n // 2), _vec(n - n // 2)] if pipeline else _vec(n)
     reward = [make_reward("sparse", n // 2), make_reward("sparse", n - n // 2)] if pipeline else make_reward("sparse", n)
     policy = DoubleVLA(DoubleConfig())
     noise = ExplorationNoise(NoiseConfig(mode=mode), policy.cfg.dim, 7)
-    value = ValueHead(policy.cfg.dim)
+    value = ValueHead(policy.cfg.dim, value_cfg)
     torch.nn.init.normal_(value.net[-1].weight)
     cfg = RolloutConfig(num_envs=n, chunks_per_iter=chunks, asynchronous=False, pipeline=pipeline, **rollout)
     return RolloutCollector(vec, policy, noise, value, reward, specs or [Spec("t")], cfg, seed=0, episode_steps=12)
@@ -97,6 +97,58 @@ def test_chunk_boundaries_termination_and_truncation(pipeline: bool) -> None:
     assert raw["next_values"][2, 1] != raw["values"][3, 1]
     assert stats["rollout/episodes"] == 3 and stats["rollout/success_rate"] == 2 / 3
     assert stats["rollout/env_steps"] == 7 + 7 + 12 + 5
+
+
+@pytest.mark.parametrize("pipeline", [False, True])
+def test_a_time_aware_value_reads_the_elapsed_time_and_ends_at_the_limit(pipeline: bool) -> None:
+    """value.time_input: each decision's value reads the fraction of the 12-step limit used; the time
+    limit bootstraps nothing (success counts only within it), the rollout's own end still bootstraps."""
+    from savla.models.value import ValueHeadConfig
+
+    col = _collector(pipeline=pipeline, value_cfg=ValueHeadConfig(time_input=True))
+    try:
+        buf, _ = col.collect(0)
+    finally:
+        col.close()
+    raw, data = buf.raw(), buf.finish(0.99, 0.95)
+    elapsed = data.elapsed.reshape(4, 2)  # t-major rows
+    # env 0: success at step 7 (in chunk 1), a new episode from chunk 2; env 1: the limit at step 12 (chunk 2)
+    torch.testing.assert_close(elapsed[:, 0], torch.tensor([0, 5, 0, 5]) / 12.0)
+    torch.testing.assert_close(elapsed[:, 1], torch.tensor([0, 5, 10, 0]) / 12.0)
+    assert raw["episode_end"][2, 1] and not raw["terminated"][2, 1] and raw["next_values"][2, 1] == 0
+    obs = {"proprio": np.array([[0.5, 1, 0.3, -0.2, 0.1, 0, 0]], np.float32)}  # env 1 after 5 steps of its next episode
+    pooled = col.policy.encode_prefix(col.policy.preprocess(obs)).pooled
+    torch.testing.assert_close(raw["next_values"][3, 1], col.value(pooled, torch.tensor([5 / 12]))[0])
+    assert col.value(pooled, torch.tensor([0.0]))[0] != col.value(pooled, torch.tensor([1.0]))[0]  # it reads the time
+    torch.testing.assert_close(raw["values"][:, 1], torch.stack([col.value(col.policy.encode_prefix(col.policy.preprocess(
+        {"proprio": np.array([[k / 10, 1, 0.3, -0.2, 0.1, 0, 0]], np.float32)})).pooled, torch.tensor([k / 12]))[0]
+        for k in (0, 5, 10, 0)]))
+    with pytest.raises(ValueError, match="pass elapsed"):
+        col.value(pooled)
+
+
+def test_an_update_trains_the_time_aware_value_on_the_stored_times() -> None:
+    from savla.models.value import ValueHeadConfig
+
+    col = _collector(mode="flow_noise", n=4, value_cfg=ValueHeadConfig(time_input=True))
+    ppo = PPO(col.policy, col.noise, col.value, PPOConfig(num_minibatches=2, update_epochs=2, ratio_level="dim"), n_exec=5)
+    time_weights = col.value.net[1].weight[:, -1].clone()  # the first layer's column that reads the time
+    try:
+        stats = train_iteration(col, ppo, 0, torch.Generator().manual_seed(0))
+    finally:
+        col.close()
+    assert stats["train/first_ratio_max_dev"] < 1e-4 and np.isfinite(stats["train/v_loss"])
+    assert (col.value.net[1].weight[:, -1] != time_weights).any()
+
+
+def test_the_value_head_keeps_its_weight_names_and_takes_one_more_input_with_the_time() -> None:
+    from savla.models.value import ValueHeadConfig
+
+    plain, timed = ValueHead(16), ValueHead(16, ValueHeadConfig(time_input=True))
+    assert list(plain.state_dict()) == list(timed.state_dict())  # checkpoints of either kind load by the same names
+    assert plain.net[1].weight.shape == (256, 16) and timed.net[1].weight.shape == (256, 17)
+    x = torch.randn(3, 16)
+    torch.testing.assert_close(plain(x, torch.rand(3)), plain(x))  # a head without the time ignores it
 
 
 @pytest.mark.parametrize(("level", "pipeline", "precision"),

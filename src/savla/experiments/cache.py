@@ -3,6 +3,10 @@
 A stage folder is ``ROOT/<stage>/<hash of its config and its inputs>``; it counts as finished when
 ``stage.json`` exists there (written last, atomically). So an interrupted stage is simply run again,
 and a second ``savla quickstart`` or ``savla experiment`` reuses demos, encoders and checkpoints.
+
+Paths under ROOT enter a payload's hash and ``stage.json`` as ``<stages>/...``, so a run folder that is
+moved or copied elsewhere reuses its own stages (and reads their files where they now are) instead of
+training again or reading the old location's files.
 """
 
 from __future__ import annotations
@@ -11,6 +15,7 @@ import hashlib
 import json
 import logging
 import multiprocessing
+import os
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, wait
@@ -23,6 +28,53 @@ from savla.utils.atomic import atomic_write_text
 log = logging.getLogger(__name__)
 
 
+ROOT_MARK = "<stages>"
+"""Stands for the stage root in stored payloads and results (:func:`portable`)."""
+
+
+def _root_forms(root: str | Path) -> list[str]:
+    """The spellings of ``root`` a payload may hold (as given, and absolute), longest first."""
+    forms = {str(Path(root)), str(Path(root).resolve()), os.path.abspath(root)}
+    return sorted(forms, key=len, reverse=True)
+
+
+def portable(obj: Any, root: str | Path) -> Any:
+    """``obj`` with every string path under ``root`` written as ``<stages>/...`` (recursively)."""
+    forms = _root_forms(root)
+
+    def walk(x: Any) -> Any:
+        if isinstance(x, Path):
+            x = str(x)
+        if isinstance(x, str):
+            for form in forms:
+                if x == form or x.startswith(form + os.sep):
+                    return ROOT_MARK + x[len(form):]
+            return x
+        if isinstance(x, dict):
+            return {k: walk(v) for k, v in x.items()}
+        if isinstance(x, (list, tuple)):
+            return [walk(v) for v in x]
+        return x
+
+    return walk(obj)
+
+
+def localised(obj: Any, root: str | Path) -> Any:
+    """The inverse of :func:`portable` for the root where the stages are now."""
+    here = str(Path(root))
+
+    def walk(x: Any) -> Any:
+        if isinstance(x, str) and (x == ROOT_MARK or x.startswith(ROOT_MARK + "/")):
+            return here + x[len(ROOT_MARK):]
+        if isinstance(x, dict):
+            return {k: walk(v) for k, v in x.items()}
+        if isinstance(x, list):
+            return [walk(v) for v in x]
+        return x
+
+    return walk(obj)
+
+
 def config_hash(payload: Any) -> str:
     """A short stable hash of a JSON-able payload (key order does not matter)."""
     blob = json.dumps(payload, sort_keys=True, default=str).encode()
@@ -30,8 +82,9 @@ def config_hash(payload: Any) -> str:
 
 
 def stage_folder(root: str | Path, stage: str, payload: dict[str, Any]) -> Path:
-    """Where a stage with this payload lives (finished once its ``stage.json`` exists)."""
-    return Path(root) / stage / config_hash(payload)
+    """Where a stage with this payload lives (finished once its ``stage.json`` exists); paths under
+    ``root`` in the payload count relative to it, so the folder does not depend on where the root is."""
+    return Path(root) / stage / config_hash(portable(payload, root))
 
 
 def run_stage(
@@ -48,12 +101,13 @@ def run_stage(
     marker = folder / "stage.json"
     if marker.is_file():
         log.info("reusing %s from %s", stage, folder)
-        return folder, json.loads(marker.read_text())["result"], True
+        return folder, localised(json.loads(marker.read_text())["result"], root), True
     folder.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
     result = fn(folder)
     wall = round(time.time() - t0, 1)
-    atomic_write_text(marker, json.dumps({"stage": stage, "payload": payload, "wall_s": wall, "result": result}, indent=1, default=str))
+    record = {"stage": stage, "payload": portable(payload, root), "wall_s": wall, "result": portable(result, root)}
+    atomic_write_text(marker, json.dumps(record, indent=1, default=str))
     return folder, result, False
 
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 import json
 import logging
 import os
@@ -37,6 +38,7 @@ from savla.eval.stats import paired_by_group, paired_comparison
 from savla.experiments.cache import StageCall, Stages, config_hash
 from savla.experiments.config import ArmConfig, ExperimentConfig, rl_config, sft_class, spatial_class
 from savla.models.checkpoint import read_policy_config
+from savla.models.spatial.source import file_sha256
 from savla.rl.checkpoint import latest_checkpoint
 from savla.rl.trainer import train_rl, training_specs
 from savla.train.sft import run_sft
@@ -49,13 +51,24 @@ log = logging.getLogger(__name__)
 RESULTS_FILE = "results.json"
 
 
+POLICY_FILES = ("model.safetensors", "config.json", "norm_stats.json")
+"""What a policy's behaviour depends on in its folder, with everything under ``spatial/`` (its encoder)."""
+
+
 def checkpoint_id(path: str | Path) -> dict[str, Any]:
-    """A checkpoint's identity in a stage payload: its path and when its weights were written."""
+    """A checkpoint's identity in a stage payload: the content hash of the files the policy loads.
+
+    Content, not path or time, so a copied or moved checkpoint is the same input (a copy of a run
+    folder reuses its evaluations) and one rewritten in place with other weights is a new one."""
     p = Path(path)
-    weights = p / "model.safetensors"
-    if not weights.is_file():
+    if not (p / "model.safetensors").is_file():
         raise SavlaError(f"'{p}' is not a policy checkpoint folder (no model.safetensors); pass a checkpoints/final folder")
-    return {"path": str(p.resolve()), "mtime_ns": weights.stat().st_mtime_ns}
+    files = [p / name for name in POLICY_FILES if (p / name).is_file()]
+    files += sorted(f for f in (p / "spatial").rglob("*") if f.is_file()) if (p / "spatial").is_dir() else []
+    digest = hashlib.sha256()
+    for f in files:
+        digest.update(f"{f.relative_to(p)}\0{file_sha256(f)}\n".encode())
+    return {"sha256": digest.hexdigest()}
 
 
 # ----------------------------------------------------------------------------- SFT policies

@@ -26,6 +26,7 @@ class Transitions:
     values: torch.Tensor  # (T*N,)
     advantages: torch.Tensor  # (T*N,)
     returns: torch.Tensor  # (T*N,)
+    elapsed: torch.Tensor | None = None  # (T*N,) the fraction of the time limit used at each decision (value.time_input)
 
     def __len__(self) -> int:
         return int(self.values.shape[0])
@@ -35,12 +36,13 @@ class Transitions:
         scores them beside the model."""
         return Transitions(self.prefix.to(device), self.chain.to(device), self.stochastic.to(device),
                            self.log_prob_terms.to(device), self.values.to(device), self.advantages.to(device),
-                           self.returns.to(device))
+                           self.returns.to(device), None if self.elapsed is None else self.elapsed.to(device))
 
     def select(self, idx: torch.Tensor) -> Transitions:
         """The rows ``idx`` only."""
         return Transitions(self.prefix.index(idx), self.chain[idx], self.stochastic[idx], self.log_prob_terms[idx],
-                           self.values[idx], self.advantages[idx], self.returns[idx])
+                           self.values[idx], self.advantages[idx], self.returns[idx],
+                           None if self.elapsed is None else self.elapsed[idx])
 
 
 class RolloutBuffer:
@@ -61,6 +63,7 @@ class RolloutBuffer:
         self._terminated: list[torch.Tensor] = []
         self._episode_end: list[torch.Tensor] = []
         self._next_values: list[torch.Tensor] = []
+        self._elapsed: list[torch.Tensor] = []
 
     def __len__(self) -> int:
         return len(self._chain)
@@ -76,6 +79,7 @@ class RolloutBuffer:
         terminated: torch.Tensor,  # (N,) bool
         episode_end: torch.Tensor,  # (N,) bool: terminated, truncated, or cut by the rollout end
         bootstrap: torch.Tensor,  # (N,) V(final obs) where truncated, else ignored
+        elapsed: torch.Tensor | None = None,  # (N,) the fraction of the time limit used when deciding (default 0)
     ) -> None:
         """Store one chunk step; the previous step's next-value becomes this step's value."""
         if self._values:
@@ -90,6 +94,7 @@ class RolloutBuffer:
         self._terminated.append(terminated)
         self._episode_end.append(episode_end)
         self._next_values.append(torch.where(terminated, torch.zeros_like(bootstrap), bootstrap))
+        self._elapsed.append(torch.zeros_like(values) if elapsed is None else elapsed.to(values))
 
     @classmethod
     def concat_envs(cls, buffers: list[RolloutBuffer]) -> RolloutBuffer:
@@ -99,7 +104,7 @@ class RolloutBuffer:
         out = cls(sum(b.num_envs for b in buffers), group_ids=torch.cat([b.group_ids for b in buffers]))
         prefix_cls = type(buffers[0]._prefix[0])
         out._prefix = [prefix_cls.cat([b._prefix[t] for b in buffers]) for t in range(len(buffers[0]))]
-        for name in ("_chain", "_stochastic", "_log_prob_terms", "_values", "_rewards", "_terminated", "_episode_end", "_next_values"):
+        for name in ("_chain", "_stochastic", "_log_prob_terms", "_values", "_rewards", "_terminated", "_episode_end", "_next_values", "_elapsed"):
             setattr(out, name, [torch.cat([getattr(b, name)[t] for b in buffers]) for t in range(len(buffers[0]))])
         return out
 
@@ -127,6 +132,7 @@ class RolloutBuffer:
             values=torch.cat(self._values),
             advantages=adv.reshape(-1),
             returns=ret.reshape(-1),
+            elapsed=torch.cat(self._elapsed),
         )
         if advantage == "gae":
             return data

@@ -266,12 +266,14 @@ class PPOObjective(nn.Module):
 
     def forward(self, prefix: Any, chain: torch.Tensor, stochastic: torch.Tensor, old_terms: torch.Tensor,
                 advantages: torch.Tensor, old_values: torch.Tensor, returns: torch.Tensor,
-                train_step: int, proximal_terms: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+                train_step: int, proximal_terms: torch.Tensor | None = None,
+                elapsed: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """``old_terms``: the rollout's per-dimension chain log-densities (M, K, n_exec, A);
         ``proximal_terms``: the same under the learner's weights at the update's start (``ppo.proximal``
-        update_start), then the ratio is taken against them and weighted by proximal / behaviour."""
+        update_start), then the ratio is taken against them and weighted by proximal / behaviour;
+        ``elapsed``: the fraction of the time limit used at each decision (a value head with ``time_input``)."""
         ev = chain_log_prob(self.policy, self.noise, prefix, chain, stochastic, n_exec=self.n_exec, train_step=train_step)
-        new_values = self.value(prefix.pooled)  # (M,)
+        new_values = self.value(prefix.pooled, elapsed)  # (M,)
         level = self.cfg.ratio_level
         if level == "chunk":
             new_lp, mask = ev.log_prob, None
@@ -395,6 +397,7 @@ class PPO:
                     data.prefix.index(idx), data.chain[idx], data.stochastic[idx], data.log_prob_terms[idx], adv,
                     data.values[idx], data.returns[idx], train_step,
                     proximal_terms=None if proximal is None else proximal[idx],
+                    elapsed=None if data.elapsed is None else data.elapsed[idx],
                 )
                 share = len(idx) * self.world / mb_size  # DDP averages over ranks: weight by rows held
                 loss = loss * share

@@ -364,6 +364,7 @@ class _Decision:
     prefix: Any
     values: torch.Tensor  # (n,)
     chain: Any  # ChainSample
+    elapsed: torch.Tensor  # (n,) the fraction of the time limit each worker's episode had used
 
 
 class RolloutCollector:
@@ -410,6 +411,7 @@ class RolloutCollector:
         self.n_exec = int(policy.cfg.n_exec)
         self.seed = seed
         self.chunks = cfg.chunks_per_iter or math.ceil(episode_steps / self.n_exec)
+        self.episode_steps = episode_steps  # the time limit: what a time-aware value head's input counts against
         self.generator = torch.Generator().manual_seed(seed)  # chain noise and stochastic-step choice
         self.rng = np.random.default_rng(seed)  # which training episode a worker plays next
         self._scale = 1.0  # the curriculum's fraction in the iteration being collected
@@ -525,24 +527,31 @@ class RolloutCollector:
         prefix = self.policy.encode_prefix(batch, bf16=True) if self.prefix_bf16 else self.policy.encode_prefix(batch)
         return prefix.detach()
 
-    def _values_of(self, obs: dict[str, Any], idx: np.ndarray, n: int) -> torch.Tensor:
-        """(n,) V of the observations of workers ``idx`` (0 elsewhere)."""
+    def _elapsed(self, steps: np.ndarray) -> torch.Tensor:
+        """(n,) the fraction of the time limit that episodes of ``steps`` steps have used."""
+        return torch.as_tensor(np.asarray(steps, dtype=np.float32) / float(self.episode_steps))
+
+    def _values_of(self, obs: dict[str, Any], idx: np.ndarray, n: int, elapsed: torch.Tensor) -> torch.Tensor:
+        """(n,) V of the observations of workers ``idx`` (0 elsewhere); ``elapsed`` (n,) as :meth:`_elapsed`."""
         out = torch.zeros(n, device="cpu")  # values, rewards and flags of the rollout are kept on the CPU
         if len(idx):
-            out[torch.as_tensor(idx)] = self.value(self._encode(take_obs(obs, idx)).pooled).float().cpu()
+            rows = torch.as_tensor(idx)
+            pooled = self._encode(take_obs(obs, idx)).pooled
+            out[rows] = self.value(pooled, elapsed[rows].to(pooled.device)).float().cpu()
         return out
 
     # ------------------------------------------------------------------ one group, one chunk
     def _decide(self, g: _Group, iteration: int) -> tuple[_Decision, np.ndarray]:
         """Prefix once, value, and one chain per worker: the chunk to send."""
         prefix = self._encode(g.obs)
-        values = self.value(prefix.pooled).float().cpu()  # (n,)
+        elapsed = self._elapsed(g.ep.length)
+        values = self.value(prefix.pooled, elapsed.to(prefix.pooled.device)).float().cpu()  # (n,)
         sample = sample_chain(
             self.policy, self.noise, prefix, batch=g.n, n_exec=self.n_exec, train_step=iteration,
             stochastic_steps=self.cfg.stochastic_steps, generator=self.generator,
         )
         actions = self.policy.unnormalize_actions(sample.actions).clamp(-1.0, 1.0).cpu().numpy()  # (n, H, A)
-        return _Decision(prefix, values, sample), np.ascontiguousarray(actions[:, : self.n_exec])
+        return _Decision(prefix, values, sample, elapsed), np.ascontiguousarray(actions[:, : self.n_exec])
 
     def _finish(self, g: _Group, d: _Decision, last: bool, acc: RolloutTallies) -> dict[str, Any]:
         """Wait for the group's chunk, score it step by step, bootstrap, reset finished workers."""
@@ -575,9 +584,10 @@ class RolloutCollector:
             per_step_count = d.chain.stochastic.float().sum(0) * executed_std[0, 0].numel()  # (K,)
             acc.step_std.append((executed_std.sum(dim=(0, 2, 3)), per_step_count))
 
-        # truncation (time limit) and the rollout end bootstrap with V(final obs); termination does not
-        cut = trunc | (last & ~term)
-        bootstrap = self._values_of(g.obs, np.flatnonzero(cut), g.n)
+        # truncation (time limit) and the rollout end bootstrap with V(final obs); termination does not.
+        # A time-aware value head (value.time_input) counts the time limit as the end: nothing follows it
+        cut = (last & ~term & ~trunc) if self.value.cfg.time_input else trunc | (last & ~term)
+        bootstrap = self._values_of(g.obs, np.flatnonzero(cut), g.n, self._elapsed(g.ep.length))
         dropped = np.asarray(info.get("dropped", np.zeros(g.n, bool)), dtype=bool)  # (n,) lost with a dead worker
         acc.dropped += int(dropped.sum())
         for w in np.flatnonzero(done & ~dropped):
@@ -595,7 +605,7 @@ class RolloutCollector:
             self._reset(g, done)
         return {
             "prefix": d.prefix, "chain": d.chain.chain, "stochastic": d.chain.stochastic,
-            "log_prob_terms": d.chain.terms, "values": d.values,
+            "log_prob_terms": d.chain.terms, "values": d.values, "elapsed": d.elapsed,
             "rewards": torch.as_tensor(chunk_reward, dtype=torch.float32), "terminated": torch.as_tensor(term),
             "episode_end": torch.as_tensor(done | last), "bootstrap": bootstrap,
         }
@@ -674,7 +684,7 @@ class RolloutCollector:
             cat = lambda key: torch.cat([p[key] for p in parts])  # noqa: E731
             prefix = parts[0]["prefix"] if G == 1 else type(parts[0]["prefix"]).cat([p["prefix"] for p in parts])
             buffer.add(prefix, cat("chain"), cat("stochastic"), cat("log_prob_terms"), cat("values"), cat("rewards"),
-                       cat("terminated"), cat("episode_end"), cat("bootstrap"))
+                       cat("terminated"), cat("episode_end"), cat("bootstrap"), elapsed=cat("elapsed"))
         acc.running_success = np.concatenate([g.ep.success[g.ep.length > 0] for g in self.groups])
         acc.running_steps = int(sum(int(g.ep.length.sum()) for g in self.groups))
         return buffer, acc, time.perf_counter() - start
