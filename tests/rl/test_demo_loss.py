@@ -136,7 +136,7 @@ def test_a_shipped_fused_policy_caches_its_demo_features_by_its_embedded_encoder
     from savla.models.checkpoint import load_policy
 
     policy = load_policy(Path(__file__).resolve().parents[2] / "assets" / "quickstart" / "policy")
-    assert not Path(str(policy.cfg.spatial_checkpoint)).exists()
+    policy.cfg.spatial_checkpoint = str(tmp_path / "moved-away")  # where it was trained from is gone (or never here)
     policy.freeze_for_rl()
     cfg = DemoLossConfig(coef=0.1, demos=[str(demo_file)], batch_size=4, feature_cache_dir=str(tmp_path / "cache"))
     first = DemoFlowLoss(cfg, policy)
