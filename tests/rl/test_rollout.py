@@ -141,6 +141,33 @@ def test_an_update_trains_the_time_aware_value_on_the_stored_times() -> None:
     assert (col.value.net[1].weight[:, -1] != time_weights).any()
 
 
+def test_replayed_rollouts_join_the_next_updates_weighted_by_their_own_behaviour() -> None:
+    """ppo.replay_rollouts=1: the second update learns from both rollouts, the older one's ratio factors
+    weighted by pi_update_start / pi_behaviour (no longer 1 once the policy moved); the first ratio is
+    still 1, since it is taken against the learner at the update's start."""
+    col = _collector(mode="flow_noise", n=4)
+    ppo = PPO(col.policy, col.noise, col.value,
+              PPOConfig(lr_policy=1e-3, num_minibatches=2, update_epochs=2, ratio_level="dim", replay_rollouts=1), n_exec=5)
+    assert ppo.use_proximal  # implied by the replay, with no policy lag
+    gen = torch.Generator().manual_seed(0)
+    try:
+        first = train_iteration(col, ppo, 0, gen)
+        second = train_iteration(col, ppo, 1, gen)
+        third = train_iteration(col, ppo, 2, gen)
+    finally:
+        col.close()
+    rows = 4 * 4  # 4 chunk steps x 4 envs per rollout
+    assert (first["train/replayed_rows"], second["train/replayed_rows"], third["train/replayed_rows"]) == (0, rows, rows)
+    assert len(ppo.replay) == 1  # only the newest earlier rollout is kept
+    assert first["train/behaviour_weight_mean"] == pytest.approx(1.0)
+    assert abs(second["train/behaviour_weight_mean"] - 1.0) > 1e-4
+    assert max(first["train/first_ratio_max_dev"], second["train/first_ratio_max_dev"]) < 1e-4
+    with pytest.raises(ValueError, match="replay_rollouts needs ppo.proximal"):
+        PPOConfig(replay_rollouts=1, proximal="behaviour")
+    with pytest.raises(ValueError, match="replay_rollouts must be >= 0"):
+        PPOConfig(replay_rollouts=-1)
+
+
 def test_the_value_head_keeps_its_weight_names_and_takes_one_more_input_with_the_time() -> None:
     from savla.models.value import ValueHeadConfig
 

@@ -38,6 +38,17 @@ class Transitions:
                            self.log_prob_terms.to(device), self.values.to(device), self.advantages.to(device),
                            self.returns.to(device), None if self.elapsed is None else self.elapsed.to(device))
 
+    @classmethod
+    def cat(cls, parts: list[Transitions]) -> Transitions:
+        """The rows of several rollouts as one (``ppo.replay_rollouts``); all from one policy's prefix type."""
+        if not parts:
+            raise ValueError("Transitions.cat needs at least one part")
+        elapsed = None if any(p.elapsed is None for p in parts) else torch.cat([p.elapsed for p in parts])
+        return cls(type(parts[0].prefix).cat([p.prefix for p in parts]), torch.cat([p.chain for p in parts]),
+                   torch.cat([p.stochastic for p in parts]), torch.cat([p.log_prob_terms for p in parts]),
+                   torch.cat([p.values for p in parts]), torch.cat([p.advantages for p in parts]),
+                   torch.cat([p.returns for p in parts]), elapsed)
+
     def select(self, idx: torch.Tensor) -> Transitions:
         """The rows ``idx`` only."""
         return Transitions(self.prefix.index(idx), self.chain[idx], self.stochastic[idx], self.log_prob_terms[idx],

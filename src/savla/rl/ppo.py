@@ -139,6 +139,15 @@ class PPOConfig:
     behaviour_weight_max: float = 2.0
     """``update_start``: the truncation of the importance weight pi_update_start / pi_behaviour of each
     ratio factor (a lagged factor can weigh at most this many times its unlagged self)."""
+    replay_rollouts: int = 0
+    """How many earlier rollouts each update learns from beside the newest (0: the newest only, as in
+    PPO). Their rows keep the log-probs of the weights that played them, so the ratio is taken against
+    the learner at the update's start and each factor weighted by pi_update_start / pi_behaviour
+    (decoupled PPO, as ``proximal=update_start``, which this implies); their advantages and value
+    targets stay those of their own iteration. Why: with one play per start an update's gradient is a
+    noisy estimate, and the KL-adaptive step spends each update's movement on it; twice the rows per
+    minibatch point the same movement better at no env cost (the update's compute grows with them).
+    The rows are not checkpointed: the first update after a resume learns from the newest rollout only."""
 
     def __post_init__(self) -> None:
         if not 0 < self.gamma <= 1 or not 0 <= self.gae_lambda <= 1:
@@ -158,6 +167,11 @@ class PPOConfig:
             raise ValueError(f"ppo.lr_schedule must be constant or adaptive_kl, got {self.lr_schedule!r}")
         if self.desired_kl <= 0 or self.lr_adapt_factor <= 1:
             raise ValueError("ppo.desired_kl must be positive and ppo.lr_adapt_factor > 1")
+        if self.replay_rollouts < 0:
+            raise ValueError(f"ppo.replay_rollouts must be >= 0, got {self.replay_rollouts}")
+        if self.replay_rollouts and self.proximal == "behaviour":
+            raise ValueError("ppo.replay_rollouts needs ppo.proximal=auto or update_start: replayed rows were played by "
+                             "older weights, and a ratio against them would count those weights' steps as this update's")
         if self.desired_kl_end is not None and (self.desired_kl_end <= 0 or self.desired_kl_iterations < 1):
             raise ValueError("ppo.desired_kl_end must be positive and needs ppo.desired_kl_iterations >= 1 "
                              "(or set desired_kl_end: null for a constant target)")
@@ -356,7 +370,8 @@ class PPO:
         added to every policy step's loss, its demo batch drawn from the update's generator."""
         self.policy, self.noise, self.value, self.cfg, self.n_exec = policy, noise, value, cfg, n_exec
         self.demo_loss = demo_loss
-        self.use_proximal = cfg.proximal == "update_start" or (cfg.proximal == "auto" and lagged)
+        self.use_proximal = cfg.proximal == "update_start" or (cfg.proximal == "auto" and (lagged or cfg.replay_rollouts > 0))
+        self.replay: list[Transitions] = []  # the newest earlier rollouts (``ppo.replay_rollouts``), newest first
         self.policy_params = [p for p in policy.parameters() if p.requires_grad]
         if not self.policy_params:
             raise ValueError("the policy has no trainable parameters; call freeze_for_rl() first")
@@ -376,6 +391,9 @@ class PPO:
         """Several epochs of shuffled minibatches; returns mean monitors (and the first ratio)."""
         cfg = self.cfg
         data = data.to(self.policy_params[0].device)  # advantages and returns come from the CPU side of the rollout
+        fresh = data
+        if self.replay:
+            data = Transitions.cat([fresh, *self.replay])
         n = len(data)
         mb_size = max(1, n // cfg.num_minibatches)
         if mb_size < self.world:
@@ -441,9 +459,10 @@ class PPO:
             log.warning("iteration %d: skipped %d of %d minibatch updates (non-finite loss or gradient)",
                         train_step, skipped, skipped + count)
         out = {f"train/{k}": v / max(count, 1) for k, v in sums.items()}
-        with torch.no_grad():
-            var_y = data.returns.var()
-            out["train/explained_variance"] = float(1 - (data.returns - data.values).var() / var_y) if var_y > 0 else float("nan")
+        with torch.no_grad():  # of the critic that played the newest rollout, on it
+            var_y = fresh.returns.var()
+            out["train/explained_variance"] = float(1 - (fresh.returns - fresh.values).var() / var_y) if var_y > 0 else float("nan")
+        out["train/replayed_rows"] = float(n - len(fresh))
         out["train/first_ratio_max_dev"] = float(first_ratio_dev or 0.0)
         out["train/minibatches"] = float(count)  # updates applied
         out["train/nonfinite_skipped"] = float(skipped)
@@ -456,6 +475,8 @@ class PPO:
         if proximal is not None:  # how far the learner already was from the policy that played the buffer
             lag = proximal.sum(dim=(1, 2, 3)) - data.log_prob_terms.sum(dim=(1, 2, 3))
             out["train/lag_kl"] = float((lag.exp() - 1 - lag).mean())  # k3 of KL(behaviour || learner), per decision
+        if cfg.replay_rollouts:
+            self.replay = [fresh, *self.replay][: cfg.replay_rollouts]
         return out
 
     @torch.no_grad()
