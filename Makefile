@@ -23,19 +23,19 @@ PI05_STAMP := $(PI05_VENV)/.installed
 
 export MUJOCO_GL ?= egl
 
-# Bytecode for every installed package, compiled on every core (see the install rule below).
+# Bytecode for every installed package, compiled on every core (see the install below).
 COMPILE = $(BIN)/python -m compileall -q -j 0 "$$($(BIN)/python -c 'import sysconfig; print(sysconfig.get_path("purelib"))')" > /dev/null 2>&1 || true
 
 .PHONY: quickstart test test-main test-libero test-pi05 install libero pi05 gpu-check clean bench
 
+# The install: one pip call with the CPU build of PyTorch pinned, so the range in pyproject.toml pulls
+# nothing bigger. The bytecode is compiled here on purpose: where PYTHONDONTWRITEBYTECODE is set (as on
+# our VMs) Python never writes it later, and every process would compile torch from source. pip compiles
+# one file at a time; compileall compiles the same files on every core (docs/results/performance.md).
+# COMPILE ignores its exit status: a few files written for newer Pythons (torch's own tests) never
+# compile, which pip ignores too. (Comments sit outside the recipes, which make would echo.)
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PY) -m venv $(VENV) || python3 -m venv $(VENV)
-	# One pip call with the CPU build of PyTorch pinned, so the range in pyproject.toml pulls nothing
-	# bigger. The bytecode is compiled here on purpose: where PYTHONDONTWRITEBYTECODE is set (as on our
-	# VMs) Python never writes it later, and every process would compile torch from source. pip compiles
-	# one file at a time; compileall compiles the same files on every core (docs/results/performance.md).
-	# COMPILE ignores its exit status: a few files written for newer Pythons (torch's own tests) never
-	# compile, which pip ignores too.
 	$(BIN)/pip install -q --no-compile torch==2.13.0 -e .
 	$(COMPILE)
 	@touch $(STAMP)
