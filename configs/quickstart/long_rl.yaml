@@ -6,7 +6,7 @@ rl:
   iterations: 120
   rollout: {num_envs: 48, max_steps: 100}
   engine: {overlap_update: true}
-  ppo: {desired_kl_end: 0.15, desired_kl_iterations: 120}
+  ppo: {desired_kl_end: 0.15, desired_kl_iterations: 120, update_epochs: 4}  # 4 as measured (the default quickstart: 8)
   checkpoint_every: 10
   keep_checkpoints: 13
 rl_checkpoint: best
