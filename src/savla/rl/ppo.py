@@ -462,7 +462,6 @@ class PPO:
         with torch.no_grad():  # of the critic that played the newest rollout, on it
             var_y = fresh.returns.var()
             out["train/explained_variance"] = float(1 - (fresh.returns - fresh.values).var() / var_y) if var_y > 0 else float("nan")
-        out["train/replayed_rows"] = float(n - len(fresh))
         out["train/first_ratio_max_dev"] = float(first_ratio_dev or 0.0)
         out["train/minibatches"] = float(count)  # updates applied
         out["train/nonfinite_skipped"] = float(skipped)
@@ -475,7 +474,8 @@ class PPO:
         if proximal is not None:  # how far the learner already was from the policy that played the buffer
             lag = proximal.sum(dim=(1, 2, 3)) - data.log_prob_terms.sum(dim=(1, 2, 3))
             out["train/lag_kl"] = float((lag.exp() - 1 - lag).mean())  # k3 of KL(behaviour || learner), per decision
-        if cfg.replay_rollouts:
+        if cfg.replay_rollouts:  # (monitored only when on: a default run logs what it always logged)
+            out["train/replayed_rows"] = float(n - len(fresh))
             self.replay = [fresh, *self.replay][: cfg.replay_rollouts]
         return out
 
