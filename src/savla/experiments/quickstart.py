@@ -91,8 +91,8 @@ class QuickstartConfig:
     """Diff over ``rl_preset`` (an RLConfig mapping, e.g. ``rl.iterations=25``): 35 iterations of 48 envs x 100 steps
     with the preset's KL-adaptive step, each update beside the next rollout (its lag handled by the proximal
     ratio; about 16 s per iteration on 2 quiet AMD EPYC AVX2 cores; docs/results/performance.md), and 8 PPO epochs
-    per update instead of the preset's 4 (+29.2 / +31.2 points in RL seeds 0 / 1 against +25.0 / +16.7 with 4,
-    for about a second more per iteration: docs/results/rl.md). A YAML preset's ``rl`` merges into this
+    per update instead of the preset's 4 (+29.2 / +31.2 / +29.9 points in RL seeds 0 / 1 / 2 against +25.0 / +16.7
+    in seeds 0 / 1 with 4, for about a second more per iteration: docs/results/rl.md). A YAML preset's ``rl`` merges into this
     diff key by key (configs/quickstart/long_rl.yaml and rl_480.yaml set 4 epochs, as their recipes were measured)."""
     n_exec: int = 0
     """Actions of each chunk executed before the next decision, in RL and in both evaluations alike;

@@ -26,7 +26,8 @@ class ValueHeadConfig:
     time_input: bool = False
     """Also read the fraction of the episode's time limit already used (0 at the reset, 1 at the
     limit). The rollout then ends a time-limited episode with value 0 instead of bootstrapping V of
-    its last observation: success counts only within the limit, in training as in evaluation."""
+    its last observation: success counts only within the limit, in training as in evaluation. Measured in
+    the quickstart: no gain over two RL seeds (+23.6 / +13.2 against +25.0 / +16.7: docs/results/rl.md)."""
 
     def __post_init__(self) -> None:
         if self.hidden <= 0 or self.layers <= 0:

@@ -147,7 +147,8 @@ class PPOConfig:
     targets stay those of their own iteration. Why: with one play per start an update's gradient is a
     noisy estimate, and the KL-adaptive step spends each update's movement on it; twice the rows per
     minibatch point the same movement better at no env cost (the update's compute grows with them).
-    The rows are not checkpointed: the first update after a resume learns from the newest rollout only."""
+    The rows are not checkpointed: the first update after a resume learns from the newest rollout only.
+    Measured in the quickstart (one seed): +13.9 points against +25.0 without, so off (docs/results/rl.md)."""
 
     def __post_init__(self) -> None:
         if not 0 < self.gamma <= 1 or not 0 <= self.gae_lambda <= 1:
