@@ -531,13 +531,12 @@ class RolloutCollector:
         """(n,) the fraction of the time limit that episodes of ``steps`` steps have used."""
         return torch.as_tensor(np.asarray(steps, dtype=np.float32) / float(self.episode_steps))
 
-    def _values_of(self, obs: dict[str, Any], idx: np.ndarray, n: int, elapsed: torch.Tensor) -> torch.Tensor:
-        """(n,) V of the observations of workers ``idx`` (0 elsewhere); ``elapsed`` (n,) as :meth:`_elapsed`."""
+    def _values_of(self, obs: dict[str, Any], idx: np.ndarray, n: int, steps: np.ndarray) -> torch.Tensor:
+        """(n,) V of the observations of workers ``idx`` (0 elsewhere), their episodes ``steps`` (n,) long."""
         out = torch.zeros(n, device="cpu")  # values, rewards and flags of the rollout are kept on the CPU
         if len(idx):
-            rows = torch.as_tensor(idx)
             pooled = self._encode(take_obs(obs, idx)).pooled
-            out[rows] = self.value(pooled, elapsed[rows].to(pooled.device)).float().cpu()
+            out[torch.as_tensor(idx)] = self.value(pooled, self._elapsed(steps[idx]).to(pooled.device)).float().cpu()
         return out
 
     # ------------------------------------------------------------------ one group, one chunk
@@ -587,7 +586,7 @@ class RolloutCollector:
         # truncation (time limit) and the rollout end bootstrap with V(final obs); termination does not.
         # A time-aware value head (value.time_input) counts the time limit as the end: nothing follows it
         cut = (last & ~term & ~trunc) if self.value.cfg.time_input else trunc | (last & ~term)
-        bootstrap = self._values_of(g.obs, np.flatnonzero(cut), g.n, self._elapsed(g.ep.length))
+        bootstrap = self._values_of(g.obs, np.flatnonzero(cut), g.n, g.ep.length)
         dropped = np.asarray(info.get("dropped", np.zeros(g.n, bool)), dtype=bool)  # (n,) lost with a dead worker
         acc.dropped += int(dropped.sum())
         for w in np.flatnonzero(done & ~dropped):
