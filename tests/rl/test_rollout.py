@@ -61,10 +61,12 @@ def _vec(n: int) -> gym.vector.VectorEnv:
                                     autoreset_mode=gym.vector.AutoresetMode.DISABLED)
 
 
-def _collector(chunks: int = 4, mode: str = "sde", pipeline: bool = False, n: int = 2, specs=None, value_cfg=None, **rollout):
+def _collector(chunks: int = 4, mode: str = "sde", pipeline: bool = False, n: int = 2, specs=None, value_cfg=None, wrap=None,
+               **rollout):
     rollout.setdefault("prefix_precision", "fp32")  # the same numbers on every CPU (auto follows the CPU's AMX)
     torch.manual_seed(0)
     vec = [_vec(n // 2), _vec(n - n // 2)] if pipeline else _vec(n)
+    vec = wrap(vec) if wrap else vec
     reward = [make_reward("sparse", n // 2), make_reward("sparse", n - n // 2)] if pipeline else make_reward("sparse", n)
     policy = DoubleVLA(DoubleConfig())
     noise = ExplorationNoise(NoiseConfig(mode=mode), policy.cfg.dim, 7)
@@ -125,6 +127,44 @@ def test_a_time_aware_value_reads_the_elapsed_time_and_ends_at_the_limit(pipelin
         for k in (0, 5, 10, 0)]))
     with pytest.raises(ValueError, match="pass elapsed"):
         col.value(pooled)
+
+
+class _DropsWorker1AtChunk1(gym.vector.VectorWrapper):
+    """Reports env 1's episode lost with a dead worker in the second chunk, as the worker pool does
+    (truncated at the last observation, ``info["dropped"]``)."""
+
+    calls = 0
+
+    def set_attr(self, name, values):
+        self.env.set_attr(name, values)
+
+    def step(self, actions):
+        obs, rew, term, trunc, info = self.env.step(actions)
+        self.calls += 1
+        dropped = np.zeros(self.num_envs, bool)
+        if self.calls == 2:
+            dropped[1], trunc = True, trunc | dropped | np.array([False, True])
+        return obs, rew, term, trunc, {**info, "dropped": dropped}
+
+
+def test_a_time_aware_value_bootstraps_an_episode_lost_with_its_worker() -> None:
+    """A dropped episode was cut, not ended at its time limit: with value.time_input it bootstraps
+    V(last observation, time used), not 0, and it is counted, not scored."""
+    from savla.models.value import ValueHeadConfig
+
+    col = _collector(value_cfg=ValueHeadConfig(time_input=True), wrap=_DropsWorker1AtChunk1)
+    try:
+        buf, stats = col.collect(0)
+    finally:
+        col.close()
+    raw = buf.raw()
+    assert raw["episode_end"][1, 1] and not raw["terminated"][1, 1]
+    obs = {"proprio": np.array([[1.0, 1, 0.3, -0.2, 0.1, 0, 0]], np.float32)}  # env 1 after 10 steps
+    pooled = col.policy.encode_prefix(col.policy.preprocess(obs)).pooled
+    torch.testing.assert_close(raw["next_values"][1, 1], col.value(pooled, torch.tensor([10 / 12]))[0])
+    assert raw["next_values"][1, 1] != 0
+    assert stats["rollout/dropped_episodes"] == 1
+    assert stats["rollout/episodes"] == 2  # env 0's two successes; the dropped one is not scored
 
 
 def test_an_update_trains_the_time_aware_value_on_the_stored_times() -> None:

@@ -18,7 +18,8 @@ from savla.data.episode import Episode
 from savla.data.hdf5 import write_demos
 from savla.errors import SavlaError
 from savla.models.checkpoint import load_policy
-from savla.train.sft import SFTConfig, lr_lambda, run_sft
+from savla.train.schedule import lr_factor
+from savla.train.sft import SFTConfig, run_sft
 
 TINY = [
     "policy.image_size=32", "policy.vision=vit", "policy.vit_patch=16", "policy.vit_width=32", "policy.vit_depth=1",
@@ -63,7 +64,7 @@ def _untimed(run: Path) -> list[dict]:
 
 
 def test_schedule_warms_up_then_decays() -> None:
-    f = lr_lambda(_cfg("steps=100", "warmup_steps=10", "min_lr_ratio=0.1"))
+    f = lr_factor(_cfg("steps=100", "warmup_steps=10", "min_lr_ratio=0.1"))
     assert f(0) == pytest.approx(0.1) and f(9) == pytest.approx(1.0)
     assert f(55) < f(20) and f(100) == pytest.approx(0.1)
 

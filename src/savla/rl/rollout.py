@@ -584,10 +584,15 @@ class RolloutCollector:
             acc.step_std.append((executed_std.sum(dim=(0, 2, 3)), per_step_count))
 
         # truncation (time limit) and the rollout end bootstrap with V(final obs); termination does not.
-        # A time-aware value head (value.time_input) counts the time limit as the end: nothing follows it
-        cut = (last & ~term & ~trunc) if self.value.cfg.time_input else trunc | (last & ~term)
-        bootstrap = self._values_of(g.obs, np.flatnonzero(cut), g.n, g.ep.length)
+        # A time-aware value head (value.time_input) counts the time limit as the end: nothing follows it.
+        # An episode lost with a dead worker (reported truncated at its last observation) was cut, not
+        # ended, so it bootstraps with V either way.
         dropped = np.asarray(info.get("dropped", np.zeros(g.n, bool)), dtype=bool)  # (n,) lost with a dead worker
+        if self.value.cfg.time_input:
+            cut = (last | dropped) & ~term & ~(trunc & ~dropped)
+        else:
+            cut = trunc | (last & ~term)
+        bootstrap = self._values_of(g.obs, np.flatnonzero(cut), g.n, g.ep.length)
         acc.dropped += int(dropped.sum())
         for w in np.flatnonzero(done & ~dropped):
             acc.finished.append(FinishedEpisode(float(g.ep.ret[w]), int(g.ep.length[w]), bool(g.ep.success[w])))

@@ -17,7 +17,6 @@ from __future__ import annotations
 import contextlib
 import io
 import logging
-import math
 import random
 import time
 from dataclasses import dataclass, field
@@ -48,6 +47,7 @@ from savla.models.checkpoint import (
 )
 from savla.models.pi05.config import Pi05Config
 from savla.models.policy import FlowPolicyBase, PolicyConfig
+from savla.train.schedule import lr_factor
 from savla.train.sft_eval import evaluate_success
 from savla.train.sft_parallel import ShardedStep
 from savla.utils.device import check_device, precision_autocast, resolve_device, resolve_precision, to_device
@@ -193,16 +193,6 @@ def init_from_checkpoint(policy: FlowPolicyBase, path: str | Path) -> list[str]:
 
 
 # ----------------------------------------------------------------------------- optimisation
-def lr_lambda(cfg: SFTConfig):  # noqa: ANN201 -- a schedule function for LambdaLR
-    def f(step: int) -> float:
-        if step < cfg.warmup_steps:
-            return (step + 1) / cfg.warmup_steps
-        progress = min(1.0, (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps))
-        return cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
-
-    return f
-
-
 class EMA:
     """Exponential moving average of the trained parameters (evaluated and saved at the end)."""
 
@@ -323,7 +313,7 @@ def run_sft(
     no_decay = [p for n, p in params.items() if p.dim() < 2]
     groups = [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
     opt = torch.optim.AdamW(groups, lr=cfg.lr, fused=True)  # one kernel per step, not ~10 ops per tensor
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(cfg))
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_factor(cfg))
     ema = EMA(params, cfg.ema_decay) if cfg.ema_decay > 0 else None
     gen = torch.Generator().manual_seed(cfg.seed)
     with MetricsLogger(out) as metrics:  # closed on every way out, an exception included

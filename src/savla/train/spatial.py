@@ -22,7 +22,7 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, Protocol
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -49,6 +49,7 @@ from savla.models.spatial.geometry import (
     unproject,
 )
 from savla.models.spatial.losses import loss_norm
+from savla.train.schedule import lr_at
 from savla.train.sharded import ShardPool, row_shards
 from savla.utils.atomic import atomic_dir, atomic_write_bytes, atomic_write_text
 from savla.utils.cache_dir import cache_location
@@ -613,24 +614,6 @@ def _param_groups(model: torch.nn.Module, weight_decay: float) -> list[dict[str,
         else:
             no_decay.append(p)
     return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
-
-
-class WarmupCosine(Protocol):
-    """The fields :func:`lr_at` reads (SpatialPretrainConfig, SpatialDistillConfig)."""
-
-    lr: float
-    warmup_steps: int
-    steps: int
-    min_lr_ratio: float
-
-
-def lr_at(step: int, cfg: WarmupCosine) -> float:
-    """Linear warm-up, then cosine decay from ``lr`` to ``lr * min_lr_ratio``."""
-    if step < cfg.warmup_steps:
-        return cfg.lr * (step + 1) / cfg.warmup_steps
-    progress = (step - cfg.warmup_steps) / max(cfg.steps - cfg.warmup_steps, 1)
-    cos = 0.5 * (1.0 + math.cos(math.pi * min(progress, 1.0)))
-    return cfg.lr * (cfg.min_lr_ratio + (1.0 - cfg.min_lr_ratio) * cos)
 
 
 def _batch_indices(cfg: SpatialPretrainConfig, step: int, n: int) -> np.ndarray:

@@ -36,7 +36,7 @@ from savla.models.policy import FlowPolicyBase
 from savla.models.spatial import SpatialEncoder, load_spatial_encoder, write_spatial
 from savla.models.spatial.checkpoint import read_extra
 from savla.models.spatial.source import describe
-from savla.train.spatial import lr_at
+from savla.train.schedule import lr_at
 from savla.utils.atomic import atomic_dir, atomic_write_text
 from savla.utils.run_dir import MetricsLogger, prepare_run_dir
 from savla.utils.threads import torch_threads
