@@ -187,6 +187,36 @@ def to_dict(cfg: Any) -> dict[str, Any]:
     return dataclasses.asdict(cfg)
 
 
+NEUTRAL_AT_DEFAULT = "savla.neutral_at_default"
+"""Dataclass field metadata (see :func:`added_setting`): at its default the setting does what the code did
+before the setting existed."""
+
+
+def added_setting(default: Any) -> Any:
+    """A field for a setting added to an existing config whose default keeps the earlier behaviour.
+
+    :func:`cache_dict` leaves it out while it holds that default, so stages cached before it existed
+    (``savla.experiments.cache``) are still found; set to anything else, it enters the key as usual.
+    """
+    return dataclasses.field(default=default, metadata={NEUTRAL_AT_DEFAULT: True})
+
+
+def cache_dict(cfg: Any) -> dict[str, Any]:
+    """:func:`to_dict` for a stage's cache key: without the :func:`added_setting` fields at their default."""
+    out = dataclasses.asdict(cfg)
+    _drop_neutral_defaults(cfg, out)
+    return out
+
+
+def _drop_neutral_defaults(cfg: Any, out: dict[str, Any]) -> None:
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if f.metadata.get(NEUTRAL_AT_DEFAULT) and value == f.default:
+            del out[f.name]
+        elif dataclasses.is_dataclass(value) and not isinstance(value, type):
+            _drop_neutral_defaults(value, out[f.name])
+
+
 def parse_overrides(overrides: list[str]) -> dict[str, Any]:
     """Turn ``["a.b=1", "c=[1, 2]"]`` into a nested dict; values are parsed as YAML scalars."""
     out: dict[str, Any] = {}

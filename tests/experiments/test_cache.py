@@ -153,3 +153,36 @@ def test_checkpoint_identity_is_its_content_not_its_place(tmp_path):
     assert checkpoint_id(ckpt) != checkpoint_id(copy)
     with pytest.raises(SavlaError, match="not a policy checkpoint folder"):
         checkpoint_id(tmp_path)
+
+
+def test_a_setting_added_at_its_old_behaviour_keeps_the_stages_cached_before_it(tmp_path):
+    """config.added_setting: at its default the new field is left out of a stage's key, so a stage
+    cached by code that did not have the field is found; any other value keys a new stage."""
+    import dataclasses
+
+    from savla import config as config_lib
+    from savla.experiments.quickstart import QuickstartConfig, rl_config
+
+    @dataclasses.dataclass
+    class Inner:
+        lr: float = 1e-3
+        replay: int = config_lib.added_setting(0)
+
+    @dataclasses.dataclass
+    class Outer:
+        steps: int = 10
+        inner: Inner = dataclasses.field(default_factory=Inner)
+
+    before = {"steps": 10, "inner": {"lr": 1e-3}}  # what the code wrote before `replay` existed
+    assert config_lib.cache_dict(Outer()) == before
+    assert config_lib.to_dict(Outer())["inner"]["replay"] == 0  # records (config.yaml, provenance) keep it
+    assert config_lib.cache_dict(Outer(inner=Inner(replay=2)))["inner"]["replay"] == 2
+    calls = []
+    run_stage(tmp_path, "rl", {"cfg": before}, lambda d: calls.append(1) or {"n": len(calls)})
+    _, _, reused = run_stage(tmp_path, "rl", {"cfg": config_lib.cache_dict(Outer())}, lambda d: calls.append(1) or {})
+    _, _, reused_other = run_stage(tmp_path, "rl", {"cfg": config_lib.cache_dict(Outer(inner=Inner(replay=1)))},
+                                   lambda d: calls.append(1) or {})
+    assert reused and not reused_other and len(calls) == 2
+    # the real one: ppo.replay_rollouts came after the quickstart's RL stages of 449eb9d were cached
+    rl = config_lib.cache_dict(rl_config(QuickstartConfig()))
+    assert "replay_rollouts" not in rl["ppo"] and "update_epochs" in rl["ppo"]

@@ -6,7 +6,11 @@ and a second ``savla quickstart`` or ``savla experiment`` reuses demos, encoders
 
 Paths under ROOT enter a payload's hash and ``stage.json`` as ``<stages>/...``, so a run folder that is
 moved or copied elsewhere reuses its own stages (and reads their files where they now are) instead of
-training again or reading the old location's files.
+training again or reading the old location's files. A config enters a payload as
+``config.cache_dict``: a setting added later with a default that keeps the earlier behaviour
+(``config.added_setting``) is left out while it holds that default, so adding a setting does not orphan
+every stage cached before it. The key holds configuration and inputs, not code: a change of what the
+code computes for the same config is not seen.
 """
 
 from __future__ import annotations

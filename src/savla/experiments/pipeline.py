@@ -106,7 +106,7 @@ def sft_policies(cfg: ExperimentConfig, stages: Stages, seed: int | None = None)
             resume = (d / "checkpoints" / "last" / "train_state.pt").is_file()  # an interrupted stage goes on
             return run_sft(c, [demo_file], d, resume=resume)
 
-        _, res = stages("sft", f"sft_{kind}", {"cfg": config_lib.to_dict(sft_cfg), "demos": demo_payload}, train)
+        _, res = stages("sft", f"sft_{kind}", {"cfg": config_lib.cache_dict(sft_cfg), "demos": demo_payload}, train)
         out[kind] = res["checkpoint"]
     return out
 
@@ -133,7 +133,7 @@ def spatial_encoder(cfg: ExperimentConfig, stages: Stages) -> str:
     if cfg.spatial_checkpoint:
         return cfg.spatial_checkpoint
     sp_cfg = spatial_config(cfg)
-    _, res = stages("spatial", "spatial", config_lib.to_dict(sp_cfg), lambda d: pretrain(sp_cfg, d))
+    _, res = stages("spatial", "spatial", config_lib.cache_dict(sp_cfg), lambda d: pretrain(sp_cfg, d))
     return str(res["checkpoint"])
 
 
@@ -185,7 +185,7 @@ def eval_call(
     run whose starting noise samples a checkpoint without a noise head (the SFT policy)."""
     ev_cfg = _eval_cfg(cfg, checkpoint, seed, perturb, videos, noise)
     payload = {
-        "eval": config_lib.to_dict(ev_cfg), "policy": checkpoint_id(checkpoint),
+        "eval": config_lib.cache_dict(ev_cfg), "policy": checkpoint_id(checkpoint),
         "exclude": specs_key(exclude), "specs": specs_key(specs) if specs is not None else None,
     }
     if noise_run:  # only then, so the keys of every other evaluation stay as they were
@@ -285,7 +285,7 @@ def run_arm_seed(
             resume = latest_checkpoint(d / "run" / "checkpoints") is not None  # an interrupted stage goes on
             return train_rl(c, None if resume else init, d / "run", resume=resume)
 
-        rl_dir, rl = stages("rl", f"rl:{arm.name}", {"cfg": config_lib.to_dict(rl_cfg), "init": checkpoint_id(init)}, train)
+        rl_dir, rl = stages("rl", f"rl:{arm.name}", {"cfg": config_lib.cache_dict(rl_cfg), "init": checkpoint_id(init)}, train)
         final = str(rl["checkpoint"])
         run_dir = str(rl_dir / "run")
         out["rl_run"] = run_dir

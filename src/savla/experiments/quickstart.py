@@ -204,9 +204,9 @@ def trained_policy(cfg: QuickstartConfig, stages: Stages) -> tuple[str, dict[str
         cfg.tasks, cfg.demo_episodes, d / "demos.hdf5", seed=cfg.demo_seed, image_size=cfg.image_size))
     demo_file = demo_dir / "demos.hdf5"
     sp_cfg = spatial_config(cfg)
-    _, spatial = stages("spatial", "spatial", config_lib.to_dict(sp_cfg), lambda d: pretrain(sp_cfg, d))
+    _, spatial = stages("spatial", "spatial", config_lib.cache_dict(sp_cfg), lambda d: pretrain(sp_cfg, d))
     sft_cfg = sft_config(cfg, str(spatial["checkpoint"]))
-    _, sft = stages("sft", "sft", {"cfg": config_lib.to_dict(sft_cfg), "demos": demo_payload},
+    _, sft = stages("sft", "sft", {"cfg": config_lib.cache_dict(sft_cfg), "demos": demo_payload},
                     lambda d: run_sft(sft_cfg, [str(demo_file)], d))
     prov = {
         "produced_by": "savla quickstart --from-scratch",
@@ -223,7 +223,7 @@ def trained_policy(cfg: QuickstartConfig, stages: Stages) -> tuple[str, dict[str
     if not cfg.distill_spatial:
         return str(sft["checkpoint"]), prov
     d_cfg = distill_config(cfg, str(sft["checkpoint"]), str(demo_file))
-    _, distilled = stages("distill", "distill", {"cfg": config_lib.to_dict(d_cfg), "sft": checkpoint_id(str(sft["checkpoint"]))},
+    _, distilled = stages("distill", "distill", {"cfg": config_lib.cache_dict(d_cfg), "sft": checkpoint_id(str(sft["checkpoint"]))},
                           lambda d: distill(d_cfg, d))
     prov["distill"] = config_lib.to_dict(d_cfg)
     prov["distill_result"] = {k: distilled.get(k) for k in DISTILL_KEYS if k in distilled}
@@ -299,7 +299,7 @@ def _run_stages(cfg: QuickstartConfig, stages: Stages, root: Path, export: str |
 
     # 2. SA-VLA RL (SCAN + dense reward, fused policy) on pinned starts -------------------------
     rl_cfg = rl_config(cfg)
-    rl_dir, rl = stages("rl", "rl", {"cfg": config_lib.to_dict(rl_cfg), "init": checkpoint_id(sft_ckpt)},
+    rl_dir, rl = stages("rl", "rl", {"cfg": config_lib.cache_dict(rl_cfg), "init": checkpoint_id(sft_ckpt)},
                         lambda d: _train_or_resume(rl_cfg, sft_ckpt, d / "run"))
     rl_ckpt = chosen_rl_checkpoint(rl, cfg.rl_checkpoint)
 
@@ -313,8 +313,8 @@ def _run_stages(cfg: QuickstartConfig, stages: Stages, root: Path, export: str |
     for set_name, spec in sets.items():
         for arm, ckpt in (("before", sft_ckpt), ("after", rl_ckpt)):
             ev_cfg = eval_config(cfg, ckpt, spec["samples"])
-            payload = {"eval": config_lib.to_dict(ev_cfg), "policy": checkpoint_id(ckpt), "set": set_name,
-                       "rl": config_lib.to_dict(rl_cfg.rollout)}
+            payload = {"eval": config_lib.cache_dict(ev_cfg), "policy": checkpoint_id(ckpt), "set": set_name,
+                       "rl": config_lib.cache_dict(rl_cfg.rollout)}
             stage = f"eval_{set_name.split()[0].replace('-', '')}_{arm}"
             calls.append(StageCall(stage, stage, payload, functools.partial(evaluate_into, ev_cfg, exclude=spec["exclude"], specs=spec["specs"])))
             keys.append((set_name, arm))

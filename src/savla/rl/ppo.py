@@ -36,6 +36,7 @@ import torch.distributed as dist
 from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 
+from savla import config as config_lib
 from savla.errors import SavlaError
 from savla.models.noise import ExplorationNoise
 from savla.models.value import ValueHead
@@ -139,7 +140,7 @@ class PPOConfig:
     behaviour_weight_max: float = 2.0
     """``update_start``: the truncation of the importance weight pi_update_start / pi_behaviour of each
     ratio factor (a lagged factor can weigh at most this many times its unlagged self)."""
-    replay_rollouts: int = 0
+    replay_rollouts: int = config_lib.added_setting(0)
     """How many earlier rollouts each update learns from beside the newest (0: the newest only, as in
     PPO). Their rows keep the log-probs of the weights that played them, so the ratio is taken against
     the learner at the update's start and each factor weighted by pi_update_start / pi_behaviour
