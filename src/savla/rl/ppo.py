@@ -148,7 +148,7 @@ class PPOConfig:
     targets stay those of their own iteration. Why: with one play per start an update's gradient is a
     noisy estimate, and the KL-adaptive step spends each update's movement on it; twice the rows per
     minibatch point the same movement better at no env cost (the update's compute grows with them).
-    The rows are not checkpointed: the first update after a resume learns from the newest rollout only.
+    The rows travel in the checkpoint's trainer state, so a resumed run replays what it would have.
     Measured in the quickstart (one seed): +13.9 points against +25.0 without, so off (docs/results/rl.md)."""
 
     def __post_init__(self) -> None:
@@ -531,13 +531,18 @@ class PPO:
         return out
 
     def state_dict(self) -> dict[str, Any]:
-        return {"policy_opt": self.policy_opt.state_dict(), "value_opt": self.value_opt.state_dict(),
-                "lr_scale": self.lr_scale}
+        state = {"policy_opt": self.policy_opt.state_dict(), "value_opt": self.value_opt.state_dict(),
+                 "lr_scale": self.lr_scale}
+        if self.replay:  # ``replay_rollouts``: the rows the next update learns from beside its own
+            state["replay"] = [t.to("cpu") for t in self.replay]
+        return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.policy_opt.load_state_dict(state["policy_opt"])
         self.value_opt.load_state_dict(state["value_opt"])
         self.lr_scale = float(state.get("lr_scale", 1.0))  # checkpoints from before the schedule: constant
+        device = self.policy_params[0].device
+        self.replay = [t.to(device) for t in state.get("replay", [])][: self.cfg.replay_rollouts]
         self._apply_lr_scale()  # the config's base lrs times the saved scale (a resumed run may change lr_policy)
 
 
