@@ -208,6 +208,33 @@ def test_replayed_rollouts_join_the_next_updates_weighted_by_their_own_behaviour
         PPOConfig(replay_rollouts=-1)
 
 
+def test_replayed_rows_travel_in_the_checkpoint_state() -> None:
+    """ppo.replay_rollouts: the rows the next update would replay are in PPO's state (what the trainer's
+    checkpoint saves), so a resumed run's first update replays them as the uninterrupted run's does."""
+    import io
+
+    col = _collector(mode="flow_noise", n=4)
+    cfg = PPOConfig(lr_policy=1e-3, num_minibatches=2, update_epochs=2, ratio_level="dim", replay_rollouts=1)
+    ppo = PPO(col.policy, col.noise, col.value, cfg, n_exec=5)
+    gen = torch.Generator().manual_seed(0)
+    try:
+        train_iteration(col, ppo, 0, gen)
+        buf = io.BytesIO()
+        torch.save(ppo.state_dict(), buf)  # as rl/checkpoint.py writes trainer.pt
+        buf.seek(0)
+        resumed = PPO(col.policy, col.noise, col.value, cfg, n_exec=5)
+        resumed.load_state_dict(torch.load(buf, weights_only=False))
+        (saved,), (loaded,) = ppo.replay, resumed.replay
+        for name in ("chain", "stochastic", "log_prob_terms", "values", "advantages", "returns"):
+            assert torch.equal(getattr(saved, name), getattr(loaded, name)), name
+        assert torch.equal(saved.prefix.pooled, loaded.prefix.pooled)
+        stats = train_iteration(col, resumed, 1, gen)
+    finally:
+        col.close()
+    assert stats["train/replayed_rows"] == 16  # the first update after the resume learns from both rollouts
+    assert "replay" not in PPO(col.policy, col.noise, col.value, PPOConfig(), n_exec=5).state_dict()  # default: nothing more saved
+
+
 def test_the_value_head_keeps_its_weight_names_and_takes_one_more_input_with_the_time() -> None:
     from savla.models.value import ValueHeadConfig
 

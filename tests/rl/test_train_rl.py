@@ -57,22 +57,6 @@ def kill_at_checkpoint(args: list[str], full: Path, killed: Path, checkpoint: st
     return out, err
 
 
-def test_a_resumed_replay_run_replays_the_rollout_its_checkpoint_held(tiny_policy: Path, tmp_path: Path) -> None:
-    """ppo.replay_rollouts: the earlier rollout's rows travel in the checkpoint, so the first update
-    after a kill -9 and --resume learns from both rollouts, as the uninterrupted run's did."""
-    full, killed = tmp_path / "full", tmp_path / "killed"
-    kill_at_checkpoint(["--config", str(SMOKE), "--init", str(tiny_policy), "iterations=3", "rollout.asynchronous=false",
-                        "checkpoint_every=2", "ppo.replay_rollouts=1"], full, killed, "iter_000002")
-    resumed = subprocess.run(_cmd("--out", str(killed), "--resume"), cwd=ROOT, env=_env(),
-                             capture_output=True, text=True, timeout=180)
-    assert resumed.returncode == 0, resumed.stderr[-3000:]
-    assert "(iteration 2)" in resumed.stderr
-    a, b = _comparable(full), _comparable(killed)
-    assert [m["step"] for m in b] == [0, 1, 2]
-    assert [m["train/replayed_rows"] for m in a][1:] == [m["train/replayed_rows"] for m in b][1:] != [0.0, 0.0]
-    assert a == b
-
-
 def test_train_rl_smoke_then_kill_and_resume_is_exact(tiny_policy: Path, tmp_path: Path) -> None:
     full, killed = tmp_path / "full", tmp_path / "killed"
     out, _ = kill_at_checkpoint(["--config", str(SMOKE), "--init", str(tiny_policy), "iterations=3", "rollout.asynchronous=false"],
