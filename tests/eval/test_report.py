@@ -113,3 +113,22 @@ def test_rollout_curve_prefers_the_per_start_success():
     old = {"train_curve": [{"step": 0, "rollout/success_rate": 0.5}, {"step": 1, "rollout/success_rate": 0.6}]}
     assert _train_points(new) == [(0, 0.25), (1, 0.5)]
     assert _train_points(old) == [(0, 0.5), (1, 0.6)]
+
+
+def test_the_quickstart_report_shows_what_rl_changed_first_and_counts_every_recorded_start() -> None:
+    from pathlib import Path
+
+    from savla.eval.quickstart_report import recorded_text, shown_pairs
+
+    def pair(i: int, before: bool, after: bool):
+        return (Path(f"b{i}.mp4"), Path(f"a{i}.mp4"), {"success": before}, {"success": after})
+
+    recorded = [pair(0, False, False), pair(1, True, True), pair(2, False, True), pair(3, True, False),
+                pair(4, False, True), pair(5, False, True)]
+    shown = shown_pairs(recorded, 3)
+    assert [p[0].stem for p in shown] == ["b2", "b4", "b3"]  # two gains, then the loss: a loss is never hidden
+    assert [p[0].stem for p in shown_pairs(recorded[:2], 3)] == ["b0", "b1"]  # nothing changed: as recorded
+    assert [p[0].stem for p in shown_pairs([pair(0, True, True), pair(1, True, False)], 1)] == ["b1"]
+    assert [p[0].stem for p in shown_pairs(recorded, 5)] == ["b2", "b4", "b5", "b3", "b0"]
+    text = recorded_text(recorded, 3)
+    assert text.startswith("6 starts recorded") and "3 solved only after RL, 1 only before, 2 unchanged" in text

@@ -24,7 +24,7 @@ from savla.utils.run_dir import read_metrics
 
 MIN_FRAME_PX = 128  # frames in the report are at least this high
 STRIP_FRAMES = 6
-MAX_PAIRS = 4  # recorded starts shown per evaluation set
+MAX_PAIRS = 3  # recorded starts shown per evaluation set (see :func:`shown_pairs`)
 
 
 def _slug(text: str) -> str:
@@ -131,15 +131,43 @@ def phase_lines(rl_run: Path, sets: Mapping[str, PairedSet], task: str, out: Pat
 
 
 # --- the same starts before and after ------------------------------------------------------------
+Pair = tuple[Path, Path, dict[str, Any], dict[str, Any]]
+
+
+def shown_pairs(pairs: Sequence[Pair], k: int = MAX_PAIRS) -> list[Pair]:
+    """Which of the recorded starts (picked by index, before any outcome was known) the report shows:
+    what RL changed first, so a reader sees a gain when there is one, but a loss too when there is
+    one: up to ``k - 1`` starts solved only after RL, then one solved only before, then unchanged ones,
+    in recorded order within each kind (filled from the others when a kind runs short)."""
+    gained = [p for p in pairs if p[3]["success"] and not p[2]["success"]]
+    lost = [p for p in pairs if p[2]["success"] and not p[3]["success"]]
+    same = [p for p in pairs if p[2]["success"] == p[3]["success"]]
+    first = gained[: max(k - 1, 1)] + lost[:1]
+    rest = [p for p in [*gained, *lost, *same] if p not in first]
+    return (first + rest)[:k]
+
+
+def recorded_text(pairs: Sequence[Pair], shown: int) -> str:
+    """How the shown starts relate to all recorded ones."""
+    gained = sum(p[3]["success"] and not p[2]["success"] for p in pairs)
+    lost = sum(p[2]["success"] and not p[3]["success"] for p in pairs)
+    return (f"{plural(len(pairs), 'start')} recorded (spread evenly over the set, chosen before any outcome was known): "
+            f"{gained} solved only after RL, {lost} only before, {len(pairs) - gained - lost} unchanged. Shown: "
+            f"{shown}, those RL changed first.")
+
+
 def media_section(sets: Mapping[str, PairedSet], root: Path, media: Path) -> list[str]:
-    """Per set, up to :data:`MAX_PAIRS` recorded starts: a labelled keyframe strip of the episode
-    before and after RL, and both videos side by side."""
+    """Per set, up to :data:`MAX_PAIRS` recorded starts (:func:`shown_pairs`): a labelled keyframe
+    strip of the episode before and after RL, and both videos side by side."""
     lines: list[str] = []
     for name, s in sets.items():
-        pairs = s.video_pairs()[:MAX_PAIRS]
+        recorded = s.video_pairs()
+        pairs = shown_pairs(recorded)
         lines += [f"### {name}", ""]
         if not pairs:
             lines += ["(no episode recorded in both evaluations)", ""]
+        else:
+            lines += [recorded_text(recorded, len(pairs)), ""]
         sizes = set()
         for b_path, a_path, b_rec, a_rec in pairs:
             b, a = read_video(b_path), read_video(a_path)

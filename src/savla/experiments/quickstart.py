@@ -112,7 +112,9 @@ class QuickstartConfig:
     eval_workers: int = 2
     """Evaluations played side by side, each in its own process on one torch thread (the outcomes of
     playing them in turn; the four evaluations 1.3x faster on 2 cores); 1 = in turn, in this process."""
-    videos: int = 2  # recorded episodes per evaluation (the same starts before and after)
+    videos: int = 6
+    """Episodes recorded per evaluation (the same starts before and after, spread evenly over the set); the
+    report shows up to three per set, those RL changed first (`savla.eval.quickstart_report.shown_pairs`)."""
     video_size: int = 192  # recorded episodes' agentview rendered at this size for the report (the policy sees image_size)
 
     def __post_init__(self) -> None:
