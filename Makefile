@@ -23,24 +23,29 @@ PI05_STAMP := $(PI05_VENV)/.installed
 
 export MUJOCO_GL ?= egl
 
-# Bytecode for every installed package, compiled on every core (see the install below).
+# Bytecode for every installed package, compiled on every core (see the dev install below).
 COMPILE = $(BIN)/python -m compileall -q -j 0 "$$($(BIN)/python -c 'import sysconfig; print(sysconfig.get_path("purelib"))')" > /dev/null 2>&1 || true
+# Bytecode for what the main job imports, written by importing it once (see the install below).
+WARM = env -u PYTHONDONTWRITEBYTECODE $(BIN)/python scripts/warm_bytecode.py || echo "warning: scripts/warm_bytecode.py failed; the install goes on (only startup is slower)"
 
 .PHONY: quickstart test test-main test-libero test-pi05 install libero pi05 gpu-check clean bench
 
 # The install: one pip call with the CPU build of PyTorch pinned, so the range in pyproject.toml pulls
-# nothing bigger. The bytecode is compiled here on purpose: where PYTHONDONTWRITEBYTECODE is set (as on
-# our VMs) Python never writes it later, and every process would compile torch from source. pip compiles
-# one file at a time; compileall compiles the same files on every core (docs/results/performance.md).
-# COMPILE ignores its exit status: a few files written for newer Pythons (torch's own tests) never
-# compile, which pip ignores too. (Comments sit outside the recipes, which make would echo.)
+# nothing bigger. Bytecode is written here on purpose: where PYTHONDONTWRITEBYTECODE is set (as on our
+# VMs) Python never writes it later, and every process would compile torch from source. The main job
+# needs only what its processes import, so scripts/warm_bytecode.py imports that once (a third of the
+# time of compiling every file; docs/results/performance.md); a failed warm-up costs speed, not
+# correctness, so it only warns. (Comments sit outside the recipes, which make would echo.)
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PY) -m venv $(VENV) || python3 -m venv $(VENV)
 	$(BIN)/pip install -q --no-compile torch==2.13.0 -e .
-	$(COMPILE)
+	$(WARM)
 	@touch $(STAMP)
 
 # The test tools and Ray (its engine's tests) on top, for `make test` only: the quickstart needs neither.
+# The test suite starts hundreds of processes that import far more than the main job, so everything is
+# compiled, on every core (compileall; pip compiles one file at a time). COMPILE ignores its exit
+# status: a few files written for newer Pythons (torch's own tests) never compile, which pip ignores too.
 $(DEV_STAMP): $(STAMP)
 	$(BIN)/pip install -q --no-compile -e '.[dev]'
 	$(COMPILE)
