@@ -120,12 +120,12 @@ def test_exported_policy_is_used_hash_checked_and_tampering_is_refused(tmp_path)
 
 
 def test_the_default_rl_is_the_measured_recipe():
-    """The default quickstart's RL: 35 overlapped iterations of 48 envs x 100 steps, 8 PPO epochs per update
+    """The default quickstart's RL: 30 overlapped iterations of 48 envs x 100 steps, 8 PPO epochs per update
     (docs/results/rl.md), SA-VLA's SCAN noise and dense reward; the long presets keep the 4 epochs they were measured with."""
     from savla.experiments.quickstart import QuickstartConfig, rl_config
 
     rl = rl_config(config_lib.resolve(QuickstartConfig, None, []))
-    assert (rl.iterations, rl.rollout.num_envs, rl.rollout.max_steps, rl.ppo.update_epochs) == (35, 48, 100, 8)
+    assert (rl.iterations, rl.rollout.num_envs, rl.rollout.max_steps, rl.ppo.update_epochs) == (30, 48, 100, 8)
     assert rl.engine.overlap_update and rl.noise.mode == "scan" and rl.reward.kind == "dense"
     for preset in ("long_rl", "rl_480"):
         assert rl_config(config_lib.resolve(QuickstartConfig, ROOT / f"configs/quickstart/{preset}.yaml", [])).ppo.update_epochs == 4

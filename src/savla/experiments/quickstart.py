@@ -85,15 +85,17 @@ class QuickstartConfig:
     """From scratch: diff over ``distill_preset`` (a SpatialDistillConfig mapping, e.g. ``distill.steps=200``)."""
     rl_preset: str = "configs/rl/scan_dense.yaml"
     rl: dict[str, Any] = config_lib.diff_field(rl_class, lambda: {
-        "iterations": 35, "rollout": {"num_envs": 48, "max_steps": 100}, "engine": {"overlap_update": True},
+        "iterations": 30, "rollout": {"num_envs": 48, "max_steps": 100}, "engine": {"overlap_update": True},
         "ppo": {"update_epochs": 8},
     })
-    """Diff over ``rl_preset`` (an RLConfig mapping, e.g. ``rl.iterations=25``): 35 iterations of 48 envs x 100 steps
+    """Diff over ``rl_preset`` (an RLConfig mapping, e.g. ``rl.iterations=35``): 30 iterations of 48 envs x 100 steps
     with the preset's KL-adaptive step, each update beside the next rollout (its lag handled by the proximal
-    ratio; about 16 s per iteration on 2 quiet AMD EPYC AVX2 cores; docs/results/performance.md), and 8 PPO epochs
-    per update instead of the preset's 4 (+29.2 / +31.2 / +29.9 points in RL seeds 0 / 1 / 2 against +25.0 / +16.7
-    in seeds 0 / 1 with 4, for about a second more per iteration: docs/results/rl.md). A YAML preset's ``rl`` merges into this
-    diff key by key (configs/quickstart/long_rl.yaml and rl_480.yaml set 4 epochs, as their recipes were measured)."""
+    ratio; about 16-17 s per iteration on 2 quiet AMD EPYC AVX2 cores; docs/results/performance.md), and 8 PPO epochs
+    per update instead of the preset's 4. Measured on the AVX2 kind (docs/results/rl.md): from the shipped policy
+    +30.6 / +22.2 / +31.9 points at 30 iterations in RL seeds 0 / 1 / 2 (+29.2 / +31.2 / +29.9 at 35), from scratch
+    +22.9 / +25.0 / +22.9 (+16.7 / +27.8 / +22.2 at 35): the same mean, every seed above +20, and about 100 s less.
+    A YAML preset's ``rl`` merges into this diff key by key (configs/quickstart/long_rl.yaml and rl_480.yaml set
+    their own length and 4 epochs, as their recipes were measured)."""
     n_exec: int = 0
     """Actions of each chunk executed before the next decision, in RL and in both evaluations alike;
     0 = the SFT checkpoint's own (5 of 8). All 8 make a third fewer decisions and the RL stage about a
