@@ -1,4 +1,4 @@
-# The main job with a longer RL stage: 120 iterations instead of 35, the update beside the next
+# The main job with a longer RL stage: 120 iterations instead of 30, the update beside the next
 # rollout (its lag handled by the proximal ratio), the KL target annealed 0.5 -> 0.15 over the run,
 # and the best checkpoint by training plays evaluated after RL (the last one when it is still the
 # best). 96 held-out starts instead of 24. 120 x ~12 s per overlapped iteration on two quiet cores (docs/results/rl.md).
