@@ -134,14 +134,20 @@ def phase_lines(rl_run: Path, sets: Mapping[str, PairedSet], task: str, out: Pat
 Pair = tuple[Path, Path, dict[str, Any], dict[str, Any]]
 
 
+def by_change(pairs: Sequence[Pair]) -> tuple[list[Pair], list[Pair], list[Pair]]:
+    """The recorded starts solved only after RL, only before, and either both times or neither."""
+    gained = [p for p in pairs if p[3]["success"] and not p[2]["success"]]
+    lost = [p for p in pairs if p[2]["success"] and not p[3]["success"]]
+    same = [p for p in pairs if p[2]["success"] == p[3]["success"]]
+    return gained, lost, same
+
+
 def shown_pairs(pairs: Sequence[Pair], k: int = MAX_PAIRS) -> list[Pair]:
     """Which of the recorded starts (picked by index, before any outcome was known) the report shows:
     what RL changed first, so a reader sees a gain when there is one, but a loss too when there is
     one: up to ``k - 1`` starts solved only after RL, then one solved only before, then unchanged ones,
     in recorded order within each kind (filled from the others when a kind runs short)."""
-    gained = [p for p in pairs if p[3]["success"] and not p[2]["success"]]
-    lost = [p for p in pairs if p[2]["success"] and not p[3]["success"]]
-    same = [p for p in pairs if p[2]["success"] == p[3]["success"]]
+    gained, lost, same = by_change(pairs)
     first = gained[: max(k - 1, 1)] + lost[:1]
     rest = [p for p in [*gained, *lost, *same] if p not in first]
     return (first + rest)[:k]
@@ -149,10 +155,9 @@ def shown_pairs(pairs: Sequence[Pair], k: int = MAX_PAIRS) -> list[Pair]:
 
 def recorded_text(pairs: Sequence[Pair], shown: int) -> str:
     """How the shown starts relate to all recorded ones."""
-    gained = sum(p[3]["success"] and not p[2]["success"] for p in pairs)
-    lost = sum(p[2]["success"] and not p[3]["success"] for p in pairs)
+    gained, lost, same = by_change(pairs)
     return (f"{plural(len(pairs), 'start')} recorded (spread evenly over the set, chosen before any outcome was known): "
-            f"{gained} solved only after RL, {lost} only before, {len(pairs) - gained - lost} unchanged. Shown: "
+            f"{len(gained)} solved only after RL, {len(lost)} only before, {len(same)} unchanged. Shown: "
             f"{shown}, those RL changed first.")
 
 

@@ -589,7 +589,8 @@ class RolloutCollector:
         # ended, so it bootstraps with V either way.
         dropped = np.asarray(info.get("dropped", np.zeros(g.n, bool)), dtype=bool)  # (n,) lost with a dead worker
         if self.value.cfg.time_input:
-            cut = (last | dropped) & ~term & ~(trunc & ~dropped)
+            time_limit = trunc & ~dropped
+            cut = (last | dropped) & ~term & ~time_limit
         else:
             cut = trunc | (last & ~term)
         bootstrap = self._values_of(g.obs, np.flatnonzero(cut), g.n, g.ep.length)
