@@ -68,8 +68,13 @@ pi05: $(PI05_STAMP)
 quickstart: $(STAMP)
 	$(BIN)/savla quickstart
 
+# The suite runs in TEST_WORKERS pytest processes (pytest-xdist; `auto` = one per core, at most 4), a test
+# file per process at a time, so a module's fixtures (the Ray scenario, the quickstart smoke run) are built
+# once. On a quiet 2-core VM: 394 s on two workers against 642 s in one process (docs/results/performance.md).
+# TEST_WORKERS=0 runs it in one process.
+TEST_WORKERS ?= auto
 test-main: $(DEV_STAMP)
-	OMP_NUM_THREADS=1 $(BIN)/python -m pytest -q --durations=15
+	OMP_NUM_THREADS=1 $(BIN)/python -m pytest -q --durations=15 -n $(TEST_WORKERS) --maxprocesses 4 --dist loadfile
 
 test-libero: $(LIBERO_STAMP)
 	SAVLA_REQUIRE_LIBERO=1 OMP_NUM_THREADS=1 LP_NUM_THREADS=1 $(LIBERO_VENV)/bin/python -m pytest -q tests/envs/libero

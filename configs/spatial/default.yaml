@@ -1,6 +1,7 @@
 # Spatial-encoder pretraining, the preset whose checkpoint the policy loads
 # (runs/spatial/default/checkpoint). 8000 steps: about 47 min of one CPU thread at 64x64 on the AVX512-BF16
-# kind (2,793 CPU seconds, 3 min of them rendering; docs/results/spatial_encoder.md).
+# kind (2,793 CPU seconds, 3 min of them rendering; docs/results/spatial_encoder.md); on the AVX2 kind's two
+# cores at step_threads 2, about 63-69 min of steps (measured per step, not as a whole run).
 # Unlisted keys keep the defaults of SpatialPretrainConfig (src/savla/train/spatial.py).
 encoder:
   image_size: 64
@@ -22,4 +23,6 @@ lr: 1.0e-3
 warmup_steps: 50
 eval_every: 700
 ckpt_every: 100
-num_threads: 1        # the machine is shared; raise it on a free one
+num_threads: 1        # one intra-op thread per step thread
+step_threads: 2       # each step's batch split over 2 threads: 474-517 ms per step on 2 quiet AVX2 cores against
+                      # 829-900 at one thread and 511-598 at num_threads=2 (docs/results/performance.md)
