@@ -186,3 +186,132 @@ def test_a_setting_added_at_its_old_behaviour_keeps_the_stages_cached_before_it(
     # the real one: ppo.replay_rollouts came after the quickstart's RL stages of 449eb9d were cached
     rl = config_lib.cache_dict(rl_config(QuickstartConfig()))
     assert "replay_rollouts" not in rl["ppo"] and "update_epochs" in rl["ppo"]
+
+
+def _counting_stage(calls: list[Path]):
+    def fn(folder: Path) -> dict[str, int]:
+        calls.append(folder)
+        (folder / "artefact.txt").write_text(str(len(calls)))
+        return {"value": len(calls)}
+
+    return fn
+
+
+def test_a_stage_computed_by_other_code_is_computed_again_and_the_old_one_kept(tmp_path):
+    import json
+
+    calls: list[Path] = []
+    fn = _counting_stage(calls)
+    folder, first, _ = run_stage(tmp_path, "rl", {"a": 1}, fn, code="aaaaaaaaaaaa")
+    assert json.loads((folder / "stage.json").read_text())["code"] == "aaaaaaaaaaaa"
+    same, again, reused = run_stage(tmp_path, "rl", {"a": 1}, fn, code="aaaaaaaaaaaa")
+    assert reused and again == first and len(calls) == 1
+    new_folder, result, reused = run_stage(tmp_path, "rl", {"a": 1}, fn, code="bbbbbbbbbbbb")
+    assert not reused and result == {"value": 2} and new_folder == folder  # the stage keeps its folder
+    kept = folder.with_name(folder.name + "~aaaaaaaaaaaa")
+    assert (kept / "artefact.txt").read_text() == "1" and (folder / "artefact.txt").read_text() == "2"
+    assert json.loads((kept / "stage.json").read_text())["code"] == "aaaaaaaaaaaa"
+    # the old code again: the stage in its folder is now the other code's, set aside in turn (a second name)
+    _, result, reused = run_stage(tmp_path, "rl", {"a": 1}, fn, code="aaaaaaaaaaaa")
+    assert not reused and result == {"value": 3}
+    assert sorted(p.name for p in tmp_path.joinpath("rl").iterdir()) == sorted(
+        [folder.name, folder.name + "~aaaaaaaaaaaa", folder.name + "~bbbbbbbbbbbb"])
+
+
+def test_any_code_takes_a_stage_of_other_code_as_it_is(tmp_path, caplog):
+    import logging
+
+    calls: list[Path] = []
+    fn = _counting_stage(calls)
+    run_stage(tmp_path, "rl", {"a": 1}, fn, code="aaaaaaaaaaaa")
+    with caplog.at_level(logging.WARNING):
+        _, result, reused = run_stage(tmp_path, "rl", {"a": 1}, fn, reuse="any_code", code="bbbbbbbbbbbb")
+    assert reused and result == {"value": 1} and len(calls) == 1
+    assert "other code (aaaaaaaaaaaa" in caplog.text and "any_code" in caplog.text
+
+
+def test_an_interrupted_stage_resumes_only_under_the_code_that_began_it(tmp_path):
+    seen: list[list[str]] = []
+
+    def interrupted(folder: Path) -> dict[str, int]:
+        (folder / "partial.ckpt").write_text("half")
+        raise RuntimeError("killed")
+
+    def resume(folder: Path) -> dict[str, int]:
+        seen.append(sorted(p.name for p in folder.iterdir()))
+        return {"ok": 1}
+
+    for code in ("aaaaaaaaaaaa", "aaaaaaaaaaaa"):
+        try:
+            run_stage(tmp_path, "rl", {"a": 1}, interrupted, code=code)
+        except RuntimeError:
+            pass
+    run_stage(tmp_path, "rl", {"a": 1}, resume, code="aaaaaaaaaaaa")  # same code: its partial files are there to resume
+    assert seen[-1] == ["partial.ckpt", "stage.started.json"]
+    for p in tmp_path.joinpath("rl").iterdir():
+        (p / "stage.json").unlink()
+    run_stage(tmp_path, "rl", {"a": 1}, resume, code="bbbbbbbbbbbb")  # other code: starts from an empty folder
+    assert seen[-1] == ["stage.started.json"]
+
+
+def test_stages_recorded_before_the_code_was_are_of_unknown_code(tmp_path):
+    """A finished stage without a code field, and a stage folder with files but no marker, count as
+    other code: computed again under ``same_code``, taken under ``any_code``."""
+    import json
+
+    from savla.experiments.cache import UNKNOWN_CODE, recorded_code, stage_folder
+
+    folder = stage_folder(tmp_path, "sft", {"a": 1})
+    folder.mkdir(parents=True)
+    (folder / "stage.json").write_text(json.dumps({"stage": "sft", "payload": {"a": 1}, "wall_s": 1.0, "result": {"value": 0}}))
+    assert recorded_code(folder) == UNKNOWN_CODE
+    _, result, reused = run_stage(tmp_path, "sft", {"a": 1}, lambda f: {"value": 9}, reuse="any_code", code="cccccccccccc")
+    assert reused and result == {"value": 0}
+    _, result, reused = run_stage(tmp_path, "sft", {"a": 1}, lambda f: {"value": 9}, code="cccccccccccc")
+    assert not reused and result == {"value": 9} and folder.with_name(folder.name + "~unknown").is_dir()
+    bare = stage_folder(tmp_path, "sft", {"a": 2})
+    bare.mkdir(parents=True)
+    assert recorded_code(bare) is None  # empty: nothing to keep
+    (bare / "leftover.txt").write_text("x")
+    assert recorded_code(bare) == UNKNOWN_CODE
+
+
+def test_the_fingerprint_follows_every_module_and_nothing_else(tmp_path):
+    from savla.utils.code_version import code_version, fingerprint
+
+    pkg = tmp_path / "pkg"
+    (pkg / "sub" / "__pycache__").mkdir(parents=True)
+    (pkg / "a.py").write_text("x = 1\n")
+    (pkg / "sub" / "b.py").write_text("y = 2\n")
+    base = fingerprint(pkg)
+    (pkg / "sub" / "__pycache__" / "b.cpython-311.pyc").write_bytes(b"\0")
+    (pkg / "notes.md").write_text("not code")
+    assert fingerprint(pkg) == base
+    (pkg / "sub" / "b.py").write_text("y = 3\n")
+    assert fingerprint(pkg) != base
+    (pkg / "sub" / "b.py").write_text("y = 2\n")
+    (pkg / "sub" / "b.py").rename(pkg / "b.py")  # the same bytes under another module path is other code
+    assert fingerprint(pkg) != base
+    assert len(code_version()) == 12 and code_version() == code_version()
+
+
+def test_side_by_side_recomputes_a_stage_of_other_code(tmp_path):
+    import json
+
+    from savla.experiments.cache import StageCall, Stages, stage_folder
+
+    folder = stage_folder(tmp_path, "eval", {"e": 1})
+    run_stage(tmp_path, "eval", {"e": 1}, _echo_stage, code="aaaaaaaaaaaa")
+    stages = Stages(tmp_path, code="bbbbbbbbbbbb")
+    try:
+        out = stages.side_by_side([StageCall("eval", "one", {"e": 1}, _echo_stage), StageCall("eval", "two", {"e": 2}, _echo_stage)], workers=2)
+    finally:
+        stages.close()
+    assert [r for _, r in out] == [{"folder": folder.name}, {"folder": stage_folder(tmp_path, "eval", {"e": 2}).name}]
+    assert stages.ran == {"one", "two"}
+    assert json.loads((folder / "stage.json").read_text())["code"] == "bbbbbbbbbbbb"  # the parent's code, recorded by the child
+    assert (folder.with_name(folder.name + "~aaaaaaaaaaaa") / "stage.json").is_file()
+
+
+def _echo_stage(folder: Path) -> dict[str, str]:
+    return {"folder": folder.name}

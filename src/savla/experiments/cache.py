@@ -9,8 +9,11 @@ moved or copied elsewhere reuses its own stages (and reads their files where the
 training again or reading the old location's files. A config enters a payload as
 ``config.cache_dict``: a setting added later with a default that keeps the earlier behaviour
 (``config.added_setting``) is left out while it holds that default, so adding a setting does not orphan
-every stage cached before it. The key holds configuration and inputs, not code: a change of what the
-code computes for the same config is not seen.
+every stage cached before it. The key holds configuration and inputs; the code is checked beside it:
+every stage records the fingerprint of the package that computed it (``savla.utils.code_version``), and
+with ``reuse="same_code"`` (the default) a stage from other code is computed again, its old folder kept
+beside the new one as ``<hash>~<its code>``; ``reuse="any_code"`` takes it as it is (e.g. after an edit
+known not to change results), and says so.
 """
 
 from __future__ import annotations
@@ -25,15 +28,23 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from savla.utils.atomic import atomic_write_text
+from savla.utils.code_version import code_version
 
 log = logging.getLogger(__name__)
 
 
 ROOT_MARK = "<stages>"
 """Stands for the stage root in stored payloads and results (:func:`portable`)."""
+
+Reuse = Literal["same_code", "any_code"]
+REUSE_MODES: tuple[str, ...] = ("same_code", "any_code")
+STARTED = "stage.started.json"
+"""Written when a stage starts computing (the code computing it); ``stage.json`` when it has finished."""
+UNKNOWN_CODE = "unknown"
+"""The code of a stage recorded before stages recorded their code."""
 
 
 def _root_forms(root: str | Path) -> list[str]:
@@ -91,26 +102,72 @@ def stage_folder(root: str | Path, stage: str, payload: dict[str, Any]) -> Path:
     return Path(root) / stage / config_hash(portable(payload, root))
 
 
+def recorded_code(folder: Path) -> str | None:
+    """The code that computed (``stage.json``) or started computing (``stage.started.json``) the stage in
+    ``folder``; :data:`UNKNOWN_CODE` for a record without it, or for files of a stage begun before stages
+    recorded their code; None for a folder that is missing or empty."""
+    for name in ("stage.json", STARTED):
+        marker = folder / name
+        if marker.is_file():
+            return str(json.loads(marker.read_text()).get("code") or UNKNOWN_CODE)
+    return UNKNOWN_CODE if folder.is_dir() and any(folder.iterdir()) else None
+
+
+def reusable(folder: Path, reuse: Reuse = "same_code", code: str | None = None) -> bool:
+    """True when ``folder`` holds a finished stage that ``reuse`` lets this code take as it is."""
+    if not (folder / "stage.json").is_file():
+        return False
+    return reuse == "any_code" or recorded_code(folder) == (code or code_version())
+
+
+def set_aside(folder: Path, code: str) -> Path:
+    """Rename a stage folder computed (or started) by other code to ``<name>~<code>`` beside it (a
+    number appended if that exists), so nothing is lost and the stage's own folder starts empty."""
+    target = folder.with_name(f"{folder.name}~{code}")
+    n = 1
+    while target.exists():
+        n += 1
+        target = folder.with_name(f"{folder.name}~{code}.{n}")
+    folder.rename(target)
+    return target
+
+
 def run_stage(
     root: str | Path,
     stage: str,
     payload: dict[str, Any],
     fn: Callable[[Path], dict[str, Any]],
+    reuse: Reuse = "same_code",
+    code: str | None = None,
 ) -> tuple[Path, dict[str, Any], bool]:
-    """Run ``fn(folder) -> result`` unless a finished stage with the same payload exists.
+    """Run ``fn(folder) -> result`` unless a finished stage with the same payload exists that ``reuse``
+    accepts (``same_code``: computed by this code, ``code`` or :func:`code_version`; ``any_code``: any).
 
-    Returns (folder, result, reused).
+    A finished or interrupted stage of other code is set aside (:func:`set_aside`) and computed again,
+    so an interrupted stage resumes only under the code that began it. Returns (folder, result, reused).
     """
+    code = code or code_version()
     folder = stage_folder(root, stage, payload)
     marker = folder / "stage.json"
-    if marker.is_file():
-        log.info("reusing %s from %s", stage, folder)
+    other = recorded_code(folder)
+    if marker.is_file() and reusable(folder, reuse, code):
+        if other != code:
+            log.warning("reusing %s from %s, computed by other code (%s; this code is %s): reuse=any_code", stage, folder, other, code)
+        else:
+            log.info("reusing %s from %s", stage, folder)
         return folder, localised(json.loads(marker.read_text())["result"], root), True
+    if other is not None and other != code and reuse == "same_code":
+        kept = set_aside(folder, other)
+        log.warning("%s in %s was %s by other code (%s; this code is %s): computing it again; the old one is kept in %s "
+                    "(reuse=any_code takes such stages as they are)", stage, folder,
+                    "computed" if (kept / "stage.json").is_file() else "started", other, code, kept)
     folder.mkdir(parents=True, exist_ok=True)
+    if not (folder / STARTED).is_file():
+        atomic_write_text(folder / STARTED, json.dumps({"stage": stage, "code": code}))
     t0 = time.time()
     result = fn(folder)
     wall = round(time.time() - t0, 1)
-    record = {"stage": stage, "payload": portable(payload, root), "wall_s": wall, "result": portable(result, root)}
+    record = {"stage": stage, "code": code, "payload": portable(payload, root), "wall_s": wall, "result": portable(result, root)}
     atomic_write_text(marker, json.dumps(record, indent=1, default=str))
     return folder, result, False
 
@@ -121,6 +178,10 @@ class Stages:
     when they were computed (from the stage's own record), so a rerun still reports the real cost."""
 
     root: Path
+    reuse: Reuse = "same_code"
+    """Which finished stages count (:func:`run_stage`): those of this code, or those of any code."""
+    code: str = field(default_factory=code_version)
+    """The fingerprint of the code this run computes with, taken when the run starts."""
     timings: dict[str, float] = field(default_factory=dict)
     computed: dict[str, float] = field(default_factory=dict)
     ran: set[str] = field(default_factory=set)  # labels that computed (did not reuse) in this run
@@ -135,7 +196,7 @@ class Stages:
 
     def __call__(self, stage: str, label: str, payload: dict[str, Any], fn: Callable[[Path], dict[str, Any]]) -> tuple[Path, dict[str, Any]]:
         t0 = time.time()
-        folder, result, reused = run_stage(self.root, stage, payload, fn)
+        folder, result, reused = run_stage(self.root, stage, payload, fn, self.reuse, self.code)
         return self._record(label, folder, result, reused, round(time.time() - t0, 1))
 
     def side_by_side(self, calls: Sequence[StageCall], workers: int) -> list[tuple[Path, dict[str, Any]]]:
@@ -151,11 +212,12 @@ class Stages:
         never forked from a process whose thread pools already run.
         """
         folders = [stage_folder(self.root, c.stage, c.payload) for c in calls]
-        todo = {f: i for i, f in reversed(list(enumerate(folders))) if not (f / "stage.json").is_file()}  # first call per folder
+        todo = {f: i for i, f in reversed(list(enumerate(folders))) if not reusable(f, self.reuse, self.code)}  # first call per folder
         if workers <= 1 or len(todo) <= 1:
             return [self(c.stage, c.label, c.payload, c.fn) for c in calls]
         pool = self._pool(workers)
-        futures = {i: pool.submit(_timed_stage, self.root, calls[i].stage, calls[i].payload, calls[i].fn) for i in todo.values()}
+        futures = {i: pool.submit(_timed_stage, self.root, calls[i].stage, calls[i].payload, calls[i].fn, self.reuse, self.code)
+                   for i in todo.values()}
         out: list[tuple[Path, dict[str, Any]]] = []
         try:
             for i, c in enumerate(calls):  # reused ones now; computed ones as they finish (the first error is raised)
@@ -204,10 +266,11 @@ class StageCall:
     fn: Callable[[Path], dict[str, Any]]
 
 
-def _timed_stage(root: Path, stage: str, payload: dict[str, Any], fn: Callable[[Path], dict[str, Any]]) -> tuple[Path, dict[str, Any], bool, float]:
-    """:func:`run_stage` in a side-by-side process, with its wall time there."""
+def _timed_stage(root: Path, stage: str, payload: dict[str, Any], fn: Callable[[Path], dict[str, Any]],
+                 reuse: Reuse, code: str) -> tuple[Path, dict[str, Any], bool, float]:
+    """:func:`run_stage` in a side-by-side process, with its wall time there (recorded as the parent's code)."""
     t0 = time.time()
-    folder, result, reused = run_stage(root, stage, payload, fn)
+    folder, result, reused = run_stage(root, stage, payload, fn, reuse, code)
     return folder, result, reused, round(time.time() - t0, 1)
 
 

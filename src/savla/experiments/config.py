@@ -21,6 +21,7 @@ from savla.envs import PERTURBATION_FAMILIES
 from savla.envs.perturbations import SCALABLE_FAMILIES
 from savla.errors import SavlaError
 from savla.eval.runner import parse_perturb_cells
+from savla.experiments.cache import REUSE_MODES
 from savla.rl.config import RLConfig
 from savla.train.sft import SFTConfig
 from savla.train.spatial import SpatialPretrainConfig
@@ -202,6 +203,9 @@ class ExperimentConfig:
     """Run folder (report, results.json); empty = ``runs/experiments/<name>/<scale>``."""
     stage_root: str = "runs/experiments/stages"
     """Cached stages, shared by every experiment so demos, encoders, SFT and RL runs are reused."""
+    reuse: str = "same_code"
+    """Which finished stages count: ``same_code`` (computed by this code; others are computed again, their
+    old folders kept) or ``any_code`` (any whose config and inputs match). ``savla.experiments.cache``."""
     image_size: int = 64
     """Camera resolution of the demos and of the SFT policies trained here (RL and evaluation play
     each policy at its own, recorded in its checkpoint)."""
@@ -224,6 +228,7 @@ class ExperimentConfig:
     def __post_init__(self) -> None:
         if not self.arms:
             raise ValueError("an experiment needs at least one arm")
+        config_lib.check_choice("reuse", self.reuse, REUSE_MODES)
         names = [a.name for a in self.arms]
         if len(set(names)) != len(names):
             raise ValueError(f"arm names must be distinct, got {names}")

@@ -410,7 +410,7 @@ def run_experiment(cfg: ExperimentConfig, command: str = "") -> dict[str, Any]:
     folder = cfg.folder
     folder.mkdir(parents=True, exist_ok=True)
     config_lib.save(cfg, folder / "config.yaml")
-    stages = Stages(Path(cfg.stage_root))
+    stages = Stages(Path(cfg.stage_root), reuse=cfg.reuse)
     try:
         return _run_stages(cfg, stages, command, t0, folder)
     finally:

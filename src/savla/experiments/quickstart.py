@@ -38,7 +38,7 @@ from savla.eval.paired import PairedSet
 from savla.eval.runner import EvalConfig
 from savla.eval.stats import paired_comparison
 from savla.eval.summary import paired_sentence
-from savla.experiments.cache import StageCall, Stages
+from savla.experiments.cache import REUSE_MODES, StageCall, Stages
 from savla.experiments.config import distill_class, rl_class, sft_class, spatial_class
 from savla.experiments.pipeline import checkpoint_id, evaluate_into
 from savla.models.spatial.source import file_sha256
@@ -59,6 +59,10 @@ class QuickstartConfig:
     """Sizes of each stage; the defaults fit the main job in about 10 minutes on 2 CPU cores."""
 
     out_dir: str = "runs/quickstart"  # report and stage folders go here
+    reuse: str = "same_code"
+    """Which finished stages a rerun takes: ``same_code`` (those computed by this code; one computed by other
+    code is computed again and its old folder kept beside it) or ``any_code`` (every stage whose config and
+    inputs match, e.g. after an edit known not to change results). ``savla.experiments.cache``."""
     tasks: list[str] = field(default_factory=lambda: ["left-cube-plate", "right-cube-tray", "between-cube-plate", "can-left-plate"])
     image_size: int = 64
     sft_policy: str = "assets/quickstart/policy"
@@ -121,6 +125,7 @@ class QuickstartConfig:
 
     def __post_init__(self) -> None:
         config_lib.check_diffs(self)
+        config_lib.check_choice("reuse", self.reuse, REUSE_MODES)
         if self.demo_episodes < len(self.tasks):
             raise ValueError("demo_episodes must give every task at least one episode")
         if not self.tasks:
@@ -282,7 +287,7 @@ def run_quickstart(cfg: QuickstartConfig, export: str | Path | None = None) -> d
     root = Path(cfg.out_dir)
     root.mkdir(parents=True, exist_ok=True)
     config_lib.save(cfg, root / "config.yaml")
-    stages = Stages(root / "stages")  # a reused stage reports the wall time it was computed in
+    stages = Stages(root / "stages", reuse=cfg.reuse)  # a reused stage reports the wall time it was computed in
     try:
         return _run_stages(cfg, stages, root, export, t0)
     finally:
