@@ -315,3 +315,19 @@ def test_side_by_side_recomputes_a_stage_of_other_code(tmp_path):
 
 def _echo_stage(folder: Path) -> dict[str, str]:
     return {"folder": folder.name}
+
+
+def test_the_data_caches_follow_the_code_that_fills_them(monkeypatch, tmp_path):
+    """The spatial renders' cache file and the SFT feature cache's key change with the fingerprint of the
+    code that produces them (an env or encoder edit is not trained on stale renders or features)."""
+    import savla.data.demo_batches as demo_batches
+    import savla.train.spatial as spatial
+    from savla.train.spatial import SpatialDataConfig, cache_path
+    from savla.utils.code_version import code_version
+
+    cfg = SpatialDataConfig(cache_dir=str(tmp_path))
+    before = cache_path(cfg, "train")
+    assert cache_path(cfg, "train") == before
+    monkeypatch.setattr(spatial, "code_version", lambda *parts: "edited" + "/".join(parts))
+    assert cache_path(cfg, "train") != before
+    assert code_version(*spatial.RENDER_CODE) != code_version(*demo_batches.FEATURE_CODE)  # each its own scope

@@ -166,6 +166,18 @@ def test_cached_efficientnet_features_train_and_are_reused(demo_file: Path, tmp_
     assert first["final_loss"] == second["final_loss"]
 
 
+def test_an_edit_of_the_feature_code_computes_the_features_again(demo_file: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import savla.data.demo_batches as demo_batches
+
+    cfg = _cfg("steps=2", "policy.vision=efficientnet", "val_every=0", f"feature_cache_dir={tmp_path / 'cache'}")
+    run_sft(cfg, [str(demo_file)], tmp_path / "run1")
+    (old,) = (tmp_path / "cache").iterdir()
+    monkeypatch.setattr(demo_batches, "code_version", lambda *parts: "edited")
+    run_sft(cfg, [str(demo_file)], tmp_path / "run2")
+    entries = sorted((tmp_path / "cache").iterdir())
+    assert len(entries) == 2 and old in entries  # a new entry beside the old one, which another checkout may still use
+
+
 def test_cli_smoke_prints_one_json_line(demo_file: Path, tmp_path: Path) -> None:
     out = tmp_path / "cli"
     cmd = [sys.executable, "-m", "savla.cli.main", "train", "sft", "--config", "configs/sft/quick.yaml",

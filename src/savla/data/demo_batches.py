@@ -23,6 +23,7 @@ from tqdm import tqdm
 from savla.data.dataset import ChunkDataset, collate
 from savla.errors import SavlaError
 from savla.utils.atomic import atomic_write_bytes
+from savla.utils.code_version import code_version
 
 if TYPE_CHECKING:  # the policy is handed in; data sits below models
     from savla.models.policy import FlowPolicyBase
@@ -50,6 +51,11 @@ def _spatial_identity(policy: FlowPolicyBase) -> dict[str, Any]:
     return {"spatial_weights_sha1": digest.hexdigest()}
 
 
+FEATURE_CODE = ("data", "models/policy.py", "models/vision.py", "models/spatial")
+"""The code between a demo file and its cached features (reading the frames, the frozen encoders and the
+policy's calls of them): its fingerprint keys the feature cache, so an edit there computes them again."""
+
+
 class DemoBatches:
     """Training / validation batches from a :class:`ChunkDataset`, with frozen features cached once."""
 
@@ -58,7 +64,7 @@ class DemoBatches:
                  feature_cache_dir: str | None = None) -> None:
         """``val_fraction`` of the demos (drawn with ``seed``) are held out as ``val_idx``; with
         ``cache_features`` the frozen encoders' outputs are computed once (and kept in
-        ``feature_cache_dir`` when set, keyed by the demo files, ``tasks`` and the encoders)."""
+        ``feature_cache_dir`` when set, keyed by the demo files, ``tasks``, the encoders and :data:`FEATURE_CODE`)."""
         self.ds = dataset
         self.views = policy.cfg.views
         n_ep = dataset.num_episodes
@@ -85,7 +91,8 @@ class DemoBatches:
             groups["spatial"] = _spatial_identity(policy)
         files = [{"path": str(Path(p).resolve()), "size": Path(p).stat().st_size, "mtime": _mtime(Path(p))} for p in data_paths]
         for group, ident in groups.items():
-            key = {**ident, "files": files, "tasks": tasks, "views": policy.cfg.views, "image_size": policy.cfg.image_size}
+            key = {**ident, "files": files, "tasks": tasks, "views": policy.cfg.views, "image_size": policy.cfg.image_size,
+                   "code": code_version(*FEATURE_CODE)}
             digest = hashlib.sha1(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
             path = Path(cache_dir) / f"{group}-{digest}.pt" if cache_dir else None
             if path is not None and path.is_file():

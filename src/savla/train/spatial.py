@@ -53,6 +53,7 @@ from savla.train.schedule import lr_at
 from savla.train.sharded import ShardPool, row_shards
 from savla.utils.atomic import atomic_dir, atomic_write_bytes, atomic_write_text
 from savla.utils.cache_dir import cache_location
+from savla.utils.code_version import code_version
 from savla.utils.device import check_device, precision_autocast, resolve_device, resolve_precision, to_device
 from savla.utils.run_dir import MetricsLogger, prepare_run_dir
 from savla.utils.threads import torch_threads
@@ -388,10 +389,17 @@ def generate_dataset(cfg: SpatialDataConfig, split: str, n: int, progress: bool 
     return out
 
 
+RENDER_CODE = ("envs", "train/spatial.py")
+"""The code that renders the pretraining data (the env suites and this module's sampling): its fingerprint
+keys the data cache, so an edit there renders again instead of training on the old renders."""
+
+
 def cache_path(cfg: SpatialDataConfig, split: str) -> Path:
-    """Cache file of one split; its name hashes every field that changes the renders."""
+    """Cache file of one split; its name hashes every field that changes the renders, and the code that
+    renders them (:data:`RENDER_CODE`)."""
     key = {k: v for k, v in to_dict(cfg).items() if k != "cache_dir" and not k.endswith("_samples")}
     key["samples"] = _split_size(cfg, split)  # the sizes of the other splits do not change this one
+    key["code"] = code_version(*RENDER_CODE)  # renders of an edited env are other renders
     digest = hashlib.sha1(json.dumps(key, sort_keys=True).encode()).hexdigest()[:12]
     return Path(cfg.cache_dir) / f"spatial_{split}_{digest}.npz"
 

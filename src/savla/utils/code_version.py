@@ -16,17 +16,28 @@ PACKAGE_ROOT = Path(__file__).resolve().parents[1]
 """The ``savla`` package folder whose modules the fingerprint covers."""
 
 
-def fingerprint(root: Path) -> str:
+def fingerprint(root: Path, parts: tuple[str, ...] = ()) -> str:
     """sha256 (first 12 hex digits) over the relative path and bytes of every ``*.py`` file under
-    ``root`` (bytecode caches excluded), in sorted order."""
+    ``root`` (bytecode caches excluded), in sorted order; with ``parts`` (sub-packages or modules
+    relative to ``root``, e.g. ``"envs"``, ``"train/spatial.py"``) only those."""
+    paths: set[Path] = set()
+    for part in parts or (".",):
+        where = root / part
+        if where.is_file():
+            paths.add(where)
+        elif where.is_dir():
+            paths.update(q for q in where.rglob("*.py") if "__pycache__" not in q.parts)
+        else:
+            raise FileNotFoundError(f"no module or package '{part}' under {root}")
     h = hashlib.sha256()
-    for path in sorted(p for p in root.rglob("*.py") if "__pycache__" not in p.parts):
+    for path in sorted(paths):
         h.update(path.relative_to(root).as_posix().encode() + b"\0")
         h.update(path.read_bytes() + b"\0")
     return h.hexdigest()[:12]
 
 
-@functools.lru_cache(maxsize=1)
-def code_version() -> str:
-    """This installation's fingerprint (computed once per process: the files do not change under a run)."""
-    return fingerprint(PACKAGE_ROOT)
+@functools.lru_cache(maxsize=None)
+def code_version(*parts: str) -> str:
+    """This installation's fingerprint, of the whole package or of ``parts`` (see :func:`fingerprint`);
+    computed once per process and scope, when first asked (a run asks when it starts)."""
+    return fingerprint(PACKAGE_ROOT, tuple(parts))
