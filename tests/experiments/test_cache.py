@@ -331,3 +331,40 @@ def test_the_data_caches_follow_the_code_that_fills_them(monkeypatch, tmp_path):
     monkeypatch.setattr(spatial, "code_version", lambda *parts: "edited" + "/".join(parts))
     assert cache_path(cfg, "train") != before
     assert code_version(*spatial.RENDER_CODE) != code_version(*demo_batches.FEATURE_CODE)  # each its own scope
+
+
+def test_stages_lists_each_stage_and_its_code_and_prunes_only_set_aside_ones(tmp_path, capsys):
+    import json
+
+    from savla.cli.main import main
+    from savla.experiments.cache import list_stages
+    from savla.utils.code_version import code_version
+
+    root = tmp_path / "run" / "stages"
+    here = code_version()
+    run_stage(root, "rl", {"a": 1}, lambda f: {"v": 1}, code="aaaaaaaaaaaa")
+    run_stage(root, "rl", {"a": 1}, lambda f: {"v": 2})  # this code: the first one is set aside
+    run_stage(root, "eval", {"e": 1}, lambda f: {"v": 3}, code="bbbbbbbbbbbb")  # other code, kept in its place
+
+    def unfinished(folder):
+        raise RuntimeError("killed")
+
+    try:
+        run_stage(root, "eval", {"e": 2}, unfinished)
+    except RuntimeError:
+        pass
+    states = {(s.stage, s.state, s.code) for s in list_stages(root)}
+    assert states == {("rl", "finished", here), ("rl", "set aside", "aaaaaaaaaaaa"),
+                      ("eval", "finished", "bbbbbbbbbbbb"), ("eval", "unfinished", here)}
+
+    assert main(["stages", str(tmp_path / "run")]) == 0  # a quickstart folder: its stages/ is the root
+    listed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert (listed["stages"], listed["finished_this_code"], listed["finished_other_code"], listed["unfinished"], listed["set_aside"]) == (4, 1, 1, 1, 1)
+    assert main(["stages", str(root), "--prune"]) == 0
+    pruned = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert (pruned["pruned"], pruned["set_aside"], pruned["stages"]) == (1, 0, 4)
+    assert {(s.stage, s.state) for s in list_stages(root)} == {("rl", "finished"), ("eval", "finished"), ("eval", "unfinished")}
+
+    assert main(["stages", str(tmp_path / "nowhere")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not a folder of cached stages" in err[0]

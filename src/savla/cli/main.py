@@ -25,6 +25,7 @@ COMMAND_MODULES = [
     "savla.cli.quickstart_cmd",
     "savla.cli.experiment_cmd",
     "savla.cli.report_cmd",
+    "savla.cli.stages_cmd",
     "savla.cli.bench_cmd",
 ]
 

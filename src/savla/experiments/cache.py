@@ -23,6 +23,7 @@ import json
 import logging
 import multiprocessing
 import os
+import shutil
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, wait
@@ -277,3 +278,43 @@ def _timed_stage(root: Path, stage: str, payload: dict[str, Any], fn: Callable[[
 def _child_logging(level: int) -> None:
     """A spawned stage process logs as the CLI does (a spawned process starts with no handlers)."""
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+
+
+@dataclass(frozen=True)
+class StageInfo:
+    """One folder under a stage root, as :func:`list_stages` finds it."""
+
+    stage: str  # the stage kind (``rl``, ``eval``, ...): the folder's parent
+    folder: Path
+    state: str  # ``finished``, ``unfinished`` or ``set aside`` (a stage of other code kept beside its successor)
+    code: str | None  # the code that computed or began it (:func:`recorded_code`)
+    wall_s: float | None  # how long it took, when finished
+    size_bytes: int
+
+
+def stage_root_of(path: str | Path) -> Path:
+    """The stage root of ``path``: itself, or ``path/stages`` for a quickstart run folder."""
+    p = Path(path)
+    return p / "stages" if (p / "stages").is_dir() else p
+
+
+def list_stages(root: str | Path) -> list[StageInfo]:
+    """Every stage folder under ``root`` (``root/<stage>/<hash>[~<code>]``), sorted by stage and name."""
+    out = []
+    for kind in sorted(d for d in Path(root).iterdir() if d.is_dir()):
+        for folder in sorted(d for d in kind.iterdir() if d.is_dir()):
+            marker = folder / "stage.json"
+            wall = float(json.loads(marker.read_text()).get("wall_s", 0.0)) if marker.is_file() else None
+            state = "set aside" if "~" in folder.name else "finished" if wall is not None else "unfinished"
+            size = sum(f.stat().st_size for f in folder.rglob("*") if f.is_file())
+            out.append(StageInfo(kind.name, folder, state, recorded_code(folder), wall, size))
+    return out
+
+
+def prune_set_aside(root: str | Path) -> list[StageInfo]:
+    """Delete the set-aside folders under ``root`` (stages of other code kept by :func:`set_aside`);
+    returns what was deleted. Stages in their own folders, finished or not, are never touched."""
+    gone = [s for s in list_stages(root) if s.state == "set aside"]
+    for s in gone:
+        shutil.rmtree(s.folder)
+    return gone
