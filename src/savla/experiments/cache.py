@@ -29,7 +29,7 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 from savla.utils.atomic import atomic_write_text
 from savla.utils.code_version import code_version
@@ -41,7 +41,7 @@ ROOT_MARK = "<stages>"
 """Stands for the stage root in stored payloads and results (:func:`portable`)."""
 
 Reuse = Literal["same_code", "any_code"]
-REUSE_MODES: tuple[str, ...] = ("same_code", "any_code")
+REUSE_MODES: tuple[str, ...] = get_args(Reuse)
 STARTED = "stage.started.json"
 """Written when a stage starts computing (the code computing it); ``stage.json`` when it has finished."""
 UNKNOWN_CODE = "unknown"
@@ -144,8 +144,9 @@ def run_stage(
     """Run ``fn(folder) -> result`` unless a finished stage with the same payload exists that ``reuse``
     accepts (``same_code``: computed by this code, ``code`` or :func:`code_version`; ``any_code``: any).
 
-    A finished or interrupted stage of other code is set aside (:func:`set_aside`) and computed again,
-    so an interrupted stage resumes only under the code that began it. Returns (folder, result, reused).
+    Under ``same_code`` a finished or interrupted stage of other code is set aside (:func:`set_aside`) and
+    computed again, so an interrupted stage resumes only under the code that began it (``any_code`` resumes
+    it as it is). Returns (folder, result, reused).
     """
     code = code or code_version()
     folder = stage_folder(root, stage, payload)
