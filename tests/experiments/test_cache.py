@@ -368,3 +368,17 @@ def test_stages_lists_each_stage_and_its_code_and_prunes_only_set_aside_ones(tmp
     assert main(["stages", str(tmp_path / "nowhere")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "not a folder of cached stages" in err[0]
+
+
+def test_reuse_is_a_checked_setting_of_the_quickstart_and_of_experiments():
+    import pytest
+
+    from savla.experiments.config import ArmConfig, ExperimentConfig
+    from savla.experiments.quickstart import QuickstartConfig
+
+    assert QuickstartConfig().reuse == "same_code" and QuickstartConfig(reuse="any_code").reuse == "any_code"
+    arms = [ArmConfig(name="a", policy="plain")]
+    assert ExperimentConfig(arms=arms).reuse == "same_code"
+    for make in (lambda: QuickstartConfig(reuse="sometimes"), lambda: ExperimentConfig(arms=arms, reuse="sometimes")):
+        with pytest.raises(ValueError, match="reuse must be one of"):
+            make()
