@@ -353,6 +353,7 @@ def test_stages_lists_each_stage_and_its_code_and_prunes_only_set_aside_ones(tmp
         run_stage(root, "eval", {"e": 2}, unfinished)
     except RuntimeError:
         pass
+    (root / "rl" / "notes~mine").mkdir()  # a folder that holds no stage record is neither listed nor pruned
     states = {(s.stage, s.state, s.code) for s in list_stages(root)}
     assert states == {("rl", "finished", here), ("rl", "set aside", "aaaaaaaaaaaa"),
                       ("eval", "finished", "bbbbbbbbbbbb"), ("eval", "unfinished", here)}
@@ -364,6 +365,7 @@ def test_stages_lists_each_stage_and_its_code_and_prunes_only_set_aside_ones(tmp
     pruned = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert (pruned["pruned"], pruned["set_aside"], pruned["stages"]) == (1, 0, 4)
     assert {(s.stage, s.state) for s in list_stages(root)} == {("rl", "finished"), ("eval", "finished"), ("eval", "unfinished")}
+    assert (root / "rl" / "notes~mine").is_dir()
 
     assert main(["stages", str(tmp_path / "nowhere")]) == 2
     err = capsys.readouterr().err.strip().splitlines()

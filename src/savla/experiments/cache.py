@@ -300,10 +300,13 @@ def stage_root_of(path: str | Path) -> Path:
 
 
 def list_stages(root: str | Path) -> list[StageInfo]:
-    """Every stage folder under ``root`` (``root/<stage>/<hash>[~<code>]``), sorted by stage and name."""
+    """Every stage folder under ``root`` (``root/<stage>/<hash>[~<code>]`` holding ``stage.json`` or
+    ``stage.started.json``; other folders are not stages and are left out), sorted by stage and name."""
     out = []
     for kind in sorted(d for d in Path(root).iterdir() if d.is_dir()):
         for folder in sorted(d for d in kind.iterdir() if d.is_dir()):
+            if not ((folder / "stage.json").is_file() or (folder / STARTED).is_file()):
+                continue
             marker = folder / "stage.json"
             wall = float(json.loads(marker.read_text()).get("wall_s", 0.0)) if marker.is_file() else None
             state = "set aside" if "~" in folder.name else "finished" if wall is not None else "unfinished"
@@ -314,7 +317,8 @@ def list_stages(root: str | Path) -> list[StageInfo]:
 
 def prune_set_aside(root: str | Path) -> list[StageInfo]:
     """Delete the set-aside folders under ``root`` (stages of other code kept by :func:`set_aside`);
-    returns what was deleted. Stages in their own folders, finished or not, are never touched."""
+    returns what was deleted. Stages in their own folders, finished or not, and folders that hold no
+    stage record are never touched."""
     gone = [s for s in list_stages(root) if s.state == "set aside"]
     for s in gone:
         shutil.rmtree(s.folder)
