@@ -102,7 +102,7 @@ def test_exported_policy_is_used_hash_checked_and_tampering_is_refused(tmp_path)
     _, _ = _run(tmp_path / "a", "--from-scratch", "--export-policy", str(ship))
     prov = json.loads((ship / "PROVENANCE.json").read_text())
     assert prov["command"].startswith("savla quickstart") and "--export-policy" in prov["command"]
-    assert {"sft", "spatial", "demos", "seed", "files", "code"} <= set(prov) and len(prov["demos"]["sha256"]) == 64
+    assert {"sft", "spatial", "demos", "seed", "files", "code", "code_fingerprint"} <= set(prov) and len(prov["demos"]["sha256"]) == 64
     assert "model.safetensors" in prov["files"] and any(f.startswith("spatial/") for f in prov["files"])
     # RL starts from the SFT policy with its encoder distilled to depth 2, and that is what is exported
     assert prov["distill"]["depth"] == 2 and set(prov["distill_result"]) >= {"token_rel_mse", "action_rmse"}

@@ -146,6 +146,7 @@ def test_the_command_prints_the_agreement_and_exports_a_quickstart_policy(fused:
     # the export is what `savla quickstart sft_policy=DIR` accepts: every file hash-checked, the chain recorded
     folder, prov = shipped_policy(str(ship))
     assert prov["produced_by"] == "savla train spatial-distill" and "--export-policy" in prov["command"]
+    assert len(prov["code_fingerprint"]) == 12  # the code that distilled, also where git is not at hand
     assert prov["distill"]["depth"] == 1 and prov["seed"] == 0 and len(prov["demos"]["sha256"]) == 64
     assert prov["teacher"]["files"] == file_hashes(policy)
     assert load_policy(folder).spatial.cfg.depth == 1

@@ -47,6 +47,7 @@ from savla.rl.trainer import train_rl, training_specs
 from savla.train.sft import run_sft
 from savla.train.spatial import pretrain
 from savla.train.spatial_distill import SpatialDistillConfig, distill
+from savla.utils.code_version import code_version
 
 log = logging.getLogger(__name__)
 
@@ -220,6 +221,7 @@ def trained_policy(cfg: QuickstartConfig, stages: Stages) -> tuple[str, dict[str
     prov = {
         "produced_by": "savla quickstart --from-scratch",
         "code": source_revision(),
+        "code_fingerprint": code_version(),  # the package's modules (savla.utils.code_version), where git is not at hand
         "quickstart": config_lib.to_dict(cfg),
         "sft": config_lib.to_dict(sft_cfg),
         "spatial": config_lib.to_dict(sp_cfg),
@@ -250,6 +252,7 @@ def distill_provenance(cfg: SpatialDistillConfig, result: dict[str, Any]) -> dic
     return {
         "produced_by": "savla train spatial-distill",
         "code": source_revision(),
+        "code_fingerprint": code_version(),
         "distill": config_lib.to_dict(cfg),
         "seed": cfg.seed,
         "demos": {"path": cfg.demos, "sha256": file_sha256(Path(cfg.demos))},
