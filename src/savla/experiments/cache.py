@@ -151,8 +151,8 @@ def run_stage(
     code = code or code_version()
     folder = stage_folder(root, stage, payload)
     marker = folder / "stage.json"
-    other = recorded_code(folder)
-    if marker.is_file() and reusable(folder, reuse, code):
+    other = recorded_code(folder)  # read once: the finished record's code, the started one's, or None
+    if marker.is_file() and (reuse == "any_code" or other == code):
         if other != code:
             log.warning("reusing %s from %s, computed by other code (%s; this code is %s): reuse=any_code", stage, folder, other, code)
         else:
