@@ -20,6 +20,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     collect.add_argument("--image-size", type=int, default=64, metavar="PX", help="square image side (default: 64)")
     collect.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: the env's)")
     collect.add_argument("--keep-failures", action="store_true", help="also save episodes the expert failed")
+    collect.add_argument("--noise-std", type=float, default=0.0, metavar="S",
+                         help="executed-action noise (pose entries, action units) with the expert's actions recorded "
+                              "as labels: corrective (DART-style) demos; 0 = clean (default)")
+    collect.add_argument("--noise-hold", type=int, default=1, metavar="K", help="steps each noise draw is held (default: 1)")
+    collect.add_argument("--noise-fraction", type=float, default=1.0, metavar="F",
+                         help="share of episodes played with noise (default: 1)")
     collect.add_argument("--no-progress", action="store_true", help="no progress bar")
     collect.set_defaults(func=run_collect)
 
@@ -31,6 +37,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run_collect(args: argparse.Namespace) -> int:
     from savla.data.collect import collect_demos
+    from savla.envs.experts import ActionNoise
 
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()] if args.tasks else None
     result = collect_demos(
@@ -44,6 +51,7 @@ def run_collect(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
         keep_failures=args.keep_failures,
         suite=args.suite,
+        noise=ActionNoise(std=args.noise_std, hold=args.noise_hold, fraction=args.noise_fraction),
     )
     print(json.dumps(result))
     return 0

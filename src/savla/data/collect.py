@@ -7,6 +7,7 @@ over the tasks (episode ``i`` runs ``tasks[i % len(tasks)]``), each with its own
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -19,20 +20,22 @@ from tqdm import tqdm
 from savla import envs
 from savla.data.episode import Episode, EpisodeRecorder
 from savla.data.hdf5 import DemoWriter
-from savla.envs.experts import ExpertEpisode, run_expert_episode
+from savla.envs.experts import ActionNoise, ExpertEpisode, run_expert_episode
 from savla.errors import SavlaError
 
 log = logging.getLogger(__name__)
 
 
 def record_expert_episode(env: gym.Env, expert: Any, *, task: str, seed: int, options: dict[str, Any] | None = None,
-                          perturb: str | None = None, instruction: str | None = None) -> tuple[Episode, ExpertEpisode]:
+                          perturb: str | None = None, instruction: str | None = None,
+                          noise: ActionNoise | None = None) -> tuple[Episode, ExpertEpisode]:
     """One scripted-expert episode (:func:`savla.envs.experts.run_expert_episode`) recorded as a demo.
 
-    ``perturb`` labels the demo; ``instruction`` defaults to the last observation's.
+    ``perturb`` labels the demo; ``instruction`` defaults to the last observation's. With ``noise``
+    the env executes noisy actions and the demo records the expert's own (corrective labels).
     """
     recorder = EpisodeRecorder()
-    played = run_expert_episode(env, expert, seed=seed, options=options, on_step=recorder.add)  # the recorder marks the last step done
+    played = run_expert_episode(env, expert, seed=seed, options=options, on_step=recorder.add, noise=noise)  # the recorder marks the last step done
     text = str(played.last_obs["instruction"]) if instruction is None else instruction
     return recorder.finish(task, text, perturb), played
 
@@ -59,11 +62,14 @@ def collect_demos(
     progress: bool = True,
     keep_failures: bool = False,
     suite: str = "tabletop",
+    noise: ActionNoise | None = None,
 ) -> dict[str, Any]:
     """Run ``episodes`` expert episodes balanced over ``tasks`` and write the kept ones to ``out``.
 
-    Returns ``{episodes, successes, success_rate, saved, steps, out}``. The file is written
-    atomically: an interrupted collection leaves no file (and any previous ``out`` untouched).
+    ``noise``: executed-action noise with the expert's actions as labels (:class:`ActionNoise`);
+    recorded in the file's ``env_args``. Returns ``{episodes, successes, success_rate, saved, steps,
+    out}``. The file is written atomically: an interrupted collection leaves no file (and any
+    previous ``out`` untouched).
     """
     if episodes < 1:
         raise SavlaError(f"--episodes must be >= 1, got {episodes}")
@@ -71,9 +77,11 @@ def collect_demos(
     if perturb is not None:
         envs.parse_perturb(perturb)  # fail before building any env
     env_args = {"suite": suite, "tasks": task_list, "perturb": perturb, "image_size": image_size, "max_steps": max_steps, "seed": seed}
+    if noise is not None and noise.active:
+        env_args["action_noise"] = dataclasses.asdict(noise)
     plays = [_Play(task_list[i % len(task_list)], perturb, seed + i, {"sample": i // len(task_list)}) for i in range(episodes)]
     return _record_plays(plays, out, env_args, suite=suite, image_size=image_size, max_steps=max_steps,
-                         progress=progress, keep_failures=keep_failures)
+                         progress=progress, keep_failures=keep_failures, noise=noise)
 
 
 @dataclass(frozen=True)
@@ -87,7 +95,8 @@ class _Play:
 
 
 def _record_plays(plays: Sequence[_Play], out: str | Path, env_args: dict[str, Any], *, suite: str, image_size: int,
-                  max_steps: int | None, progress: bool, keep_failures: bool) -> dict[str, Any]:
+                  max_steps: int | None, progress: bool, keep_failures: bool,
+                  noise: ActionNoise | None = None) -> dict[str, Any]:
     """Play the expert once per entry of ``plays`` (one env per task and cell) and write the kept episodes to ``out``."""
     cache: dict[tuple[str, str | None], tuple[gym.Env, Any]] = {}
     successes = saved = steps = 0
@@ -105,7 +114,7 @@ def _record_plays(plays: Sequence[_Play], out: str | Path, env_args: dict[str, A
                         writer.env_args.setdefault("env_fingerprints", {})[play.task] = fingerprint
                 env, expert = cache[key]
                 episode, played = record_expert_episode(env, expert, task=play.task, seed=play.seed, options=play.options,
-                                                        perturb=play.perturb)
+                                                        perturb=play.perturb, noise=noise)
                 successes += played.success
                 if played.success or keep_failures:
                     writer.add(episode)

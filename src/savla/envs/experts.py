@@ -8,6 +8,7 @@ the dense-reward phase plot and the LIBERO measurements read the geometry and th
 
 from __future__ import annotations
 
+import zlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -16,6 +17,7 @@ import gymnasium as gym
 import numpy as np
 
 from savla.envs import make_env, make_expert
+from savla.errors import SavlaError
 
 # (observation the action was chosen from, action (7,), reward, episode ended with this step)
 StepCallback = Callable[[dict[str, Any], np.ndarray, float, bool], None]
@@ -34,6 +36,68 @@ class ExpertEpisode:
         return len(self.geometries) - 1
 
 
+POSE_DIMS = 6  # an action's hand-motion part (position 3 + rotation 3); the last entry is the gripper
+
+
+@dataclass(frozen=True)
+class ActionNoise:
+    """Noise on the actions a scripted expert *executes*, while the demo records the action the expert
+    chose (DART-style corrective demos, Laskey et al. 2017).
+
+    Why: clean demos only visit the states near the expert's own path, so a cloned policy that starts
+    a few centimetres off it (``robot_init``) meets states no demo shows. Executing noisy actions
+    pushes the hand off the path and the recorded labels are the expert's corrections from there.
+    The noise is on the hand's motion only (the first :data:`POSE_DIMS` entries, in action units,
+    i.e. times ``max_dpos`` metres / ``max_drot`` radians per step), never on the gripper, and each
+    draw is held for ``hold`` steps, so that it moves the hand by several steps' worth before the
+    expert answers (a push), not by a jitter the controller averages out.
+    """
+
+    std: float = 0.0
+    """Standard deviation of each pose entry of the executed action's noise; 0 = clean demos."""
+    hold: int = 1
+    """Steps each noise draw is executed for."""
+    fraction: float = 1.0
+    """Share of episodes played with noise (each episode decides from its own seed); the others are clean."""
+    steps: int = 0
+    """Noise on the first this many steps of an episode only (0 = every step). Noise through a grasp or
+    a placement makes most episodes fail (and failed episodes are not kept); noise on the approach
+    only covers the starts and paths a displaced hand takes, which is what a cloned policy lacks."""
+
+    def __post_init__(self) -> None:
+        if self.std < 0 or self.hold < 1 or self.steps < 0 or not 0.0 <= self.fraction <= 1.0:
+            raise SavlaError(f"action noise needs std >= 0, hold >= 1, steps >= 0 and 0 <= fraction <= 1; got "
+                             f"std={self.std}, hold={self.hold}, steps={self.steps}, fraction={self.fraction}")
+
+    @property
+    def active(self) -> bool:
+        return self.std > 0 and self.fraction > 0
+
+    def sampler(self, seed: int) -> Callable[[int], np.ndarray] | None:
+        """The noise of the episode reset with ``seed`` as a function of the step (None: played clean).
+
+        Drawn from a generator of its own (seeded by the episode seed), so the env's and the expert's
+        randomness are those of the clean episode and a demo file stays reproducible episode by episode.
+        """
+        if not self.active:
+            return None
+        rng = np.random.default_rng([seed, zlib.crc32(b"savla-action-noise")])
+        if rng.random() >= self.fraction:
+            return None
+        draws: list[np.ndarray] = []
+
+        def noise(step: int) -> np.ndarray:
+            out = np.zeros(POSE_DIMS + 1, dtype=np.float32)
+            if self.steps and step >= self.steps:
+                return out
+            while len(draws) <= step // self.hold:
+                draws.append(rng.normal(0.0, self.std, size=POSE_DIMS))
+            out[:POSE_DIMS] = draws[step // self.hold]
+            return out
+
+        return noise
+
+
 def run_expert_episode(
     env: gym.Env,
     expert: Any,
@@ -42,21 +106,27 @@ def run_expert_episode(
     options: dict[str, Any] | None = None,
     steps_after_success: int | None = None,
     on_step: StepCallback | None = None,
+    noise: ActionNoise | None = None,
 ) -> ExpertEpisode:
     """Reset ``env`` with ``seed`` and ``options``, let ``expert`` act until the episode ends.
 
     ``steps_after_success``: stop this many steps after the first success (for envs built with
     ``terminate_on_success=False``, e.g. to watch the expert retreat); None runs to the env's end.
-    ``on_step`` sees every transition (a demo recorder's ``add``).
+    ``on_step`` sees every transition (a demo recorder's ``add``) with the action the expert chose;
+    with ``noise`` the env executes that action plus the noise (clipped to the action box).
     """
     obs, info = env.reset(seed=seed, options=options)
     expert.reset()
     geometries = [dict(info["geometry"])]
     success = bool(info["geometry"]["success"])
     since_success = 0
+    push = noise.sampler(seed) if noise is not None else None
+    step = 0
     while True:
         action = np.asarray(expert.act(obs, info), dtype=np.float32)  # (7,)
-        next_obs, reward, terminated, truncated, info = env.step(action)
+        executed = action if push is None else np.clip(action + push(step), -1.0, 1.0).astype(np.float32)
+        step += 1
+        next_obs, reward, terminated, truncated, info = env.step(executed)
         done = bool(terminated or truncated)
         if on_step is not None:
             on_step(obs, action, float(reward), done)

@@ -18,6 +18,7 @@ from typing import Any, Literal
 
 from savla import config as config_lib
 from savla.envs import PERTURBATION_FAMILIES
+from savla.envs.experts import ActionNoise
 from savla.envs.perturbations import SCALABLE_FAMILIES
 from savla.errors import SavlaError
 from savla.eval.runner import parse_perturb_cells
@@ -151,6 +152,9 @@ class ScaleConfig:
     """training_starts: the fractions of each start's offset the expert plays it at (one demo each;
     below 1 only for ``camera`` / ``robot_init`` cells), e.g. ``[0.25, 0.5, 0.75, 1.0]`` to follow a
     ``rollout.curriculum`` from a quarter of the offset."""
+    demo_noise: ActionNoise = field(default_factory=ActionNoise)
+    """Executed-action noise of the SFT demos' expert, with its own actions as the labels (corrective
+    demos for starts off the expert's path; :class:`savla.envs.experts.ActionNoise`); off by default."""
     sft_per_seed: bool = False
     """Train the SFT policies once per seed, each with that seed as its SFT seed (training seeds, as
     Table 1 needs), instead of once for every seed (then the seeds are RL and evaluation seeds only)."""

@@ -96,8 +96,11 @@ def sft_policies(cfg: ExperimentConfig, stages: Stages, seed: int | None = None)
         return out
     tasks = list(cfg.run.tasks) or None
     demo_payload = {"tasks": cfg.run.tasks, "episodes": cfg.run.demo_episodes, "seed": cfg.demo_seed, "image_size": cfg.image_size}
+    if cfg.run.demo_noise.active:  # clean demos keep the key they always had
+        demo_payload["noise"] = dataclasses.asdict(cfg.run.demo_noise)
     demo_dir, _ = stages("demos", "demos", demo_payload, lambda d: collect_demos(
-        tasks, cfg.run.demo_episodes, d / "demos.hdf5", seed=cfg.demo_seed, image_size=cfg.image_size))
+        tasks, cfg.run.demo_episodes, d / "demos.hdf5", seed=cfg.demo_seed, image_size=cfg.image_size,
+        noise=cfg.run.demo_noise))
     demo_file = str(demo_dir / "demos.hdf5")
     for kind in missing:
         sft_cfg = sft_config(cfg, kind, spatial_encoder(cfg, stages) if kind == "fused" else "", seed)
