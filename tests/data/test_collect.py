@@ -93,3 +93,30 @@ def test_cli_collect_and_info(tmp_path):
     assert "left-cube-plate" in table.stdout and "16x16" in table.stdout
     bad = _savla("demos", "info", str(tmp_path / "missing.hdf5"))
     assert bad.returncode == 2 and bad.stderr.strip().count("\n") == 0 and "does not exist" in bad.stderr
+    noisy = _savla("demos", "collect", "--episodes", "1", "--tasks", "left-cube-plate", "--out", str(tmp_path / "n.hdf5"),
+                   "--image-size", "8", "--no-progress", "--noise-std", "0.5", "--noise-hold", "3", "--noise-steps", "6")
+    assert noisy.returncode == 0, noisy.stderr
+    assert inspect_demos(tmp_path / "n.hdf5").env_args["action_noise"]["steps"] == 6
+    wrong = _savla("demos", "collect", "--episodes", "1", "--out", str(tmp_path / "w.hdf5"), "--noise-hold", "0")
+    assert wrong.returncode != 0 and "action noise needs" in wrong.stderr and wrong.stderr.strip().count("\n") == 0
+    assert not (tmp_path / "w.hdf5").exists()
+
+
+def test_collect_with_action_noise_records_it_and_keeps_clean_files_unchanged(tmp_path):
+    from savla.envs.experts import ActionNoise
+
+    clean = collect_demos(["left-cube-plate"], 2, tmp_path / "c.hdf5", seed=3, image_size=8, progress=False)
+    off = collect_demos(["left-cube-plate"], 2, tmp_path / "o.hdf5", seed=3, image_size=8, progress=False,
+                        noise=ActionNoise())
+    assert "action_noise" not in inspect_demos(tmp_path / "c.hdf5").env_args
+    assert inspect_demos(tmp_path / "o.hdf5").env_args == inspect_demos(tmp_path / "c.hdf5").env_args
+    for a, b in zip(read_demos(tmp_path / "c.hdf5"), read_demos(tmp_path / "o.hdf5")):
+        np.testing.assert_array_equal(a.actions, b.actions)
+    assert off["steps"] == clean["steps"]
+    noise = ActionNoise(std=0.5, hold=3, steps=6)
+    noisy = collect_demos(["left-cube-plate"], 2, tmp_path / "n.hdf5", seed=3, image_size=8, progress=False, noise=noise)
+    assert noisy["saved"] == 2
+    assert inspect_demos(tmp_path / "n.hdf5").env_args["action_noise"] == {"std": 0.5, "hold": 3, "fraction": 1.0, "steps": 6}
+    for a, b in zip(read_demos(tmp_path / "c.hdf5"), read_demos(tmp_path / "n.hdf5")):
+        assert not np.array_equal(a.proprio[:6], b.proprio[:6])  # other states: the hand was pushed
+        assert np.abs(b.actions).max() <= 1.0

@@ -82,3 +82,12 @@ def test_each_seed_trains_its_own_sft_policies_and_both_arms_play_its_episodes(t
     trained.clear()  # a second run reuses every seed's SFT stages
     pipeline.run_experiment(cfg)
     assert trained == []
+
+
+def test_demo_noise_keys_its_own_demos_and_clean_demos_keep_their_key():
+    clean = pipeline.sft_demo_payload(load_experiment(RQ1, "long"))
+    assert clean == {"tasks": ["left-cube-plate", "right-cube-tray", "between-cube-plate", "can-left-plate"],
+                     "episodes": 480, "seed": 0, "image_size": 64}  # the key every earlier run's demos have
+    assert pipeline.sft_demo_payload(load_experiment(RQ1, "long", ["run.demo_noise.hold=3"])) == clean  # std 0: off
+    noisy = pipeline.sft_demo_payload(load_experiment(RQ1, "long", ["run.demo_noise.std=0.5", "run.demo_noise.steps=6"]))
+    assert noisy == {**clean, "noise": {"std": 0.5, "hold": 1, "fraction": 1.0, "steps": 6}}

@@ -24,6 +24,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                          help="executed-action noise (pose entries, action units) with the expert's actions recorded "
                               "as labels: corrective (DART-style) demos; 0 = clean (default)")
     collect.add_argument("--noise-hold", type=int, default=1, metavar="K", help="steps each noise draw is held (default: 1)")
+    collect.add_argument("--noise-steps", type=int, default=0, metavar="N",
+                         help="noise on each episode's first N steps only (default: 0 = every step)")
     collect.add_argument("--noise-fraction", type=float, default=1.0, metavar="F",
                          help="share of episodes played with noise (default: 1)")
     collect.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -51,7 +53,7 @@ def run_collect(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
         keep_failures=args.keep_failures,
         suite=args.suite,
-        noise=ActionNoise(std=args.noise_std, hold=args.noise_hold, fraction=args.noise_fraction),
+        noise=ActionNoise(std=args.noise_std, hold=args.noise_hold, fraction=args.noise_fraction, steps=args.noise_steps),
     )
     print(json.dumps(result))
     return 0

@@ -83,6 +83,16 @@ def check_sft_checkpoint(path: str, kind: str) -> None:
     checkpoint_id(path)
 
 
+def sft_demo_payload(cfg: ExperimentConfig) -> dict[str, Any]:
+    """What the SFT demos' stage is keyed by: clean demos keep the key they always had; with
+    ``run.demo_noise`` on, its settings are part of it."""
+    payload: dict[str, Any] = {"tasks": cfg.run.tasks, "episodes": cfg.run.demo_episodes, "seed": cfg.demo_seed,
+                               "image_size": cfg.image_size}
+    if cfg.run.demo_noise.active:
+        payload["noise"] = dataclasses.asdict(cfg.run.demo_noise)
+    return payload
+
+
 def sft_policies(cfg: ExperimentConfig, stages: Stages, seed: int | None = None) -> dict[str, str]:
     """The checkpoint of each SFT policy the arms need (``plain`` / ``fused``): given, or trained here
     (with ``seed``: trained with that SFT seed, for ``run.sft_per_seed``)."""
@@ -95,9 +105,7 @@ def sft_policies(cfg: ExperimentConfig, stages: Stages, seed: int | None = None)
     if not missing:
         return out
     tasks = list(cfg.run.tasks) or None
-    demo_payload = {"tasks": cfg.run.tasks, "episodes": cfg.run.demo_episodes, "seed": cfg.demo_seed, "image_size": cfg.image_size}
-    if cfg.run.demo_noise.active:  # clean demos keep the key they always had
-        demo_payload["noise"] = dataclasses.asdict(cfg.run.demo_noise)
+    demo_payload = sft_demo_payload(cfg)
     demo_dir, _ = stages("demos", "demos", demo_payload, lambda d: collect_demos(
         tasks, cfg.run.demo_episodes, d / "demos.hdf5", seed=cfg.demo_seed, image_size=cfg.image_size,
         noise=cfg.run.demo_noise))
