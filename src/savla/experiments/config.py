@@ -22,7 +22,7 @@ from savla.envs.experts import ActionNoise
 from savla.envs.perturbations import SCALABLE_FAMILIES
 from savla.errors import SavlaError
 from savla.eval.runner import parse_perturb_cells
-from savla.experiments.cache import REUSE_MODES
+from savla.experiments.cache import REUSE_MODES, Reuse
 from savla.rl.config import RLConfig
 from savla.train.sft import SFTConfig
 from savla.train.spatial import SpatialPretrainConfig
@@ -207,7 +207,7 @@ class ExperimentConfig:
     """Run folder (report, results.json); empty = ``runs/experiments/<name>/<scale>``."""
     stage_root: str = "runs/experiments/stages"
     """Cached stages, shared by every experiment so demos, encoders, SFT and RL runs are reused."""
-    reuse: str = "same_code"
+    reuse: Reuse = "same_code"
     """Which finished stages count: ``same_code`` (computed by this code; others are computed again, their
     old folders kept) or ``any_code`` (any whose config and inputs match). ``savla.experiments.cache``."""
     image_size: int = 64

@@ -38,7 +38,7 @@ from savla.eval.paired import PairedSet
 from savla.eval.runner import EvalConfig
 from savla.eval.stats import paired_comparison
 from savla.eval.summary import paired_sentence
-from savla.experiments.cache import REUSE_MODES, StageCall, Stages
+from savla.experiments.cache import REUSE_MODES, Reuse, StageCall, Stages
 from savla.experiments.config import distill_class, rl_class, sft_class, spatial_class
 from savla.experiments.pipeline import checkpoint_id, evaluate_into
 from savla.models.spatial.source import file_sha256
@@ -60,7 +60,7 @@ class QuickstartConfig:
     """Sizes of each stage; the defaults fit the main job in about 10 minutes on 2 CPU cores."""
 
     out_dir: str = "runs/quickstart"  # report and stage folders go here
-    reuse: str = "same_code"
+    reuse: Reuse = "same_code"
     """Which finished stages a rerun takes: ``same_code`` (those computed by this code; one computed by other
     code is computed again and its old folder kept beside it) or ``any_code`` (every stage whose config and
     inputs match, e.g. after an edit known not to change results). ``savla.experiments.cache``."""
