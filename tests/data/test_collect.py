@@ -97,6 +97,9 @@ def test_cli_collect_and_info(tmp_path):
                    "--image-size", "8", "--no-progress", "--noise-std", "0.5", "--noise-hold", "3", "--noise-steps", "6")
     assert noisy.returncode == 0, noisy.stderr
     assert inspect_demos(tmp_path / "n.hdf5").env_args["action_noise"]["steps"] == 6
+    shown = _savla("demos", "info", str(tmp_path / "n.hdf5"))
+    assert "action noise (executed, not recorded): fraction 1.0, hold 3, std 0.5, steps 6" in shown.stdout
+    assert "action noise" not in table.stdout  # clean demos say nothing of it
     wrong = _savla("demos", "collect", "--episodes", "1", "--out", str(tmp_path / "w.hdf5"), "--noise-hold", "0")
     assert wrong.returncode != 0 and "action noise needs" in wrong.stderr and wrong.stderr.strip().count("\n") == 0
     assert not (tmp_path / "w.hdf5").exists()

@@ -83,4 +83,7 @@ def run_info(args: argparse.Namespace) -> int:
         for task, row in summary["tasks"].items():
             print(f"  {task:<{width}}  {row['demos']:>5}  {row['steps']:>5}  {row['min_len']}/{row['mean_len']}/{row['max_len']}")
         print("  perturbations: " + ", ".join(f"{k} x{v}" for k, v in summary["perturb"].items()))
+    noise = info.env_args.get("action_noise")
+    if noise:  # corrective demos: say so, a reader of the table alone would take them for clean ones
+        print("  action noise (executed, not recorded): " + ", ".join(f"{k} {v}" for k, v in noise.items()))
     return 0
