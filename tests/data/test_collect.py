@@ -100,6 +100,11 @@ def test_cli_collect_and_info(tmp_path):
     shown = _savla("demos", "info", str(tmp_path / "n.hdf5"))
     assert "action noise (executed, not recorded): fraction 1.0, hold 3, std 0.5, steps 6" in shown.stdout
     assert "action noise" not in table.stdout  # clean demos say nothing of it
+    dropped = _savla("demos", "collect", "--episodes", "1", "--tasks", "left-cube-plate", "--out", str(tmp_path / "p.hdf5"),
+                     "--image-size", "8", "--no-progress", "--noise-std", "0.5", "--noise-hold", "3", "--noise-steps", "6",
+                     "--noise-drop-pushed")
+    assert dropped.returncode == 0, dropped.stderr
+    assert inspect_demos(tmp_path / "p.hdf5").total == inspect_demos(tmp_path / "n.hdf5").total - 6
     wrong = _savla("demos", "collect", "--episodes", "1", "--out", str(tmp_path / "w.hdf5"), "--noise-hold", "0")
     assert wrong.returncode != 0 and "action noise needs" in wrong.stderr and wrong.stderr.strip().count("\n") == 0
     assert not (tmp_path / "w.hdf5").exists()
@@ -123,3 +128,19 @@ def test_collect_with_action_noise_records_it_and_keeps_clean_files_unchanged(tm
     for a, b in zip(read_demos(tmp_path / "c.hdf5"), read_demos(tmp_path / "n.hdf5")):
         assert not np.array_equal(a.proprio[:6], b.proprio[:6])  # other states: the hand was pushed
         assert np.abs(b.actions).max() <= 1.0
+
+
+def test_drop_pushed_demos_start_where_the_push_left_the_hand(tmp_path):
+    from savla.envs.experts import ActionNoise
+
+    kept = ActionNoise(std=0.5, hold=3, steps=6)
+    dropped = ActionNoise(std=0.5, hold=3, steps=6, drop_pushed=True)
+    collect_demos(["left-cube-plate"], 2, tmp_path / "k.hdf5", seed=3, image_size=8, progress=False, noise=kept)
+    collect_demos(["left-cube-plate"], 2, tmp_path / "d.hdf5", seed=3, image_size=8, progress=False, noise=dropped)
+    for a, b in zip(read_demos(tmp_path / "k.hdf5"), read_demos(tmp_path / "d.hdf5")):
+        assert len(b) == len(a) - 6  # the same episode without its six pushed steps
+        np.testing.assert_array_equal(b.actions, a.actions[6:])
+        np.testing.assert_array_equal(b.proprio, a.proprio[6:])
+        assert b.dones[-1] and b.rewards[-1] == 1.0
+    with pytest.raises(SavlaError, match="drop_pushed needs steps > 0"):
+        ActionNoise(std=0.5, drop_pushed=True)

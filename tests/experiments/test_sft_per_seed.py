@@ -91,3 +91,6 @@ def test_demo_noise_keys_its_own_demos_and_clean_demos_keep_their_key():
     assert pipeline.sft_demo_payload(load_experiment(RQ1, "long", ["run.demo_noise.hold=3"])) == clean  # std 0: off
     noisy = pipeline.sft_demo_payload(load_experiment(RQ1, "long", ["run.demo_noise.std=0.5", "run.demo_noise.steps=6"]))
     assert noisy == {**clean, "noise": {"std": 0.5, "hold": 1, "fraction": 1.0, "steps": 6}}
+    dropped = pipeline.sft_demo_payload(load_experiment(RQ1, "long", ["run.demo_noise.std=0.5", "run.demo_noise.steps=6",
+                                                                      "run.demo_noise.drop_pushed=true"]))
+    assert dropped["noise"] == {**noisy["noise"], "drop_pushed": True}

@@ -28,6 +28,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                          help="noise on each episode's first N steps only (default: 0 = every step)")
     collect.add_argument("--noise-fraction", type=float, default=1.0, metavar="F",
                          help="share of episodes played with noise (default: 1)")
+    collect.add_argument("--noise-drop-pushed", action="store_true",
+                         help="leave each noisy episode's pushed first --noise-steps steps out of its demo")
     collect.add_argument("--no-progress", action="store_true", help="no progress bar")
     collect.set_defaults(func=run_collect)
 
@@ -53,7 +55,8 @@ def run_collect(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
         keep_failures=args.keep_failures,
         suite=args.suite,
-        noise=ActionNoise(std=args.noise_std, hold=args.noise_hold, fraction=args.noise_fraction, steps=args.noise_steps),
+        noise=ActionNoise(std=args.noise_std, hold=args.noise_hold, fraction=args.noise_fraction, steps=args.noise_steps,
+                          drop_pushed=args.noise_drop_pushed),
     )
     print(json.dumps(result))
     return 0

@@ -7,7 +7,6 @@ over the tasks (episode ``i`` runs ``tasks[i % len(tasks)]``), each with its own
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -35,7 +34,14 @@ def record_expert_episode(env: gym.Env, expert: Any, *, task: str, seed: int, op
     the env executes noisy actions and the demo records the expert's own (corrective labels).
     """
     recorder = EpisodeRecorder()
-    played = run_expert_episode(env, expert, seed=seed, options=options, on_step=recorder.add, noise=noise)  # the recorder marks the last step done
+    on_step = recorder.add
+    if noise is not None and noise.drop_pushed and noise.sampler(seed) is not None:
+        step = iter(range(1 << 30))
+
+        def on_step(obs: dict[str, Any], action: Any, reward: float, done: bool) -> None:  # noqa: F811
+            if next(step) >= noise.steps or done:  # a pushed step that ends the episode still closes the demo
+                recorder.add(obs, action, reward, done)
+    played = run_expert_episode(env, expert, seed=seed, options=options, on_step=on_step, noise=noise)  # the recorder marks the last step done
     text = str(played.last_obs["instruction"]) if instruction is None else instruction
     return recorder.finish(task, text, perturb), played
 
@@ -78,7 +84,7 @@ def collect_demos(
         envs.parse_perturb(perturb)  # fail before building any env
     env_args = {"suite": suite, "tasks": task_list, "perturb": perturb, "image_size": image_size, "max_steps": max_steps, "seed": seed}
     if noise is not None and noise.active:
-        env_args["action_noise"] = dataclasses.asdict(noise)
+        env_args["action_noise"] = noise.record()
     plays = [_Play(task_list[i % len(task_list)], perturb, seed + i, {"sample": i // len(task_list)}) for i in range(episodes)]
     return _record_plays(plays, out, env_args, suite=suite, image_size=image_size, max_steps=max_steps,
                          progress=progress, keep_failures=keep_failures, noise=noise)

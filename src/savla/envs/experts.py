@@ -8,6 +8,7 @@ the dense-reward phase plot and the LIBERO measurements read the geometry and th
 
 from __future__ import annotations
 
+import dataclasses
 import zlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -64,14 +65,30 @@ class ActionNoise:
     a placement makes most episodes fail (and failed episodes are not kept); noise on the approach
     only covers the starts and paths a displaced hand takes, which is what a cloned policy lacks."""
 
+    drop_pushed: bool = False
+    """Leave the pushed first ``steps`` steps of a noisy episode out of its demo, so that it starts where
+    the push left the hand. Why: a chunked policy learns the next several labels from each state, and the
+    labels of a pushed step's chunk answer pushes that no observation foretells; from the last push on,
+    every label is the expert's answer to what the hand will actually meet. Needs ``steps`` > 0."""
+
     def __post_init__(self) -> None:
         if self.std < 0 or self.hold < 1 or self.steps < 0 or not 0.0 <= self.fraction <= 1.0:
             raise SavlaError(f"action noise needs std >= 0, hold >= 1, steps >= 0 and 0 <= fraction <= 1; got "
                              f"std={self.std}, hold={self.hold}, steps={self.steps}, fraction={self.fraction}")
+        if self.drop_pushed and self.steps == 0:
+            raise SavlaError("action noise drop_pushed needs steps > 0 (the pushed steps to leave out)")
 
     @property
     def active(self) -> bool:
         return self.std > 0 and self.fraction > 0
+
+    def record(self) -> dict[str, Any]:
+        """The settings as a demo file and a stage key record them (``drop_pushed`` only when set, so the
+        records made before it existed stay what they were)."""
+        out = dataclasses.asdict(self)
+        if not self.drop_pushed:
+            del out["drop_pushed"]
+        return out
 
     def sampler(self, seed: int) -> Callable[[int], np.ndarray] | None:
         """The noise of the episode reset with ``seed`` as a function of the step (None: played clean).
