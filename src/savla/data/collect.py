@@ -34,13 +34,15 @@ def record_expert_episode(env: gym.Env, expert: Any, *, task: str, seed: int, op
     the env executes noisy actions and the demo records the expert's own (corrective labels).
     """
     recorder = EpisodeRecorder()
-    on_step = recorder.add
-    if noise is not None and noise.drop_pushed and noise.sampler(seed) is not None:
-        step = iter(range(1 << 30))
+    skip = noise.steps if noise is not None and noise.drop_pushed and noise.sampler(seed) is not None else 0
+    seen = 0
 
-        def on_step(obs: dict[str, Any], action: Any, reward: float, done: bool) -> None:  # noqa: F811
-            if next(step) >= noise.steps or done:  # a pushed step that ends the episode still closes the demo
-                recorder.add(obs, action, reward, done)
+    def on_step(obs: dict[str, Any], action: Any, reward: float, done: bool) -> None:
+        nonlocal seen
+        if seen >= skip or done:  # a pushed step that ends the episode still closes the demo
+            recorder.add(obs, action, reward, done)
+        seen += 1
+
     played = run_expert_episode(env, expert, seed=seed, options=options, on_step=on_step, noise=noise)  # the recorder marks the last step done
     text = str(played.last_obs["instruction"]) if instruction is None else instruction
     return recorder.finish(task, text, perturb), played
