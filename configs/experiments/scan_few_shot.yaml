@@ -58,6 +58,11 @@ scales:
   #   run.rl.demo_loss.coef=0.5 "run.rl_demo_perturb=[robot_init:3]" run.rl_demo_from=training_starts "run.rl_demo_fractions=[0.25, 0.5, 0.75, 1.0]"
   # A curriculum per start that also steps back down (held where each start still succeeds sometimes):
   #   run.rl.rollout.curriculum.mode=per_start run.rl.rollout.curriculum.gate=0.75 run.rl.rollout.curriculum.window=4 run.rl.rollout.curriculum.down_gate=0.25
+  # Corrective SFT demos (the expert's held pushes on the first 6 steps of half the episodes, pushed steps left
+  # out) with the shipped depth-2 encoder met goal B in seed 0 (every training cell >= 80%, robot_init:3 86%,
+  # zero-shot +20.8; docs/results/rl.md, 2026-12-25 evening):
+  #   spatial_checkpoint=assets/quickstart/policy/spatial run.demo_noise.std=0.5 run.demo_noise.hold=3
+  #   run.demo_noise.steps=6 run.demo_noise.fraction=0.5 run.demo_noise.drop_pushed=true
   # One seed per command (run.seeds=[N]) so seeds can run side by side once the SFT stage is cached.
   # Zero-shot: 6 held-out samples per task and camera / robot_init level (240 episodes per arm).
   long:
