@@ -16,6 +16,7 @@ from typing import Any
 import gymnasium as gym
 from tqdm import tqdm
 
+from savla import config as config_lib
 from savla import envs
 from savla.data.episode import Episode, EpisodeRecorder
 from savla.data.hdf5 import DemoWriter
@@ -86,7 +87,7 @@ def collect_demos(
         envs.parse_perturb(perturb)  # fail before building any env
     env_args = {"suite": suite, "tasks": task_list, "perturb": perturb, "image_size": image_size, "max_steps": max_steps, "seed": seed}
     if noise is not None and noise.active:
-        env_args["action_noise"] = noise.record()
+        env_args["action_noise"] = config_lib.cache_dict(noise)
     plays = [_Play(task_list[i % len(task_list)], perturb, seed + i, {"sample": i // len(task_list)}) for i in range(episodes)]
     return _record_plays(plays, out, env_args, suite=suite, image_size=image_size, max_steps=max_steps,
                          progress=progress, keep_failures=keep_failures, noise=noise)

@@ -8,7 +8,6 @@ the dense-reward phase plot and the LIBERO measurements read the geometry and th
 
 from __future__ import annotations
 
-import dataclasses
 import zlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -17,6 +16,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from savla import config as config_lib
 from savla.envs import make_env, make_expert
 from savla.errors import SavlaError
 
@@ -65,7 +65,7 @@ class ActionNoise:
     a placement makes most episodes fail (and failed episodes are not kept); noise on the approach
     only covers the starts and paths a displaced hand takes, which is what a cloned policy lacks."""
 
-    drop_pushed: bool = False
+    drop_pushed: bool = config_lib.added_setting(False)
     """Leave the pushed first ``steps`` steps of a noisy episode out of its demo, so that it starts where
     the push left the hand. Why: a chunked policy learns the next several labels from each state, and the
     labels of a pushed step's chunk answer pushes that no observation foretells; from the last push on,
@@ -81,14 +81,6 @@ class ActionNoise:
     @property
     def active(self) -> bool:
         return self.std > 0 and self.fraction > 0
-
-    def record(self) -> dict[str, Any]:
-        """The settings as a demo file and a stage key record them (``drop_pushed`` only when set, so the
-        records made before it existed stay what they were)."""
-        out = dataclasses.asdict(self)
-        if not self.drop_pushed:
-            del out["drop_pushed"]
-        return out
 
     def sampler(self, seed: int) -> Callable[[int], np.ndarray] | None:
         """The noise of the episode reset with ``seed`` as a function of the step (None: played clean).

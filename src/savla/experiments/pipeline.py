@@ -89,7 +89,7 @@ def sft_demo_payload(cfg: ExperimentConfig) -> dict[str, Any]:
     payload: dict[str, Any] = {"tasks": cfg.run.tasks, "episodes": cfg.run.demo_episodes, "seed": cfg.demo_seed,
                                "image_size": cfg.image_size}
     if cfg.run.demo_noise.active:
-        payload["noise"] = cfg.run.demo_noise.record()
+        payload["noise"] = config_lib.cache_dict(cfg.run.demo_noise)
     return payload
 
 
